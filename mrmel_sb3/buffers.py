@@ -1,0 +1,161 @@
+"""Rollout buffers that train only on the samples of active agents.
+
+Many-vehicle envs expose one VecEnv slot per vehicle; a slot without a vehicle returns a dummy
+transition (observation with ``active = 0``, reward 0, ``done``). SB3 has no per-sample mask, but
+``PPO(..., rollout_buffer_class=ActiveAgentRolloutBuffer, rollout_buffer_kwargs={...})`` is public: this
+buffer computes returns and advantages as usual (the dummies are their own one-step episodes, so they
+do not leak into real ones) and then yields minibatches drawn from the active samples only.
+
+Keep the active flag out of observation normalisation (``VecNormalize(norm_obs=False)`` for envs that
+normalise themselves, or a Dict observation with ``norm_obs_keys``), since the flag is read from the
+stored observation with a 0.5 threshold.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Generator
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import DictRolloutBuffer, RolloutBuffer
+from stable_baselines3.common.type_aliases import DictRolloutBufferSamples, RolloutBufferSamples
+
+
+class _ActiveSamplesMixin:
+    """Shared logic: find the active samples and draw minibatches among them only."""
+
+    active_index: int
+    active_key: str | None
+    buffer_size: int
+    n_envs: int
+    observations: Any
+
+    def _setup_active(self, observation_space: spaces.Space, active_index: int, active_key: str | None) -> None:
+        if isinstance(observation_space, spaces.Dict):
+            if active_key is None or active_key not in observation_space.spaces:
+                raise ValueError(
+                    f"ActiveAgentRolloutBuffer: active_key={active_key!r} is not a key of {list(observation_space.spaces)};"
+                    " name the Dict key that holds the active flag"
+                )
+            space = observation_space.spaces[active_key]
+        else:
+            space = observation_space
+        if not isinstance(space, spaces.Box) or len(space.shape) != 1:
+            raise ValueError(f"ActiveAgentRolloutBuffer: the active flag must live in a flat Box; got {space}")
+        size = space.shape[0]
+        if not -size <= active_index < size:
+            raise ValueError(
+                f"ActiveAgentRolloutBuffer: active_index={active_index} is out of range for an observation of {size} entries"
+            )
+        self.active_index = active_index
+        self.active_key = active_key
+        #: fraction of active samples in the last rollout (for logging)
+        self.active_fraction = float("nan")
+
+    def _flat_active_mask(self) -> np.ndarray:
+        # Called after swap_and_flatten: observations are (buffer_size * n_envs, ...).
+        obs = self.observations[self.active_key] if self.active_key is not None else self.observations
+        return obs[:, self.active_index] > 0.5
+
+    def _active_indices(self) -> np.ndarray:
+        mask = self._flat_active_mask()
+        self.active_fraction = float(mask.mean()) if len(mask) else float("nan")
+        return np.random.permutation(np.flatnonzero(mask))
+
+    def _iterate(self, indices: np.ndarray, batch_size: int | None) -> Generator[Any, None, None]:
+        if batch_size is None:
+            batch_size = len(indices)
+        for start in range(0, len(indices), max(batch_size, 1)):
+            yield self._get_samples(indices[start : start + batch_size])  # type: ignore[attr-defined]
+
+
+class ActiveAgentRolloutBuffer(_ActiveSamplesMixin, RolloutBuffer):
+    """RolloutBuffer yielding only samples whose observation marks the agent active.
+
+    For Dict observation spaces an :class:`ActiveAgentDictRolloutBuffer` is built instead, so one name
+    serves both (``rollout_buffer_class=ActiveAgentRolloutBuffer``).
+
+    :param buffer_size: steps per env in a rollout
+    :param observation_space: observation space
+    :param action_space: action space
+    :param device: torch device
+    :param gae_lambda: GAE lambda
+    :param gamma: discount factor
+    :param n_envs: number of envs (slots)
+    :param active_index: index of the active flag in the flat observation (default: last entry)
+    :param active_key: Dict observations only: the key whose Box holds the flag at ``active_index``
+    """
+
+    def __new__(cls, *args: Any, **kwargs: Any) -> Any:
+        observation_space = kwargs.get("observation_space", args[1] if len(args) > 1 else None)
+        if cls is ActiveAgentRolloutBuffer and isinstance(observation_space, spaces.Dict):
+            # Python skips __init__ when __new__ returns another class's instance: initialise it here.
+            buffer = ActiveAgentDictRolloutBuffer.__new__(ActiveAgentDictRolloutBuffer)
+            buffer.__init__(*args, **kwargs)
+            return buffer
+        return super().__new__(cls)
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        gae_lambda: float = 1,
+        gamma: float = 0.99,
+        n_envs: int = 1,
+        active_index: int = -1,
+        active_key: str | None = None,
+    ) -> None:
+        self._setup_active(observation_space, active_index, active_key)
+        super().__init__(buffer_size, observation_space, action_space, device, gae_lambda, gamma, n_envs)
+
+    def get(self, batch_size: int | None = None) -> Generator[RolloutBufferSamples, None, None]:  # type: ignore[override]
+        assert self.full, "the rollout buffer must be full before sampling"
+        if not self.generator_ready:
+            for name in ("observations", "actions", "values", "log_probs", "advantages", "returns"):
+                self.__dict__[name] = self.swap_and_flatten(self.__dict__[name])
+            self.generator_ready = True
+        yield from self._iterate(self._active_indices(), batch_size)
+
+
+class ActiveAgentDictRolloutBuffer(_ActiveSamplesMixin, DictRolloutBuffer):
+    """DictRolloutBuffer yielding only samples whose observation marks the agent active.
+
+    :param buffer_size: steps per env in a rollout
+    :param observation_space: Dict observation space
+    :param action_space: action space
+    :param device: torch device
+    :param gae_lambda: GAE lambda
+    :param gamma: discount factor
+    :param n_envs: number of envs (slots)
+    :param active_index: index of the active flag within ``observation[active_key]``
+    :param active_key: the key whose Box holds the flag
+    """
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Dict,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        gae_lambda: float = 1,
+        gamma: float = 0.99,
+        n_envs: int = 1,
+        active_index: int = -1,
+        active_key: str | None = "observation",
+    ) -> None:
+        self._setup_active(observation_space, active_index, active_key)
+        super().__init__(buffer_size, observation_space, action_space, device, gae_lambda, gamma, n_envs)
+
+    def get(self, batch_size: int | None = None) -> Generator[DictRolloutBufferSamples, None, None]:  # type: ignore[override]
+        assert self.full, "the rollout buffer must be full before sampling"
+        if not self.generator_ready:
+            for key, obs in self.observations.items():
+                self.observations[key] = self.swap_and_flatten(obs)
+            for name in ("actions", "values", "log_probs", "advantages", "returns"):
+                self.__dict__[name] = self.swap_and_flatten(self.__dict__[name])
+            self.generator_ready = True
+        yield from self._iterate(self._active_indices(), batch_size)

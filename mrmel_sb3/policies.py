@@ -1,0 +1,230 @@
+"""``MRMELPolicy``: an SB3 actor-critic whose actor outputs a Gaussian residual and a choice of expert.
+
+Use it with plain ``stable_baselines3.PPO`` or ``A2C`` on an env wrapped by
+:class:`~mrmel_sb3.MRMELVecEnv`; the policy reads the residual dimension d, the number of experts K and
+the gating mode from the :class:`~mrmel_sb3.spaces.MRMELActionSpace` it is given, so no
+``policy_kwargs`` are needed. Feature extractor, ``net_arch``, activation, orthogonal init, optimiser
+and save/load are SB3's.
+
+Paper defaults (not SB3's, which this policy keeps unless told): actor and critic MLPs of 4 hidden
+layers × 256 (:data:`PAPER_POLICY_KWARGS`) and a learning rate of 1e-4 (:data:`PAPER_PPO_KWARGS`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, CombinedExtractor, FlattenExtractor
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from torch import nn
+
+from mrmel_sb3.distributions import MRMELDistribution
+from mrmel_sb3.spaces import MRMELActionSpace
+
+#: Observation keys written by :class:`~mrmel_sb3.MRMELVecEnv` when it appends information.
+NOMINAL_KEY = "nominal_actions"
+MASK_KEY = "expert_mask"
+
+#: The paper's network: 4 hidden layers of 256 for actor and critic.
+PAPER_POLICY_KWARGS: dict[str, Any] = {"net_arch": {"pi": [256, 256, 256, 256], "vf": [256, 256, 256, 256]}}
+#: The paper's PPO learning rate.
+PAPER_PPO_KWARGS: dict[str, Any] = {"learning_rate": 1e-4}
+
+
+class MRMELPolicy(ActorCriticPolicy):
+    """Actor-critic policy for MRMEL (hard gating, the paper) or its soft-gating variant.
+
+    All arguments of :class:`stable_baselines3.common.policies.ActorCriticPolicy` are accepted, except
+    that ``use_sde=True`` and ``squash_output=True`` are refused (they would corrupt the expert part).
+
+    :param observation_space: observation space (Box, or Dict when the wrapper appends nominal actions or
+        an expert mask)
+    :param action_space: an :class:`~mrmel_sb3.spaces.MRMELActionSpace`
+    :param lr_schedule: learning-rate schedule
+    :param features_extractor_class: default ``FlattenExtractor`` for Box observations and
+        ``CombinedExtractor`` for Dict observations
+    :param residual_entropy_weight: weight of the residual (Gaussian) entropy; effective coefficient is
+        ``ent_coef × residual_entropy_weight``
+    :param expert_entropy_weight: weight of the expert-choice entropy; effective coefficient is
+        ``ent_coef × expert_entropy_weight``
+    :param expert_mask_key: Dict-observation key holding K availability bits (1 = may be chosen); masked
+        experts get zero probability. ``"auto"`` uses ``"expert_mask"`` when present; ``None`` disables.
+    :param nominal_key: Dict-observation key holding the K×d nominal actions (needed for soft gating)
+    :param kwargs: the remaining arguments of ``ActorCriticPolicy``
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Schedule,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.Tanh,
+        ortho_init: bool = True,
+        use_sde: bool = False,
+        log_std_init: float = 0.0,
+        full_std: bool = True,
+        use_expln: bool = False,
+        squash_output: bool = False,
+        features_extractor_class: type[BaseFeaturesExtractor] | None = None,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        share_features_extractor: bool = True,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        residual_entropy_weight: float = 1.0,
+        expert_entropy_weight: float = 1.0,
+        expert_mask_key: str | None = "auto",
+        nominal_key: str = NOMINAL_KEY,
+    ) -> None:
+        if not isinstance(action_space, MRMELActionSpace):
+            raise ValueError(
+                f"MRMELPolicy: action space {action_space} is not an MRMELActionSpace; "
+                "wrap your VecEnv with mrmel_sb3.MRMELVecEnv(venv, experts)"
+            )
+        if use_sde:
+            raise ValueError("MRMELPolicy: use_sde=True is not supported; gSDE would corrupt the expert choice")
+        if squash_output:
+            raise ValueError("MRMELPolicy: squash_output=True is not supported; tanh would corrupt the expert one-hot")
+        is_dict = isinstance(observation_space, spaces.Dict)
+        if features_extractor_class is None:
+            features_extractor_class = CombinedExtractor if is_dict else FlattenExtractor
+        self.residual_dim = action_space.residual_dim
+        self.n_experts = action_space.n_experts
+        self.gating = action_space.gating
+        self.residual_entropy_weight = residual_entropy_weight
+        self.expert_entropy_weight = expert_entropy_weight
+        self.nominal_key = nominal_key
+        self.expert_mask_key = self._resolve_mask_key(observation_space, expert_mask_key)
+        if self.gating == "soft":
+            self._check_nominal_space(observation_space)
+        # Built first so bad weights fail before any network is made.
+        mrmel_dist = MRMELDistribution(
+            self.residual_dim, self.n_experts, self.gating, residual_entropy_weight, expert_entropy_weight
+        )
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            net_arch=net_arch,
+            activation_fn=activation_fn,
+            ortho_init=ortho_init,
+            use_sde=False,
+            log_std_init=log_std_init,
+            full_std=full_std,
+            use_expln=use_expln,
+            squash_output=False,
+            features_extractor_class=features_extractor_class,
+            features_extractor_kwargs=features_extractor_kwargs,
+            share_features_extractor=share_features_extractor,
+            normalize_images=normalize_images,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+        )
+        self.action_dist = mrmel_dist
+
+    # Construction helpers ---------------------------------------------------------------------------
+    def _resolve_mask_key(self, observation_space: spaces.Space, key: str | None) -> str | None:
+        if key is None:
+            return None
+        if key == "auto":
+            return (
+                MASK_KEY
+                if isinstance(observation_space, spaces.Dict) and MASK_KEY in observation_space.spaces
+                else None
+            )
+        if not isinstance(observation_space, spaces.Dict) or key not in observation_space.spaces:
+            raise ValueError(
+                f"MRMELPolicy: expert_mask_key={key!r} is not a key of the observation space {observation_space}; "
+                "use MRMELVecEnv(..., append_expert_mask=True) or pass expert_mask_key=None"
+            )
+        shape = observation_space.spaces[key].shape
+        if shape != (self.n_experts,):
+            raise ValueError(
+                f"MRMELPolicy: observation[{key!r}] has shape {shape}; an expert mask needs shape ({self.n_experts},)"
+            )
+        return key
+
+    def _check_nominal_space(self, observation_space: spaces.Space) -> None:
+        expected = (self.n_experts * self.residual_dim,)
+        if not isinstance(observation_space, spaces.Dict) or self.nominal_key not in observation_space.spaces:
+            raise ValueError(
+                f"MRMELPolicy: soft gating needs the nominal actions in observation[{self.nominal_key!r}]; "
+                "use MRMELVecEnv(..., gating='soft') which appends them"
+            )
+        shape = observation_space.spaces[self.nominal_key].shape
+        if shape != expected:
+            raise ValueError(
+                f"MRMELPolicy: observation[{self.nominal_key!r}] has shape {shape}; soft gating needs {expected} (K×d)"
+            )
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        # SB3 builds the MLPs, a (d + K)-wide linear head (our [mean | logits], orthogonally initialised
+        # with gain 0.01, so the expert choice starts uniform) and a log-std for all d + K outputs.
+        super()._build(lr_schedule)
+        # Only the residual has a std: keep d entries and rebuild the optimiser over the new parameter.
+        self.log_std = nn.Parameter(self.log_std.data[: self.residual_dim].clone(), requires_grad=True)
+        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        for key in ("use_sde", "squash_output", "full_std", "use_expln"):
+            data.pop(key, None)
+        data.update(
+            residual_entropy_weight=self.residual_entropy_weight,
+            expert_entropy_weight=self.expert_entropy_weight,
+            expert_mask_key=self.expert_mask_key,
+            nominal_key=self.nominal_key,
+        )
+        return data
+
+    # Distribution -----------------------------------------------------------------------------------
+    def _obs_extras(self, obs: PyTorchObs) -> tuple[th.Tensor | None, th.Tensor | None]:
+        """Nominal actions ``(n, K, d)`` (soft gating) and expert mask ``(n, K)`` read from the observation."""
+        nominal = mask = None
+        if isinstance(obs, dict):
+            if self.gating == "soft":
+                nominal = obs[self.nominal_key].float().reshape(-1, self.n_experts, self.residual_dim)
+            if self.expert_mask_key is not None:
+                mask = obs[self.expert_mask_key]
+        return nominal, mask
+
+    def _get_mrmel_distribution(self, latent_pi: th.Tensor, obs: PyTorchObs) -> MRMELDistribution:
+        nominal, mask = self._obs_extras(obs)
+        return self.action_dist.proba_distribution(self.action_net(latent_pi), self.log_std, nominal, mask)  # type: ignore[attr-defined]
+
+    def _latents(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
+        features = self.extract_features(obs)
+        if self.share_features_extractor:
+            return self.mlp_extractor(features)
+        pi_features, vf_features = features
+        return self.mlp_extractor.forward_actor(pi_features), self.mlp_extractor.forward_critic(vf_features)
+
+    def forward(self, obs: PyTorchObs, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor, th.Tensor]:  # type: ignore[override]
+        latent_pi, latent_vf = self._latents(obs)
+        distribution = self._get_mrmel_distribution(latent_pi, obs)
+        actions = distribution.get_actions(deterministic=deterministic)
+        log_prob = distribution.log_prob(actions)
+        return actions.reshape((-1, *self.action_space.shape)), self.value_net(latent_vf), log_prob  # type: ignore[misc]
+
+    def evaluate_actions(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        latent_pi, latent_vf = self._latents(obs)
+        distribution = self._get_mrmel_distribution(latent_pi, obs)
+        return self.value_net(latent_vf), distribution.log_prob(actions), distribution.entropy()
+
+    def get_distribution(self, obs: PyTorchObs) -> MRMELDistribution:  # type: ignore[override]
+        features = super(ActorCriticPolicy, self).extract_features(obs, self.pi_features_extractor)
+        return self._get_mrmel_distribution(self.mlp_extractor.forward_actor(features), obs)
+
+    def expert_probabilities(self, obs: PyTorchObs) -> th.Tensor:
+        """Probability of each expert (hard) or gate weights (soft), shape ``(n, K)``, for analysis.
+
+        :param obs: observation batch, already a tensor (see ``obs_to_tensor``)
+        """
+        with th.no_grad():
+            dist = self.get_distribution(obs)
+        assert dist.categorical is not None
+        return dist.categorical.probs
