@@ -1,0 +1,1 @@
+"""Experiments: configs, training/evaluation entry points, the paper's table and figures."""
