@@ -1,0 +1,79 @@
+"""Validation of the experiment configs in ``configs/`` and of ``--set`` overrides."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from mrmel_sb3.experiments.config import ConfigError, from_dict, load_config
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+PAPER_METHODS = {
+    "idm",
+    "glosa",
+    "multitask",
+    "mrtl",
+    "rrl_idm",
+    "rrl_const_acc",
+    "rrl_const_dec",
+    "mrmel",
+    "mrmel_soft",
+}
+
+
+def test_every_paper_method_has_a_valid_config() -> None:
+    found = {p.stem: load_config(p) for p in CONFIGS.glob("*.yaml")}
+    assert set(found) >= PAPER_METHODS
+    assert found["mrmel"].experts == ["glosa", "idm", "const_acc", "const_dec", "zero"]
+    assert found["mrmel_soft"].gating == "soft"
+    assert found["multitask"].experts == ["zero"] and found["mrtl"].experts == ["glosa"]
+    assert not found["idm"].trains and not found["glosa"].trains and found["mrmel"].trains
+    # The paper's numbers are shown, not hidden in defaults.
+    raw = yaml.safe_load((CONFIGS / "mrmel.yaml").read_text())
+    assert raw["ppo"]["learning_rate"] == pytest.approx(1e-4) and raw["policy"]["net_arch"] == [256] * 4
+    assert raw["env"]["reward"] == {"w_emission": 30.0, "w_stop": 15.0, "w_accel": 10.0, "p_shared": 0.2}
+
+
+def test_overrides_apply_with_yaml_values() -> None:
+    cfg = load_config(CONFIGS / "mrmel.yaml", ["ppo.learning_rate=3e-4", "env.penetration=[1.0]", "train.seed=7"])
+    assert cfg.ppo.learning_rate == pytest.approx(3e-4) and cfg.env.penetration == [1.0] and cfg.train.seed == 7
+
+
+@pytest.mark.parametrize(
+    ("overrides", "match"),
+    [
+        (["ppo.learning_rat=1"], r"ppo\.learning_rat is an unknown key"),
+        (["ppo.learning_rate=-1"], r"ppo\.learning_rate=-1\.0 is invalid; must be > 0"),
+        (["env.reward.p_shared=1.5"], r"env\.reward\.p_shared=1\.5 is invalid; must be in \[0, 1\]"),
+        (["env.penetration=[0.3, 2]"], r"env\.penetration\[1\]=2\.0 is invalid"),
+        (["experts=[glosa, nope]"], r"experts\[1\]='nope' is invalid; allowed"),
+        (["ppo.n_steps=abc"], r"ppo\.n_steps='abc' is invalid; expected an integer"),
+        (["gating=medium"], r"gating='medium' is invalid"),
+        (["env.horizon=10"], r"env\.horizon=10\.0 is invalid; must exceed env\.warmup"),
+        (["env.dataset=some/folder"], r"env\.profile='salt-lake-city' is invalid; give exactly one"),
+        (["train"], r"--set 'train' is invalid; use key\.path=value"),
+        (["ppo.normalize_reward=maybe"], r"expected true or false"),
+    ],
+)
+def test_bad_values_name_the_key_path(overrides: list[str], match: str) -> None:
+    with pytest.raises(ConfigError, match=match) as err:
+        load_config(CONFIGS / "mrmel.yaml", overrides)
+    assert "\n" not in str(err.value)
+
+
+def test_fixed_controller_refuses_experts_and_bad_files(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"experts=\['idm'\] is invalid; must be empty"):
+        from_dict({"method": "idm", "controller": "idm", "experts": ["idm"]})
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(tmp_path / "missing.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("method: [unclosed\n")
+    with pytest.raises(ConfigError, match="is not valid YAML"):
+        load_config(bad)
+
+
+def test_round_trip() -> None:
+    cfg = load_config(CONFIGS / "mrmel_soft.yaml")
+    assert from_dict(cfg.to_dict()) == cfg
