@@ -77,7 +77,11 @@ def read_rows(paths: Iterable[str | Path]) -> list[Row]:
     return rows
 
 
-def _mean_by_key(rows: Sequence[Row]) -> dict[Key, tuple[float, float]]:
+def mean_by_key(rows: Sequence[Row]) -> dict[Key, tuple[float, float]]:
+    """(scenario, seed) -> (mean co2 per vehicle, mean throughput) over the rows' episodes.
+
+    :param rows: evaluation rows
+    """
     acc: dict[Key, list[tuple[float, float]]] = defaultdict(list)
     for row in rows:
         acc[(row["scenario"], int(row["seed"]))].append((float(row["co2_per_vehicle"]), float(row["throughput"])))
@@ -149,7 +153,7 @@ def compare(rows: Sequence[Row], baseline: str = "idm") -> dict[tuple[str, str, 
     for (method, city, penetration), group in sorted(by_group.items()):
         if city not in base_by_city:
             raise ValueError(f"compare: no baseline rows for city {city!r}; evaluate {baseline!r} there too")
-        out[(method, city, penetration)] = aggregate_benefit(_mean_by_key(group), _mean_by_key(base_by_city[city]))
+        out[(method, city, penetration)] = aggregate_benefit(mean_by_key(group), mean_by_key(base_by_city[city]))
     return out
 
 

@@ -1,0 +1,192 @@
+"""The paper's figures as PNG files (matplotlib, headless).
+
+- :func:`plot_expert_usage`: share of each expert's use over training, with the mean reward (Figure 4),
+  read back from TensorBoard event files;
+- :func:`plot_time_space`: time–space diagram of one scenario's approach (Figure 3): humans solid,
+  AVs dashed, the signal state drawn at the stop line;
+- :func:`plot_benefit_distribution`: per-scenario emission benefit, as a map by latitude/longitude when
+  the scenarios have them (Figure 2), otherwise a histogram.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections import defaultdict
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # headless: no display on servers and CI
+import matplotlib.pyplot as plt
+import numpy as np
+
+SHARE_PREFIX = "mrmel/expert_share/"
+REWARD_TAGS = ("rollout/ep_rew_mean", "eval/mean_reward")
+
+
+def read_scalars(log_dir: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """All scalar series of the TensorBoard event files under a folder.
+
+    :param log_dir: a run folder (searched recursively for ``events.out.tfevents.*``)
+    :return: tag -> (steps, values), sorted by step
+    """
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    files = sorted(Path(log_dir).rglob("events.out.tfevents.*"))
+    if not files:
+        raise ValueError(f"plot: no TensorBoard event files under {str(log_dir)!r}; train with tensorboard logging")
+    series: dict[str, list[tuple[int, float]]] = defaultdict(list)
+    for file in files:
+        acc = EventAccumulator(str(file), size_guidance={"scalars": 0})
+        acc.Reload()
+        for tag in acc.Tags().get("scalars", []):
+            series[tag] += [(e.step, e.value) for e in acc.Scalars(tag)]
+    out = {}
+    for tag, points in series.items():
+        points.sort()
+        steps, values = zip(*points)
+        out[tag] = (np.asarray(steps), np.asarray(values, dtype=float))
+    return out
+
+
+def plot_expert_usage(log_dir: str | Path, out_file: str | Path, title: str | None = None) -> Path:
+    """Figure 4: percentage use of each expert over training, with the mean reward dashed.
+
+    :param log_dir: TensorBoard folder of one training run
+    :param out_file: PNG path
+    :param title: optional title
+    """
+    scalars = read_scalars(log_dir)
+    shares = {tag[len(SHARE_PREFIX) :]: v for tag, v in scalars.items() if tag.startswith(SHARE_PREFIX)}
+    if not shares:
+        raise ValueError(f"plot: no {SHARE_PREFIX}* scalars under {str(log_dir)!r}; train with ExpertUsageCallback")
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, (steps, values) in sorted(shares.items()):
+        ax.plot(steps, 100 * values, label=name)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("use of nominal policy (%)")
+    reward_tag = next((t for t in REWARD_TAGS if t in scalars), None)
+    if reward_tag is not None:
+        ax2 = ax.twinx()
+        steps, values = scalars[reward_tag]
+        ax2.plot(steps, values, "k--", label="mean reward")
+        ax2.set_ylabel("mean reward")
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title(title or "Expert usage during training")
+    fig.tight_layout()
+    return _save(fig, out_file)
+
+
+def plot_time_space(
+    trajectories: Mapping[str, Mapping[str, Any]],
+    signal: Sequence[tuple[float, str]],
+    stop_line: float,
+    out_file: str | Path,
+    title: str | None = None,
+) -> Path:
+    """Figure 3: position along the approach over time, humans solid black, AVs dashed in colour.
+
+    :param trajectories: vehicle id -> ``{"t": times, "x": positions (m), "av": bool}``
+    :param signal: (time, state) pairs of the vehicles' signal, state in ``"g"``, ``"y"``, ``"r"``
+    :param stop_line: position of the stop line on the x axis (m)
+    :param out_file: PNG path
+    :param title: optional title
+    """
+    if not trajectories:
+        raise ValueError("plot: no trajectories to draw; the scenario produced no vehicles")
+    fig, ax = plt.subplots(figsize=(8, 5))
+    colours = plt.get_cmap("tab10")
+    n_av = 0
+    for traj in trajectories.values():
+        t, x = np.asarray(traj["t"]), np.asarray(traj["x"])
+        if traj["av"]:
+            ax.plot(t, x, "--", color=colours(n_av % 10), lw=1.0)
+            n_av += 1
+        else:
+            ax.plot(t, x, "-", color="black", lw=0.7)
+    colour = {"g": "tab:green", "y": "gold", "r": "tab:red"}
+    for (t0, state), (t1, _) in zip(signal, [*signal[1:], (signal[-1][0] + 0.5, "")]):
+        ax.plot([t0, t1], [stop_line, stop_line], color=colour.get(state, "grey"), lw=4, solid_capstyle="butt")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("position (m)")
+    ax.set_title(title or "Time–space diagram (humans solid, AVs dashed)")
+    fig.tight_layout()
+    return _save(fig, out_file)
+
+
+def plot_benefit_distribution(
+    per_scenario: Sequence[Mapping[str, Any]], out_file: str | Path, title: str | None = None
+) -> Path:
+    """Figure 2: per-scenario emission benefit (%), on a map when latitude/longitude are known.
+
+    :param per_scenario: rows with ``emission_benefit_pct`` and optional ``latitude``, ``longitude``
+    :param out_file: PNG path
+    :param title: optional title
+    """
+    if not per_scenario:
+        raise ValueError("plot: no per-scenario rows to draw")
+    benefit = np.asarray([float(r["emission_benefit_pct"]) for r in per_scenario])
+    lat = [r.get("latitude") for r in per_scenario]
+    lon = [r.get("longitude") for r in per_scenario]
+    fig, ax = plt.subplots(figsize=(6, 5))
+    if all(v not in (None, "") for v in lat + lon):
+        sc = ax.scatter(
+            np.asarray(lon, float), np.asarray(lat, float), c=benefit, cmap="RdYlGn", s=25, edgecolor="k", lw=0.3
+        )
+        fig.colorbar(sc, ax=ax, label="emission benefit (%)")
+        ax.set_xlabel("longitude")
+        ax.set_ylabel("latitude")
+    else:
+        ax.hist(benefit, bins=min(30, max(5, len(benefit) // 2)), color="tab:green", edgecolor="k")
+        ax.set_xlabel("emission benefit (%)")
+        ax.set_ylabel("scenarios")
+    ax.set_title(title or "Per-scenario emission benefit")
+    fig.tight_layout()
+    return _save(fig, out_file)
+
+
+def per_scenario_benefits(
+    rows: Sequence[Mapping[str, str]], method: str, baseline: str = "idm"
+) -> list[dict[str, Any]]:
+    """Per-scenario emission benefit of one method (seeds pooled, throughput rule applied as in the table).
+
+    :param rows: evaluation rows (see :func:`mrmel_sb3.experiments.compare.read_rows`) of both methods
+    :param method: method name in the rows
+    :param baseline: baseline name in the rows
+    """
+    from mrmel_sb3.experiments.compare import aggregate_benefit, mean_by_key
+
+    method_rows = [r for r in rows if r["method"] == method]
+    base = mean_by_key([r for r in rows if r["method"] == baseline])
+    out = []
+    for scenario in sorted({r["scenario"] for r in method_rows}):
+        sub = [r for r in method_rows if r["scenario"] == scenario]
+        b = aggregate_benefit(mean_by_key(sub), base)
+        out.append({"scenario": scenario, "emission_benefit_pct": b.emission, "throughput_benefit_pct": b.throughput,
+                    "latitude": sub[0].get("latitude", ""), "longitude": sub[0].get("longitude", "")})  # fmt: skip
+    return out
+
+
+def write_rows(rows: Sequence[Mapping[str, Any]], path: str | Path) -> Path:
+    """Write dict rows as CSV (header from the first row).
+
+    :param rows: rows to write
+    :param path: destination
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
+def _save(fig: Any, out_file: str | Path) -> Path:
+    out = Path(out_file)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
