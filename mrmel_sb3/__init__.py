@@ -8,6 +8,7 @@ from mrmel_sb3.buffers import ActiveAgentDictRolloutBuffer, ActiveAgentRolloutBu
 from mrmel_sb3.callbacks import ExpertUsageCallback
 from mrmel_sb3.distributions import MRMELDistribution
 from mrmel_sb3.experts import ConstantExpert, Expert, FunctionExpert, ZeroExpert
+from mrmel_sb3.mixer import ExpertMixer, MixedAction, MRMELController
 from mrmel_sb3.policies import PAPER_POLICY_KWARGS, PAPER_PPO_KWARGS, MRMELPolicy
 from mrmel_sb3.spaces import MRMELActionSpace
 from mrmel_sb3.vec_env import MRMELVecEnv, find_mrmel_wrapper
@@ -20,12 +21,15 @@ __all__ = [
     "ActiveAgentRolloutBuffer",
     "ConstantExpert",
     "Expert",
+    "ExpertMixer",
     "ExpertUsageCallback",
     "FunctionExpert",
     "MRMELActionSpace",
+    "MRMELController",
     "MRMELDistribution",
     "MRMELPolicy",
     "MRMELVecEnv",
+    "MixedAction",
     "ZeroExpert",
     "__version__",
     "find_mrmel_wrapper",
