@@ -166,8 +166,7 @@ class SignalLink:
 class SignalPlan:
     """Static signal program of the central junction ``TL``.
 
-    SUMO semantics: the program starts at phase 0 at simulation time ``-offset``... precisely, SUMO runs the
-    program as if it had started ``offset`` seconds *before* time 0 (see :meth:`phase_at`).
+    SUMO semantics: phase 0 starts at simulation times ``offset + k * cycle`` (see :meth:`phase_at`).
 
     :param phases: phases in program order
     :param links: what each link index controls (``len(links)`` = length of every state string)
@@ -252,20 +251,23 @@ class SignalPlan:
     def phase_at(self, time: float) -> tuple[int, float]:
         """Phase index shown at a simulation time, and the time left until it changes.
 
-        SUMO's static program is at program time ``(time + offset) mod cycle`` at simulation time ``time``
-        (checked against SUMO 1.28 in the tests).
+        SUMO's static program is at program time ``(time - offset) mod cycle`` at simulation time ``time``
+        (checked against SUMO 1.28 in the tests). At a switching instant SUMO still reports the ending phase
+        with 0 s left, and so does this method.
 
         :param time: simulation time (s)
         :return: ``(phase index, seconds until the next phase)``
         """
-        t = (time + self.offset) % self.cycle
+        t = (time - self.offset) % self.cycle
+        if t < 1e-9 and time > 0:  # a switching instant: SUMO still shows the ending phase, 0 s left
+            return len(self.phases) - 1, 0.0
         start = 0.0
         for i, phase in enumerate(self.phases):
             end = start + phase.duration
-            if t < end - 1e-9:
-                return i, end - t
+            if t <= end + 1e-9:
+                return i, max(end - t, 0.0)
             start = end
-        return 0, self.phases[0].duration  # t == cycle up to rounding
+        return len(self.phases) - 1, 0.0  # t == cycle up to rounding
 
 
 @dataclass(frozen=True)
