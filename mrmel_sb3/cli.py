@@ -1,0 +1,150 @@
+"""The ``mrmel-sb3`` command line: train, evaluate, compare, plot, reproduce, quickstart.
+
+Every user error ends as one line ``mrmel-sb3: error: ...`` and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mrmel-sb3", description="MRMEL for Stable-Baselines3: eco-driving on SUMO")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("train", help="train a method from a YAML config (configs/*.yaml)")
+    p.add_argument("config", help="YAML config file")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value by its dotted path, e.g. --set ppo.learning_rate=3e-4")  # fmt: skip
+    p.add_argument("--out", default=None, help="run folder (default: <train.output_dir>/<method>)")
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in the run folder")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+    p = sub.add_parser("evaluate", help="evaluate a trained model or a built-in controller on a scenario set")
+    p.add_argument("what", help="a run folder / model .zip, or a built-in controller: idm (baseline), glosa")
+    p.add_argument("--config", default=None, help="config of the trained model (default: the run folder's config.yaml)")
+    p.add_argument("--profile", default=None, help="built-in scenario profile (default: the config's)")
+    p.add_argument("--dataset", default=None, help="IntersectionZoo city or intersection folder instead of a profile")
+    p.add_argument("--split", choices=("test", "train", "all"), default="test", help="which scenarios of the set")
+    p.add_argument("--n-scenarios", type=int, default=None, help="limit the number of scenarios")
+    p.add_argument("--penetration", type=float, action="append", default=None, help="AV penetration (repeatable)")
+    p.add_argument("--seeds", type=int, nargs="+", default=None, help="simulation seeds")
+    p.add_argument("--horizon", type=float, default=None, help="episode length in s (default: the config's)")
+    p.add_argument("--method", default=None, help="method name written in the CSV")
+    p.add_argument("--workers", type=int, default=1, help="local worker processes")
+    p.add_argument("--backend", choices=("local", "ray"), default="local", help="where to run the episodes")
+    p.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local instance)")
+    p.add_argument("--out", required=True, help="per-scenario CSV to write")
+
+    p = sub.add_parser("compare", help="the paper's Table 1 from evaluation CSVs")
+    p.add_argument("csv", nargs="+", help="evaluation CSVs (the baseline's included)")
+    p.add_argument("--baseline", default="idm", help="baseline method name")
+    p.add_argument("--out", default="results", help="folder for table.csv and table.md")
+
+    p = sub.add_parser("plot", help="figures: expert usage, time-space diagram, benefit distribution")
+    kinds = p.add_subparsers(dest="kind", required=True)
+    q = kinds.add_parser("usage", help="expert usage over training (Figure 4) from TensorBoard logs")
+    q.add_argument("logdir", help="TensorBoard folder of a run")
+    q.add_argument("--out", default="results/expert_usage.png")
+    q = kinds.add_parser("time-space", help="time-space diagram of one scenario (Figure 3)")
+    q.add_argument("what", help="a run folder / model .zip, or idm / glosa")
+    q.add_argument("--config", default=None)
+    q.add_argument("--profile", default=None)
+    q.add_argument("--dataset", default=None)
+    q.add_argument("--scenario", type=int, default=0, help="index in the test split")
+    q.add_argument("--penetration", type=float, default=1.0)
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--horizon", type=float, default=300.0)
+    q.add_argument("--out", default="results/time_space.png")
+    q = kinds.add_parser("benefits", help="per-scenario emission benefit (Figure 2; a map with lat/lon)")
+    q.add_argument("csv", nargs="+", help="evaluation CSVs of the method and the baseline")
+    q.add_argument("--method", required=True)
+    q.add_argument("--baseline", default="idm")
+    q.add_argument("--penetration", type=float, default=None)
+    q.add_argument("--out", default="results/benefits.png")
+
+    p = sub.add_parser("reproduce", help="train and evaluate every method, then write results/ (table, figures)")
+    p.add_argument("--budget", type=int, default=None, help="training timesteps per method")
+    p.add_argument("--methods", nargs="+", default=None, help="subset of methods (default: all of configs/)")
+    p.add_argument("--configs", default=None, help="folder of the YAML configs (default: the packaged ones)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--out", default="results")
+    p.add_argument("--runs", default="runs")
+
+    p = sub.add_parser("quickstart", help="a short MRMEL training and evaluation on the built-in default")
+    p.add_argument("--timesteps", type=int, default=None)
+    p.add_argument("--out", default="runs/quickstart")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``mrmel-sb3`` console script.
+
+    :param argv: arguments (default ``sys.argv[1:]``)
+    :return: exit status
+    """
+    args = _parser().parse_args(argv)
+    try:
+        return _dispatch(args)
+    except KeyboardInterrupt:
+        print("mrmel-sb3: interrupted; resume with `mrmel-sb3 train CONFIG --resume`", file=sys.stderr)
+        return 130
+    except (ValueError, FileNotFoundError, ImportError, RuntimeError) as err:
+        message = " ".join(str(err).split()) or type(err).__name__
+        print(f"mrmel-sb3: error: {message}", file=sys.stderr)
+        return 2
+
+
+def _dispatch(args: argparse.Namespace) -> int:
+    if args.command == "compare":
+        from mrmel_sb3.experiments.compare import compare, read_rows, write_table
+
+        results = compare(read_rows(args.csv), baseline=args.baseline)
+        csv_path, md_path = write_table(results, args.out)
+        print(md_path.read_text(), end="")
+        print(f"wrote {csv_path} and {md_path}")
+        return 0
+    if args.command == "plot" and args.kind == "usage":
+        from mrmel_sb3.experiments.plots import plot_expert_usage
+
+        print(f"wrote {plot_expert_usage(args.logdir, args.out)}")
+        return 0
+    if args.command == "plot" and args.kind == "benefits":
+        from mrmel_sb3.experiments.compare import read_rows
+        from mrmel_sb3.experiments.plots import per_scenario_benefits, plot_benefit_distribution
+
+        rows = read_rows(args.csv)
+        if args.penetration is not None:
+            rows = [r for r in rows if r["method"] == args.baseline or float(r["penetration"]) == args.penetration]
+        points = per_scenario_benefits(rows, args.method, args.baseline)
+        print(f"wrote {plot_benefit_distribution(points, args.out, title=f'{args.method}: emission benefit')}")
+        return 0
+
+    # The rest needs the SUMO task.
+    from mrmel_sb3.experiments import runner
+
+    if args.command == "train":
+        runner.train_from_config(args.config, args.overrides, out=args.out, resume=args.resume,
+                                 progress_bar=not args.no_progress)  # fmt: skip
+        return 0
+    if args.command == "evaluate":
+        path = runner.evaluate_cli(args)
+        print(f"wrote {path}")
+        return 0
+    if args.command == "plot" and args.kind == "time-space":
+        print(f"wrote {runner.time_space_cli(args)}")
+        return 0
+    if args.command == "reproduce":
+        runner.reproduce(args)
+        return 0
+    if args.command == "quickstart":
+        runner.quickstart(args.timesteps, Path(args.out))
+        return 0
+    raise ValueError(f"unknown command {args.command!r}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
