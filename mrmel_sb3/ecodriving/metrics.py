@@ -1,0 +1,325 @@
+"""Per-episode evaluation metrics of one simulation, and a one-call evaluation loop.
+
+Only *completed* vehicles count: vehicles that departed after the warm-up and left the network before
+the episode ended (the IntersectionZoo protocol). For them:
+
+- ``co2_per_vehicle``: mean over vehicles of the CO2 (g) emitted on the approach (the edges from the
+  ghost junction to the stop line, ``X2TL`` and ``X2TL_intern``), the paper's emission metric;
+- ``co2_total_per_vehicle``: the same over the whole trip;
+- ``throughput``: number of completed vehicles;
+- ``travel_time``: mean time from departure to arrival (s);
+- ``stops_per_vehicle``: mean number of stops (speed falling below 0.1 m/s, counted again only after
+  the vehicle exceeded 1 m/s).
+
+Counts over the whole episode: ``teleports``, ``collisions``, AVs that had a slot
+(``n_av_controlled``) and AVs driven by SUMO for lack of a free slot (``n_av_uncontrolled``).
+
+The baseline of a scenario is the same scenario and seed with everyone human:
+``run_controller(context, None, seed, penetration=0.0)``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+#: Stop detection with hysteresis (m/s).
+STOP_ENTER_SPEED = 0.1
+STOP_LEAVE_SPEED = 1.0
+
+
+@dataclass
+class EpisodeMetrics:
+    """Metrics of one sim episode (see the module docstring).
+
+    :param scenario: scenario name
+    :param seed: episode seed (demand and SUMO)
+    :param horizon: configured horizon (s)
+    :param warmup: warm-up (s)
+    :param end_time: simulation time at the end (s)
+    :param gridlock: whether the episode ended early in a gridlock
+    :param throughput: completed vehicles
+    :param co2_per_vehicle: mean approach CO2 per completed vehicle (g)
+    :param co2_total_per_vehicle: mean trip CO2 per completed vehicle (g)
+    :param travel_time: mean travel time of completed vehicles (s)
+    :param stops_per_vehicle: mean stops per completed vehicle
+    :param n_departed: vehicles that departed after the warm-up
+    :param n_av_controlled: AVs that were given a slot
+    :param n_av_uncontrolled: AVs left to SUMO's driver for lack of a slot
+    :param teleports: SUMO teleports
+    :param collisions: SUMO collisions
+    :param guard_skips: actions skipped by the lane-change guard
+    """
+
+    scenario: str
+    seed: int
+    horizon: float
+    warmup: float
+    end_time: float
+    gridlock: bool
+    throughput: int
+    co2_per_vehicle: float
+    co2_total_per_vehicle: float
+    travel_time: float
+    stops_per_vehicle: float
+    n_departed: int
+    n_av_controlled: int
+    n_av_uncontrolled: int
+    teleports: int
+    collisions: int
+    guard_skips: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (JSON-able)."""
+        return asdict(self)
+
+
+class MetricsRecorder:
+    """Accumulates per-vehicle quantities during an episode (vectorised over vehicle rows).
+
+    :param scenario: scenario name
+    :param seed: episode seed
+    :param horizon: horizon (s)
+    :param warmup: warm-up (s)
+    :param step_length: step (s)
+    """
+
+    def __init__(self, scenario: str, seed: int, horizon: float, warmup: float, step_length: float) -> None:
+        self.scenario = scenario
+        self.seed = int(seed)
+        self.horizon = float(horizon)
+        self.warmup = float(warmup)
+        self.step_length = float(step_length)
+        self.collisions = 0
+        self.teleports = 0
+        self.n_av_controlled = 0
+        self.n_av_uncontrolled = 0
+        self.guard_skips = 0
+        self.warmup_end = 0.0
+        self._cap = 0
+        self._grow(1024)
+
+    def _grow(self, need: int) -> None:
+        if need <= self._cap:
+            return
+        cap = max(need, 2 * self._cap)
+
+        def grow(name: str, fill: Any, dtype: Any) -> None:
+            out = np.full(cap, fill, dtype=dtype)
+            old = getattr(self, name, None)
+            if old is not None:
+                out[: len(old)] = old
+            setattr(self, name, out)
+
+        grow("depart", np.nan, np.float64)
+        grow("arrive", np.nan, np.float64)
+        grow("warm", True, bool)
+        grow("co2_approach", 0.0, np.float64)
+        grow("co2_total", 0.0, np.float64)
+        grow("stops", 0, np.int64)
+        grow("stopped", False, bool)
+        self._cap = cap
+
+    def on_departed(self, row: int, time: float, warm: bool, is_av: bool) -> None:
+        """Register a departure.
+
+        :param row: vehicle row
+        :param time: simulation time (s)
+        :param warm: departed during the warm-up
+        :param is_av: vehicle is an AV
+        """
+        self._grow(row + 1)
+        self.depart[row] = time
+        self.warm[row] = warm
+        # a vehicle departs at 5 m/s: not stopped
+        self.stopped[row] = False
+
+    def on_arrived(self, row: int, time: float) -> None:
+        """Register an arrival.
+
+        :param row: vehicle row
+        :param time: simulation time (s)
+        """
+        self.arrive[row] = time
+
+    def on_step(
+        self, rows: np.ndarray, speed: np.ndarray, emission_g: np.ndarray, on_approach: np.ndarray, warm: bool
+    ) -> None:
+        """Accumulate one step of every vehicle in the network.
+
+        :param rows: vehicle rows
+        :param speed: speeds (m/s)
+        :param emission_g: CO2 of the step (g)
+        :param on_approach: vehicle is on the approach
+        :param warm: the step belongs to the warm-up
+        """
+        if len(rows) == 0:
+            return
+        self.co2_total[rows] += emission_g
+        self.co2_approach[rows] += np.where(on_approach, emission_g, 0.0)
+        was = self.stopped[rows]
+        now = np.where(was, speed <= STOP_LEAVE_SPEED, speed < STOP_ENTER_SPEED)
+        self.stops[rows] += (now & ~was).astype(np.int64)
+        self.stopped[rows] = now
+
+    def finish(self, end_time: float, gridlock: bool, final: bool = True) -> EpisodeMetrics:
+        """Metrics of the episode so far.
+
+        :param end_time: simulation time (s)
+        :param gridlock: ended by a gridlock
+        :param final: unused, kept for clarity at call sites
+        """
+        n = self._cap
+        departed = ~np.isnan(self.depart[:n])
+        done = departed & ~np.isnan(self.arrive[:n]) & ~self.warm[:n]
+        count = int(done.sum())
+
+        def mean(values: np.ndarray) -> float:
+            return float(values[done].mean()) if count else math.nan
+
+        return EpisodeMetrics(
+            scenario=str(self.scenario),
+            seed=self.seed,
+            horizon=self.horizon,
+            warmup=self.warmup,
+            end_time=float(end_time),
+            gridlock=bool(gridlock),
+            throughput=count,
+            co2_per_vehicle=mean(self.co2_approach[:n]),
+            co2_total_per_vehicle=mean(self.co2_total[:n]),
+            travel_time=mean(self.arrive[:n] - self.depart[:n]),
+            stops_per_vehicle=mean(self.stops[:n].astype(np.float64)),
+            n_departed=int((departed & ~self.warm[:n]).sum()),
+            n_av_controlled=int(self.n_av_controlled),
+            n_av_uncontrolled=int(self.n_av_uncontrolled),
+            teleports=int(self.teleports),
+            collisions=int(self.collisions),
+            guard_skips=int(self.guard_skips),
+        )
+
+
+Controller = str | Callable[[np.ndarray], np.ndarray] | None
+
+
+def _make_controller(controller: Controller, layout: Any) -> Callable[[np.ndarray], np.ndarray] | None:
+    if controller is None:
+        return None
+    if isinstance(controller, str):
+        from mrmel_sb3.ecodriving.experts import GLOSAExpert, IDMExpert
+
+        name = controller.lower()
+        if name == "idm":
+            return IDMExpert(layout).act
+        if name == "glosa":
+            return GLOSAExpert(layout).act
+        raise ValueError(
+            f"run_controller: controller={controller!r} is invalid; use 'idm', 'glosa', a callable or None"
+        )
+    act = getattr(controller, "act", None)
+    if callable(act):
+        return act
+    if callable(controller):
+        return controller
+    raise ValueError(f"run_controller: controller={controller!r} is invalid; use 'idm', 'glosa', a callable or None")
+
+
+def run_controller(
+    built_or_context: Any,
+    controller: Controller,
+    seed: int = 0,
+    horizon: float = 1000.0,
+    penetration: float | None = None,
+    warmup: float = 25.0,
+    step_length: float = 0.5,
+    n_slots: int = 512,
+    emission_model: Any = None,
+    cache_dir: str | os.PathLike | None = None,
+    lane_change_guard: bool = True,
+    in_subprocess: bool = False,
+) -> EpisodeMetrics:
+    """Run one sim episode with every AV driven by one controller, and return its metrics.
+
+    :param built_or_context: a ``ScenarioContext`` (built with ``seed``) or a ``BuiltScenario``
+    :param controller: ``"idm"``, ``"glosa"``, an expert (``.act``), a function ``obs -> actions`` of shape
+        ``(n_slots, 1)`` (e.g. a trained policy's ``predict`` wrapper), or ``None`` to leave the AVs to
+        SUMO's own driver
+    :param seed: episode seed (demand and SUMO)
+    :param horizon: episode length including the warm-up (s)
+    :param penetration: override the context's AV penetration (``0.0`` gives the all-human baseline;
+        needs a context)
+    :param warmup: warm-up (s)
+    :param step_length: SUMO step (s)
+    :param n_slots: slots (AVs beyond it are left to SUMO; the default covers any realistic scenario)
+    :param emission_model: emission model (default SUMO's)
+    :param cache_dir: builder cache directory
+    :param lane_change_guard: apply the lane-change guard
+    :param in_subprocess: run in a fresh process (libsumo holds one simulation per process); the
+        controller must then be picklable
+    :return: the episode's metrics
+    """
+    kwargs = {
+        "controller": controller,
+        "seed": seed,
+        "horizon": horizon,
+        "penetration": penetration,
+        "warmup": warmup,
+        "step_length": step_length,
+        "n_slots": n_slots,
+        "emission_model": emission_model,
+        "cache_dir": cache_dir,
+        "lane_change_guard": lane_change_guard,
+    }
+    if in_subprocess:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
+        with ctx.Pool(1) as pool:
+            return pool.apply(_run_controller, (built_or_context,), kwargs)
+    return _run_controller(built_or_context, **kwargs)
+
+
+def _run_controller(
+    item: Any,
+    controller: Controller,
+    seed: int,
+    horizon: float,
+    penetration: float | None,
+    warmup: float,
+    step_length: float,
+    n_slots: int,
+    emission_model: Any,
+    cache_dir: str | os.PathLike | None,
+    lane_change_guard: bool,
+) -> EpisodeMetrics:
+    from mrmel_sb3.ecodriving.simulation import SlotSimulation
+
+    if not isinstance(seed, int | np.integer) or seed < 0:
+        raise ValueError(f"run_controller: seed={seed!r} is invalid; must be an integer >= 0")
+    sim = SlotSimulation(
+        [item],
+        n_slots=n_slots,
+        horizon=horizon,
+        warmup=warmup,
+        step_length=step_length,
+        seed=int(seed),
+        emission_model=emission_model,
+        cache_dir=cache_dir,
+        lane_change_guard=lane_change_guard,
+        penetration=penetration,
+        auto_restart=False,
+    )
+    act = _make_controller(controller, sim.layout)
+    try:
+        obs = sim.reset(episode_seed=int(seed))
+        while True:
+            actions = None if act is None else np.asarray(act(obs), dtype=np.float64).reshape(sim.n_slots, 1)
+            obs, _, _, infos = sim.step(actions)
+            if "sim_episode" in infos[0]:
+                return infos[0]["sim_episode"]
+    finally:
+        sim.close()
