@@ -1,0 +1,185 @@
+"""ActiveAgentRolloutBuffer / ActiveAgentDictRolloutBuffer: only active samples are trained on."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from helpers_envs import ActiveFlagEnv
+from stable_baselines3 import A2C, PPO
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from mrmel_sb3 import (
+    ActiveAgentDictRolloutBuffer,
+    ActiveAgentRolloutBuffer,
+    ConstantExpert,
+    ExpertUsageCallback,
+    MRMELActionSpace,
+    MRMELPolicy,
+    MRMELVecEnv,
+    ZeroExpert,
+)
+
+OBS_SPACE = spaces.Box(-10.0, 10.0, shape=(3,), dtype=np.float32)
+ACTION_SPACE = MRMELActionSpace(-1.0, 1.0, 2)
+
+
+def fill(buffer: Any, active: np.ndarray, rng: np.random.Generator) -> None:
+    """Fill a (buffer_size, n_envs) buffer; the obs' last entry (or observation[..., -1]) is ``active``."""
+    n_steps, n_envs = active.shape
+    for t in range(n_steps):
+        obs = rng.normal(size=(n_envs, 3)).astype(np.float32)
+        obs[:, -1] = active[t]
+        obs[:, 0] = t * n_envs + np.arange(n_envs)  # sample id
+        if isinstance(buffer.observation_space, spaces.Dict):
+            obs = {"observation": obs, "expert_mask": np.ones((n_envs, 2), dtype=np.float32)}
+        actions = np.stack([ACTION_SPACE.sample() for _ in range(n_envs)])
+        buffer.add(obs, actions, rng.normal(size=n_envs), np.zeros(n_envs), th.zeros(n_envs), th.zeros(n_envs))
+    buffer.compute_returns_and_advantage(th.zeros(n_envs), np.zeros(n_envs))
+
+
+ACTIVE = np.array([[1, 0, 1], [0, 0, 1], [1, 1, 1], [0, 0, 0], [1, 0, 0], [1, 1, 0]], dtype=np.float32)
+
+
+@pytest.mark.parametrize("batch_size", [None, 1, 4, 100])
+def test_only_active_samples_are_yielded(batch_size: int | None) -> None:
+    buffer = ActiveAgentRolloutBuffer(6, OBS_SPACE, ACTION_SPACE, device="cpu", n_envs=3)
+    assert type(buffer) is ActiveAgentRolloutBuffer
+    fill(buffer, ACTIVE, np.random.default_rng(0))
+    ids = []
+    for batch in buffer.get(batch_size):
+        assert th.all(batch.observations[:, -1] == 1.0)
+        if batch_size is not None:
+            assert len(batch.observations) <= batch_size
+        ids.extend(batch.observations[:, 0].long().tolist())
+    expected = sorted(t * 3 + e for t, e in zip(*np.nonzero(ACTIVE)))
+    assert sorted(ids) == expected  # every active sample exactly once
+    assert len(ids) == int(ACTIVE.sum()) == 9
+    assert buffer.active_fraction == pytest.approx(9 / 18)
+    # A second epoch yields the same set again, in a fresh order.
+    assert sorted(b for batch in buffer.get(batch_size) for b in batch.observations[:, 0].long().tolist()) == expected
+
+
+def test_returns_and_advantages_kept_for_active_samples() -> None:
+    """Sampling among active samples only must not change what SB3 computed for them."""
+    buffer = ActiveAgentRolloutBuffer(6, OBS_SPACE, ACTION_SPACE, device="cpu", n_envs=3)
+    fill(buffer, ACTIVE, np.random.default_rng(1))
+    advantages = buffer.advantages.copy()  # (n_steps, n_envs), before flattening
+    for batch in buffer.get(None):
+        ids = batch.observations[:, 0].long().numpy()
+        np.testing.assert_allclose(batch.advantages.numpy(), advantages[ids // 3, ids % 3], rtol=1e-6)
+
+
+def test_dict_dispatch_and_active_key() -> None:
+    space = spaces.Dict([("observation", OBS_SPACE), ("expert_mask", spaces.Box(0.0, 1.0, (2,), np.float32))])
+    buffer = ActiveAgentRolloutBuffer(6, space, ACTION_SPACE, device="cpu", n_envs=3)
+    assert isinstance(buffer, ActiveAgentDictRolloutBuffer)
+    assert buffer.active_key == "observation" and buffer.active_index == -1
+    by_kw = ActiveAgentRolloutBuffer(buffer_size=6, observation_space=space, action_space=ACTION_SPACE, n_envs=3)
+    assert isinstance(by_kw, ActiveAgentDictRolloutBuffer) and by_kw.n_envs == 3
+    fill(buffer, ACTIVE, np.random.default_rng(2))
+    ids = []
+    for batch in buffer.get(2):
+        assert th.all(batch.observations["observation"][:, -1] == 1.0)
+        assert batch.observations["expert_mask"].shape[1] == 2
+        ids.extend(batch.observations["observation"][:, 0].long().tolist())
+    assert len(ids) == 9 and len(set(ids)) == 9
+
+
+def test_bad_active_settings_are_refused() -> None:
+    with pytest.raises(ValueError, match="active_index=3 is out of range") as err:
+        ActiveAgentRolloutBuffer(4, OBS_SPACE, ACTION_SPACE, active_index=3)
+    assert "\n" not in str(err.value)
+    space = spaces.Dict([("state", OBS_SPACE)])
+    with pytest.raises(ValueError, match="active_key='observation' is not a key") as err:
+        ActiveAgentRolloutBuffer(4, space, ACTION_SPACE)
+    assert "\n" not in str(err.value)
+
+
+def _active_env(append_mask: bool = False) -> MRMELVecEnv:
+    venv = DummyVecEnv([lambda i=i: ActiveFlagEnv(episode_length=4, offset=i) for i in range(3)])
+    venv.seed(0)
+    experts = [ConstantExpert(0.5, name="half"), ZeroExpert()]
+    return MRMELVecEnv(venv, experts, append_expert_mask=append_mask, active_key=2)  # flag in the raw Box obs
+
+
+@pytest.mark.parametrize("dict_obs", [False, True])
+def test_ppo_trains_on_active_samples_only(dict_obs: bool) -> None:
+    env = _active_env(append_mask=dict_obs)
+    model = PPO(
+        MRMELPolicy, env, n_steps=12, batch_size=6, n_epochs=2, seed=0, device="cpu",
+        policy_kwargs={"net_arch": [8]}, rollout_buffer_class=ActiveAgentRolloutBuffer,
+    )  # fmt: skip
+    buffer = model.rollout_buffer
+    assert isinstance(buffer, ActiveAgentDictRolloutBuffer if dict_obs else ActiveAgentRolloutBuffer)
+    # Collect by hand to count the active samples of the rollout.
+    _, callback = model._setup_learn(36, callback=None)
+    model.collect_rollouts(model.env, callback, buffer, model.n_steps)
+    flags = (buffer.observations["observation"] if dict_obs else buffer.observations)[..., -1]
+    n_active = int((flags > 0.5).sum())
+    assert 0 < n_active < flags.size
+    yielded = 0
+    for batch in buffer.get(None):
+        obs = batch.observations["observation"] if dict_obs else batch.observations
+        assert th.all(obs[:, -1] == 1.0)
+        with th.no_grad():
+            _, log_prob, _ = model.policy.evaluate_actions(batch.observations, batch.actions)
+        th.testing.assert_close(log_prob, batch.old_log_prob, atol=1e-5, rtol=0)
+        yielded += len(batch.actions)
+    assert yielded == n_active
+    assert buffer.active_fraction == pytest.approx(n_active / flags.size)
+    # And the full PPO loop trains with it.
+    before = th.cat([p.detach().flatten().clone() for p in model.policy.parameters()])
+    model.learn(72, callback=ExpertUsageCallback())
+    after = th.cat([p.detach().flatten() for p in model.policy.parameters()])
+    assert model.num_timesteps == 72
+    assert th.all(th.isfinite(after)) and not th.equal(before, after)
+
+
+def test_a2c_with_active_buffer() -> None:
+    model = A2C(
+        MRMELPolicy, _active_env(), n_steps=6, seed=0, device="cpu", policy_kwargs={"net_arch": [8]},
+        rollout_buffer_class=ActiveAgentRolloutBuffer,
+    )  # fmt: skip
+    model.learn(36)
+    assert model.num_timesteps == 36
+    assert 0.0 < model.rollout_buffer.active_fraction < 1.0
+
+
+class EmptySlotEnv(gym.Env):
+    """A slot that never holds an agent: every step is a dummy."""
+
+    observation_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+    action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        return np.zeros(2, np.float32), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        return np.zeros(2, np.float32), 0.0, True, False, {}
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="BUG buffers.py ActiveAgentRolloutBuffer.get: a rollout with no active sample yields no minibatch, "
+    "so PPO.train crashes with UnboundLocalError ('loss') instead of skipping the update or raising a clear error",
+)
+def test_rollout_without_active_samples_does_not_crash() -> None:
+    env = MRMELVecEnv(DummyVecEnv([EmptySlotEnv, EmptySlotEnv]), [ZeroExpert()])
+    model = PPO(
+        MRMELPolicy, env, n_steps=4, batch_size=8, device="cpu", policy_kwargs={"net_arch": [8]},
+        rollout_buffer_class=ActiveAgentRolloutBuffer,
+    )  # fmt: skip
+    before = th.cat([p.detach().flatten().clone() for p in model.policy.parameters()])
+    try:
+        model.learn(16)
+    except ValueError as err:  # a clear one-line error is an acceptable fix too
+        assert "active" in str(err) and "\n" not in str(err)
+        return
+    after = th.cat([p.detach().flatten() for p in model.policy.parameters()])
+    assert th.equal(before, after)  # nothing to learn from
