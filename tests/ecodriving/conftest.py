@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -35,6 +36,12 @@ def make_tiny_context(name: str = "tiny", penetration: float = 0.5) -> ScenarioC
         vehicle_mix=(VehicleMixEntry("passenger", "gasoline", 5, 0.8), VehicleMixEntry("passenger", "diesel", 12, 0.2)),
         electric_share=0.1,
     )
+
+
+@pytest.fixture(scope="session")
+def tiny_context_factory() -> Callable[..., ScenarioContext]:
+    """:func:`make_tiny_context` itself, for tests that need variants (``factory(name, penetration)``)."""
+    return make_tiny_context
 
 
 @pytest.fixture(scope="session")
