@@ -502,12 +502,18 @@ class ScenarioContext:
 
     def content_hash(self) -> str:
         """Stable hash of the whole context (16 hex digits): equal contexts give equal hashes across runs."""
-        return _hash(self.to_dict())
+        # memoised: the context is immutable (stored beside the fields, bypassing the frozen __setattr__)
+        if "_content_hash" not in self.__dict__:
+            self.__dict__["_content_hash"] = _hash(self.to_dict())
+        return self.__dict__["_content_hash"]
 
     def network_key(self) -> str:
         """Hash of what shapes the road network: approach geometry and the signal plan (not the demand)."""
-        geometry = [{k: v for k, v in asdict(a).items() if k != "demand"} for a in self.approaches]
-        return _hash({"approaches": geometry, "signal": self.to_dict()["signal"], "net_file": self.net_file})
+        if "_network_key" not in self.__dict__:
+            geometry = [{k: v for k, v in asdict(a).items() if k != "demand"} for a in self.approaches]
+            signal = self.to_dict()["signal"]
+            self.__dict__["_network_key"] = _hash({"approaches": geometry, "signal": signal, "net_file": self.net_file})
+        return self.__dict__["_network_key"]
 
 
 def _hash(obj: Any) -> str:
