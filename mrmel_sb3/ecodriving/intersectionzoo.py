@@ -58,7 +58,8 @@ def _natural_key(path: Path) -> tuple[int, int | str]:
 
 
 def find_intersections(path: str | os.PathLike[str]) -> list[Path]:
-    """Intersection folders under a path: the path itself when it holds a ``net.net.xml``, else its subfolders.
+    """Intersection folders: the path itself when it holds a ``net.net.xml``, else its subfolders with one
+    (or with an ``inflows.txt``).
 
     :param path: city folder or intersection folder
     :raises ValueError: when there is no intersection folder
@@ -68,7 +69,11 @@ def find_intersections(path: str | os.PathLike[str]) -> list[Path]:
         raise ValueError(f"IntersectionZoo: folder {root} does not exist")
     if (root / NET_FILE).is_file():
         return [root]
-    found = sorted((p for p in root.iterdir() if p.is_dir() and (p / NET_FILE).is_file()), key=_natural_key)
+    # a subfolder with only one of the two files is an intersection with a missing file (reported later)
+    found = sorted(
+        (p for p in root.iterdir() if p.is_dir() and ((p / NET_FILE).is_file() or (p / INFLOWS_FILE).is_file())),
+        key=_natural_key,
+    )
     if not found:
         raise ValueError(f"IntersectionZoo: folder {root} has no {NET_FILE} and no intersection subfolder with one")
     return found
