@@ -21,6 +21,7 @@ from mrmel_sb3 import (
     MRMELPolicy,
     MRMELVecEnv,
     ZeroExpert,
+    find_mrmel_wrapper,
 )
 
 NAMES = ("p_ctrl", "c07", "zero")
@@ -33,16 +34,23 @@ class ChoiceCounter(BaseCallback):
         super().__init__()
         self.n_experts = n_experts
         self.current = np.zeros(n_experts)
+        self.residuals: list[np.ndarray] = []
         self.rollouts: list[np.ndarray] = []
+        self.residual_means: list[float] = []
 
     def _on_step(self) -> bool:
         for info in self.locals["infos"]:
             self.current[info["mrmel_expert"]] += 1
+        wrapper = find_mrmel_wrapper(self.training_env)
+        assert wrapper is not None
+        self.residuals.append(np.abs(wrapper.last_residual).copy())
         return True
 
     def _on_rollout_end(self) -> None:
         self.rollouts.append(self.current.copy())
+        self.residual_means.append(float(np.mean(self.residuals)))
         self.current[:] = 0
+        self.residuals = []
 
 
 def read_scalars(log_dir: str) -> dict[str, list[tuple[int, float]]]:
@@ -90,6 +98,7 @@ def test_expert_usage_is_logged_to_tensorboard(tmp_path: Any) -> None:
     assert [v for _, v in scalars["mrmel/nominal_mean/zero"]] == [0.0] * 3
     residual = [v for _, v in scalars["mrmel/residual_abs_mean"]]
     assert all(0.0 < r <= 1.0 for r in residual)  # residual bounds are ±1 here
+    np.testing.assert_allclose(residual, counter.residual_means, rtol=1e-6)
 
 
 def test_soft_gating_logs_mean_gate_weights(tmp_path: Any) -> None:

@@ -153,6 +153,18 @@ def test_a2c_save_load_round_trip(tmp_path: Path) -> None:
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], expected)
 
 
+def test_policy_save_load_alone(tmp_path: Path) -> None:
+    """``policy.save`` / ``MRMELPolicy.load`` rebuild the policy from its constructor parameters."""
+    model, env = trained("masked")
+    obs = fixed_obs(env, np.random.default_rng(6))
+    expected, _ = model.predict(obs, deterministic=True)
+    model.policy.save(str(tmp_path / "policy.pth"))
+    policy = MRMELPolicy.load(str(tmp_path / "policy.pth"), device="cpu")
+    assert (policy.residual_entropy_weight, policy.expert_entropy_weight) == (0.5, 2.0)
+    assert policy.expert_mask_key == "expert_mask"
+    np.testing.assert_array_equal(policy.predict(obs, deterministic=True)[0], expected)
+
+
 def test_load_with_mismatched_experts_is_refused(tmp_path: Path) -> None:
     model, _ = trained("hard")
     model.save(tmp_path / "model.zip")
