@@ -39,16 +39,18 @@ from __future__ import annotations
 
 import contextlib
 import math
+import operator
 import os
 import re
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from itertools import repeat
 from typing import Any
 
 import numpy as np
 
-from mrmel_sb3.ecodriving.emissions import EmissionInputs, EmissionModel, make_emission_model
+from mrmel_sb3.ecodriving.emissions import EmissionInputs, EmissionModel, SumoEmissionModel, make_emission_model
 from mrmel_sb3.ecodriving.experts import MAX_ACCEL, MIN_ACCEL, IDMExpert
 from mrmel_sb3.ecodriving.metrics import EpisodeMetrics, MetricsRecorder
 from mrmel_sb3.ecodriving.observation import DESTINATIONS, FAR_GAP, ObservationLayout
@@ -87,10 +89,26 @@ _ROW_ARRAYS = (
     "_r_emclass",
     "_r_prev_speed",
     "_r_exit",
+    "_r_exit_code",
     "_r_default_link",
 )
 _APPROACH_EDGE = re.compile(r"^([A-Z])2(?:TL)(_intern)?$")
 _EXIT_EDGE = re.compile(r"^TL2([A-Z])$")
+_GET_SPEED = operator.itemgetter(VAR_SPEED)
+_GET_LANE = operator.itemgetter(VAR_LANE_ID)
+_GET_POS = operator.itemgetter(VAR_LANEPOSITION)
+_GET_CO2 = operator.itemgetter(VAR_CO2EMISSION)
+_GET_LEADER = operator.itemgetter(VAR_LEADER)
+_GET_SPEED_WO = operator.itemgetter(VAR_SPEED_WITHOUT_TRACI)
+
+
+class _LaneCodes(dict):
+    """Lane id -> code; unknown lanes (should not happen) map to -1."""
+
+    def __missing__(self, key: str) -> int:
+        return -1
+
+
 _DIRECTION_CLASS = {"r": 0, "R": 0, "s": 1, "l": 2, "L": 2, "t": 2}
 
 
@@ -130,6 +148,7 @@ class _NetTables:
     lane_right: np.ndarray
     lane_on_approach: np.ndarray  # bool: between the ghost junction and the stop line
     lane_link: dict[tuple[int, str], int]  # (lane code, exit approach) -> TL link index
+    lane_link_arr: np.ndarray  # (n_lanes, 26): the same by exit code (A=0...), -1 if none
     approach_link: dict[tuple[str, str], int]  # (approach, exit) -> first TL link index
     direction: dict[tuple[str, str], int]  # (approach, exit) -> 0 right, 1 straight, 2 left
     phase_class: np.ndarray  # (n_phases, n_links)
@@ -140,7 +159,7 @@ class _NetTables:
 
 def _build_tables(sumo: Any, tl_id: str, context: Any) -> _NetTables:
     lanes = list(sumo.lane.getIDList())
-    code = {lane: i for i, lane in enumerate(lanes)}
+    code = _LaneCodes((lane, i) for i, lane in enumerate(lanes))
     n = len(lanes)
     edge_of = [sumo.lane.getEdgeID(lane) for lane in lanes]
     length = np.array([sumo.lane.getLength(lane) for lane in lanes])
@@ -244,6 +263,9 @@ def _build_tables(sumo: Any, tl_id: str, context: Any) -> _NetTables:
             if key not in direction:
                 direction[key] = _DIRECTION_CLASS.get(dir_of_via.get(via, "s"), 1)
 
+    lane_link_arr = np.full((n, 26), -1, dtype=np.int64)
+    for (lc, ex), li in lane_link.items():
+        lane_link_arr[lc, _exit_code(ex)] = li
     logic = _current_logic(sumo, tl_id)
     states = [p.state for p in logic.phases]
     durations = np.array([float(p.duration) for p in logic.phases])
@@ -286,6 +308,7 @@ def _build_tables(sumo: Any, tl_id: str, context: Any) -> _NetTables:
         lane_right=right,
         lane_on_approach=on_approach,
         lane_link=lane_link,
+        lane_link_arr=lane_link_arr,
         approach_link=approach_link,
         direction=direction,
         phase_class=cls,
@@ -293,6 +316,11 @@ def _build_tables(sumo: Any, tl_id: str, context: Any) -> _NetTables:
         green_rest=green_rest,
         cycle=cycle,
     )
+
+
+def _exit_code(name: str) -> int:
+    """Exit approach letter -> 0..25 (0 for an unknown exit)."""
+    return ord(name) - ord("A") if len(name) == 1 and "A" <= name <= "Z" else 0
 
 
 def _current_logic(sumo: Any, tl_id: str) -> Any:
@@ -542,6 +570,7 @@ class SlotSimulation:
         self._slot_return = np.zeros(self.n_slots)
         self._slot_len = np.zeros(self.n_slots, dtype=np.int64)
         self._obs = self.layout.empty(self.n_slots)
+        self._empty_obs = self.layout.empty(1)[0]
         self._pred_idm = np.full(self.n_slots, np.nan)
         self._sumo_speed = np.full(self.n_slots, np.nan)
         self._slot_speed = np.zeros(self.n_slots)
@@ -584,6 +613,7 @@ class SlotSimulation:
         self._r_emclass = grow(g(self, "_r_emclass", None), "", object)
         self._r_prev_speed = grow(g(self, "_r_prev_speed", None), np.nan, np.float64)
         self._r_exit = grow(g(self, "_r_exit", None), "", object)
+        self._r_exit_code = grow(g(self, "_r_exit_code", None), 0, np.int64)
         self._r_default_link = grow(g(self, "_r_default_link", None), -1, np.int64)
         self._cap = cap
 
@@ -638,6 +668,7 @@ class SlotSimulation:
             route = (approach, exit_, self.tables.approach_link.get((approach, exit_), 0))
             self._route_cache[route_id] = route
         self._r_exit[row] = route[1]
+        self._r_exit_code[row] = _exit_code(route[1])
         self._r_default_link[row] = route[2]
         self._r_prev_speed[row] = np.nan
         self.metrics_recorder.on_departed(row, self._time, warm=self._warm, is_av=bool(self._r_is_av[row]))
@@ -733,37 +764,46 @@ class SlotSimulation:
         res = sumo.vehicle.getAllSubscriptionResults()
         n = len(res)
         vals = list(res.values())
-        row_of = self._row_of
-        rows = np.fromiter((row_of[v] for v in res), dtype=np.int64, count=n)
-        speed = np.fromiter((d[VAR_SPEED] for d in vals), dtype=np.float64, count=n)
-        lane_code = self.tables.lane_code
-        lanes = np.fromiter((lane_code.get(d[VAR_LANE_ID], -1) for d in vals), dtype=np.int64, count=n)
-        pos = np.fromiter((d[VAR_LANEPOSITION] for d in vals), dtype=np.float64, count=n)
+        rows = np.fromiter(map(self._row_of.__getitem__, res), dtype=np.int64, count=n)
+        speed = np.fromiter(map(_GET_SPEED, vals), dtype=np.float64, count=n)
+        lanes = np.fromiter(map(self.tables.lane_code.__getitem__, map(_GET_LANE, vals)), dtype=np.int64, count=n)
+        pos = np.fromiter(map(_GET_POS, vals), dtype=np.float64, count=n)
         prev = self._r_prev_speed[rows]
-        accel = np.where(np.isnan(prev), 0.0, (speed - prev) / self.step_length)
+        accel = (speed - prev) / self.step_length
+        accel[np.isnan(prev)] = 0.0  # first step of a vehicle
         self._r_prev_speed[rows] = speed
         safe_lanes = np.maximum(lanes, 0)
+        model = self.emission_model
         sumo_co2 = None
-        if self.emission_model.uses_sumo_co2:
-            sumo_co2 = np.fromiter((d[VAR_CO2EMISSION] for d in vals), dtype=np.float64, count=n)
-        inputs = EmissionInputs(
-            speed=speed,
-            acceleration=accel,
-            grade=self.tables.lane_grade[safe_lanes],
-            temperature=np.full(n, self._temperature),
-            humidity=np.full(n, self._humidity),
-            electric=self._r_electric[rows],
-            vehicle_class=self._r_vclass[rows],
-            fuel=self._r_fuel[rows],
-            age=self._r_age[rows],
-            emission_class=self._r_emclass[rows],
-            step_length=self.step_length,
-            sumo_co2=sumo_co2,
-        )
-        emission = np.asarray(self.emission_model(inputs), dtype=np.float64) if n else np.zeros(0)
+        if model.uses_sumo_co2:
+            sumo_co2 = np.fromiter(map(_GET_CO2, vals), dtype=np.float64, count=n)
+        if type(model) is SumoEmissionModel:  # fast path of the default model (same result)
+            emission = sumo_co2 * (self.step_length / 1000.0)
+            emission[self._r_electric[rows]] = 0.0
+        elif n:
+            inputs = EmissionInputs(
+                speed=speed,
+                acceleration=accel,
+                grade=self.tables.lane_grade[safe_lanes],
+                temperature=np.full(n, self._temperature),
+                humidity=np.full(n, self._humidity),
+                electric=self._r_electric[rows],
+                vehicle_class=self._r_vclass[rows],
+                fuel=self._r_fuel[rows],
+                age=self._r_age[rows],
+                emission_class=self._r_emclass[rows],
+                step_length=self.step_length,
+                sumo_co2=sumo_co2,
+            )
+            emission = np.asarray(model(inputs), dtype=np.float64)
+        else:
+            emission = np.zeros(0)
         on_approach = self.tables.lane_on_approach[safe_lanes] & (lanes >= 0)
         self.metrics_recorder.on_step(rows, speed, emission, on_approach, warm=self._warm)
+        idx_of_row = np.full(self._n_rows, -1, dtype=np.int64)
+        idx_of_row[rows] = np.arange(n)
         self._current = {
+            "idx_of_row": idx_of_row,
             "res": res,
             "vals": vals,
             "rows": rows,
@@ -785,9 +825,7 @@ class SlotSimulation:
         self._occ = occ
         if len(occ) == 0 or not cur:
             return
-        rows_all = cur["rows"]
-        idx_of_row = np.full(self._n_rows, -1, dtype=np.int64)
-        idx_of_row[rows_all] = np.arange(len(rows_all))
+        idx_of_row = cur["idx_of_row"]
         slot_rows = self._slot_row[occ]
         idx = idx_of_row[slot_rows]
         present = idx >= 0  # a slot vehicle is always present (arrivals were removed), but stay safe
@@ -798,41 +836,38 @@ class SlotSimulation:
         safe = np.maximum(lanes, 0)
         pos = cur["pos"][idx]
         vals = cur["vals"]
-        res = cur["res"]
         d = t.lane_offset[safe] - pos
         d = np.clip(d, -2 * lay.distance_scale, 2 * lay.distance_scale)
         # signal
         tl = self._sumo.trafficlight.getSubscriptionResults(self.tl_id)
         phase = int(tl[TL_CURRENT_PHASE])
         remaining = max(float(tl[TL_NEXT_SWITCH]) - self._time, 0.0)
-        exits = self._r_exit[slot_rows]
-        link = self._r_default_link[slot_rows].copy()
-        for k, (lc, ex) in enumerate(zip(lanes.tolist(), exits.tolist())):
-            li = t.lane_link.get((lc, ex))
-            if li is not None:
-                link[k] = li
+        lane_link = t.lane_link_arr[safe, self._r_exit_code[slot_rows]]
+        link = np.where((lanes >= 0) & (lane_link >= 0), lane_link, self._r_default_link[slot_rows])
         n_links = t.phase_class.shape[1]
         link = np.clip(link, 0, max(n_links - 1, 0))
         cls = t.phase_class[phase, link] if n_links else np.zeros(len(occ), dtype=np.int64)
         t_switch = remaining + (t.same_rest[phase, link] if n_links else 0.0)
         t_green = np.where(cls == 0, 0.0, remaining + (t.green_rest[phase, link] if n_links else 0.0))
         # leader (SUMO, along the route) and the others (numpy, same edge)
-        ids = self._ids
-        get_leader = self._sumo.vehicle.getLeader
-        # a vehicle that got its slot this step has no leader subscription result yet: ask once
-        leader = [
-            vals[i].get(VAR_LEADER) or get_leader(ids[r], FAR_GAP) or ("", -1.0)
-            for i, r in zip(idx.tolist(), slot_rows.tolist())
-        ]
-        lead_gap = np.full(len(occ), FAR_GAP)
-        lead_speed = np.zeros(len(occ))
-        min_gap = self._r_min_gap[slot_rows]
-        for k, (lid, dist) in enumerate(leader):
-            if lid:
-                lead_gap[k] = min(dist + min_gap[k], FAR_GAP)
-                other = res.get(lid)
-                if other is not None:
-                    lead_speed[k] = other[VAR_SPEED]
+        slot_vals = [vals[i] for i in idx.tolist()]
+        try:
+            leader = list(map(_GET_LEADER, slot_vals))
+        except KeyError:  # a vehicle that got its slot this step has no leader result yet: ask once
+            get_leader = self._sumo.vehicle.getLeader
+            ids = self._ids
+            leader = [
+                v.get(VAR_LEADER) or get_leader(ids[r], FAR_GAP) or ("", -1.0)
+                for v, r in zip(slot_vals, slot_rows.tolist())
+            ]
+        lead_ids, lead_dist = zip(*leader)
+        # leader speed through the leader's row (a leader always has a subscription result)
+        lead_row = np.fromiter(map(self._row_of.get, lead_ids, repeat(-1)), dtype=np.int64, count=len(occ))
+        lead_idx = np.where(lead_row >= 0, idx_of_row[np.maximum(lead_row, 0)], -1)
+        has = lead_idx >= 0
+        lead_gap = np.where(has, np.asarray(lead_dist) + self._r_min_gap[slot_rows], FAR_GAP)
+        lead_gap = np.minimum(lead_gap, FAR_GAP)
+        lead_speed = np.where(has, cur["speed"][np.maximum(lead_idx, 0)], 0.0)
         neigh = self._neighbours(idx, lanes, pos)
         base = obs[occ]
         base[:] = self._slot_static[occ]
@@ -853,7 +888,10 @@ class SlotSimulation:
         self._slot_speed[occ] = speed
         self._slot_lane[occ] = lanes
         if self.lane_change_guard:
-            self._sumo_speed[occ] = [vals[i].get(VAR_SPEED_WITHOUT_TRACI, math.nan) for i in idx.tolist()]
+            try:
+                self._sumo_speed[occ] = list(map(_GET_SPEED_WO, slot_vals))
+            except KeyError:
+                self._sumo_speed[occ] = [v.get(VAR_SPEED_WITHOUT_TRACI, math.nan) for v in slot_vals]
 
     def _neighbours(self, idx: np.ndarray, lanes: np.ndarray, pos: np.ndarray) -> dict[str, tuple]:
         """Follower and side-lane leader/follower of the slot vehicles, from all vehicles' lane positions."""
@@ -929,7 +967,8 @@ class SlotSimulation:
             self.metrics_recorder.guard_skips += int(skip.sum())
             # what an IDM driver would reach by the next step
             self._pred_idm[occ] = v + self._idm.acceleration(self._obs[occ]) * self.step_length
-        slow_down = self._sumo.vehicle.slowDown
+        native = getattr(self._sumo, "_libsumo", None)  # skip libsumo's Python wrapper
+        slow_down = getattr(native, "vehicle_slowDown", None) or self._sumo.vehicle.slowDown
         ids = self._ids
         rows = self._slot_row[occ]
         for r, tv, ok in zip(rows.tolist(), target.tolist(), apply.tolist()):
@@ -980,7 +1019,7 @@ class SlotSimulation:
         was_empty = prev_occ_rows < 0
         dones[was_empty] = True
         for k in np.flatnonzero(was_empty).tolist():
-            infos[k]["terminal_observation"] = prev_obs[k]
+            infos[k]["terminal_observation"] = self._empty_obs  # one shared array: cheap to pickle
         # vehicles that left the network this step
         left_slots: list[int] = []
         for row in self._arrived_rows:
@@ -990,9 +1029,7 @@ class SlotSimulation:
                 self._slot_row[slot] = -1
         # own rewards of the slot vehicles still present
         cur = self._current
-        rows_all = cur["rows"]
-        idx_of_row = np.full(max(self._n_rows, 1), -1, dtype=np.int64)
-        idx_of_row[rows_all] = np.arange(len(rows_all))
+        idx_of_row = cur["idx_of_row"]
         stay = np.flatnonzero((prev_occ_rows >= 0) & (self._slot_row >= 0))
         idx = idx_of_row[self._slot_row[stay]]
         own_stay = individual_reward(self.reward_config, cur["speed"][idx], cur["emission"][idx], cur["accel"][idx])
