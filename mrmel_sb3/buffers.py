@@ -6,6 +6,9 @@ transition (observation with ``active = 0``, reward 0, ``done``). SB3 has no per
 buffer computes returns and advantages as usual (the dummies are their own one-step episodes, so they
 do not leak into real ones) and then yields minibatches drawn from the active samples only.
 
+A rollout without a single active sample raises ``ValueError`` (there is nothing to learn from, and
+SB3's ``train()`` needs a minibatch): size ``n_steps`` so that every rollout holds agents.
+
 Keep the active flag out of observation normalisation (``VecNormalize(norm_obs=False)`` for envs that
 normalise themselves, or a Dict observation with ``norm_obs_keys``), since the flag is read from the
 stored observation with a 0.5 threshold.
@@ -62,6 +65,12 @@ class _ActiveSamplesMixin:
     def _active_indices(self) -> np.ndarray:
         mask = self._flat_active_mask()
         self.active_fraction = float(mask.mean()) if len(mask) else float("nan")
+        if not mask.any():
+            # SB3's train() needs at least one minibatch; an update from dummy samples would be wrong.
+            raise ValueError(
+                f"ActiveAgentRolloutBuffer: no active sample in this rollout of {len(mask)} samples "
+                f"(flag at index {self.active_index}); increase n_steps or the number of agents per env"
+            )
         return np.random.permutation(np.flatnonzero(mask))
 
     def _iterate(self, indices: np.ndarray, batch_size: int | None) -> Generator[Any, None, None]:

@@ -18,7 +18,7 @@ from gymnasium import spaces
 
 from mrmel_sb3.experts import Expert, batch_size
 from mrmel_sb3.policies import MASK_KEY, NOMINAL_KEY
-from mrmel_sb3.spaces import GATINGS, Gating, MRMELActionSpace
+from mrmel_sb3.spaces import GATINGS, Gating, MRMELActionSpace, _fmt
 
 OBS_KEY = "observation"
 
@@ -122,6 +122,8 @@ class ExpertMixer:
         if bounds is None:
             half = (self.inner_high - self.inner_low) / 2.0
             return -half, half.copy()
+        if isinstance(bounds, str):
+            raise ValueError(f"MRMELVecEnv: residual_bounds={bounds!r} is invalid; use None, a float, or (low, high)")
         if np.isscalar(bounds):
             b = float(bounds)  # type: ignore[arg-type]
             if not (np.isfinite(b) and b > 0):
@@ -140,7 +142,7 @@ class ExpertMixer:
             ) from None
         if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(low < high)):
             raise ValueError(
-                f"MRMELVecEnv: residual_bounds low={low.tolist()} high={high.tolist()} are invalid; need finite low < high"
+                f"MRMELVecEnv: residual_bounds low={_fmt(low)} high={_fmt(high)} are invalid; need finite low < high"
             )
         return low, high
 

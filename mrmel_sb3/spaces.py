@@ -18,6 +18,13 @@ import numpy as np
 from gymnasium import spaces
 
 Gating = Literal["hard", "soft"]
+
+
+def _fmt(values: np.ndarray) -> str:
+    """Bounds for messages, without float32 noise (0.2, not 0.20000000298023224)."""
+    return "[" + ", ".join(f"{float(v):g}" for v in np.atleast_1d(values)) + "]"
+
+
 GATINGS: tuple[str, ...] = ("hard", "soft")
 
 
@@ -50,7 +57,7 @@ class MRMELActionSpace(spaces.Box):
             )
         if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(low < high)):
             raise ValueError(
-                f"MRMELActionSpace: residual bounds low={low.tolist()} high={high.tolist()} are invalid; "
+                f"MRMELActionSpace: residual bounds low={_fmt(low)} high={_fmt(high)} are invalid; "
                 "need finite values with low < high"
             )
         if int(n_experts) < 1:
@@ -176,6 +183,8 @@ class MRMELActionSpace(spaces.Box):
             and super().__eq__(other)
             and self.n_experts == other.n_experts
             and self.gating == other.gating
+            # Same experts in the same order: a saved expert index must drive the same expert.
+            and tuple(self.expert_names) == tuple(other.expert_names)
         )
 
     __hash__ = None  # type: ignore[assignment]

@@ -20,6 +20,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
@@ -115,7 +116,7 @@ class MRMELVecEnv(VecEnvWrapper):
             check_finite=check_finite,
         )
         super().__init__(venv, observation_space=self.mixer.observation_space, action_space=self.mixer.action_space)
-        self.active_key = active_key
+        self.active_key = _check_active_key(active_key, venv.observation_space)
         self._raw_obs: Any = None
         self._nominal: np.ndarray | None = None  # (n_envs, K, d) for the current raw observation
         #: index of the expert each env used at the last step (argmax of the weights for soft gating)
@@ -222,6 +223,31 @@ class MRMELVecEnv(VecEnvWrapper):
     def reset_expert_usage(self) -> None:
         """Start a new statistics window."""
         self.stats.reset()
+
+
+def _check_active_key(key: int | tuple[str, int] | None, space: spaces.Space) -> int | tuple[str, int] | None:
+    """Refuse an ``active_key`` that cannot address the raw observation, naming it."""
+    if key is None:
+        return None
+    if isinstance(key, tuple):
+        if len(key) != 2 or not isinstance(space, spaces.Dict) or key[0] not in space.spaces:
+            raise ValueError(
+                f"MRMELVecEnv: active_key={key!r} is invalid for observation space {space}; "
+                "use (dict_key, index) only with a Dict observation that has that key"
+            )
+        name, index = key
+        box = space.spaces[name]
+    else:
+        if isinstance(space, spaces.Dict):
+            raise ValueError(
+                f"MRMELVecEnv: active_key={key!r} is invalid for a Dict observation; use (dict_key, index)"
+            )
+        index, box = key, space
+    if not isinstance(box, spaces.Box) or len(box.shape) != 1 or not isinstance(index, int | np.integer):
+        raise ValueError(f"MRMELVecEnv: active_key={key!r} is invalid; it must index a flat Box observation")
+    if not -box.shape[0] <= index < box.shape[0]:
+        raise ValueError(f"MRMELVecEnv: active_key={key!r} is out of range; the observation has {box.shape[0]} entries")
+    return key
 
 
 def find_mrmel_wrapper(env: VecEnv | None) -> MRMELVecEnv | None:

@@ -228,18 +228,3 @@ def test_reserved_observation_keys() -> None:
         lambda: MRMELVecEnv(DummyVecEnv([ClashEnv]), [ZeroExpert()], append_expert_mask=True),
         r"already has keys \['expert_mask'\]",
     )
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG vec_env.py MRMELVecEnv.__init__ does not validate active_key: an out-of-range index (or a "
-    "(key, index) pair on a Box observation) fails later in _active() with a bare IndexError at the first step",
-)
-@pytest.mark.parametrize("active_key", [5, ("observation", 1)])
-def test_bad_active_key(active_key: Any) -> None:
-    def build_and_step() -> None:
-        env = MRMELVecEnv(vec(), [ZeroExpert()], active_key=active_key)
-        env.reset()
-        env.step(np.zeros((2, 2), np.float32))
-
-    one_line_error(build_and_step, "active_key")

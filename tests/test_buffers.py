@@ -164,22 +164,12 @@ class EmptySlotEnv(gym.Env):
         return np.zeros(2, np.float32), 0.0, True, False, {}
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG buffers.py ActiveAgentRolloutBuffer.get: a rollout with no active sample yields no minibatch, "
-    "so PPO.train crashes with UnboundLocalError ('loss') instead of skipping the update or raising a clear error",
-)
 def test_rollout_without_active_samples_does_not_crash() -> None:
     env = MRMELVecEnv(DummyVecEnv([EmptySlotEnv, EmptySlotEnv]), [ZeroExpert()])
     model = PPO(
         MRMELPolicy, env, n_steps=4, batch_size=8, device="cpu", policy_kwargs={"net_arch": [8]},
         rollout_buffer_class=ActiveAgentRolloutBuffer,
     )  # fmt: skip
-    before = th.cat([p.detach().flatten().clone() for p in model.policy.parameters()])
-    try:
+    with pytest.raises(ValueError, match="no active sample in this rollout") as err:
         model.learn(16)
-    except ValueError as err:  # a clear one-line error is an acceptable fix too
-        assert "active" in str(err) and "\n" not in str(err)
-        return
-    after = th.cat([p.detach().flatten() for p in model.policy.parameters()])
-    assert th.equal(before, after)  # nothing to learn from
+    assert "\n" not in str(err.value)
