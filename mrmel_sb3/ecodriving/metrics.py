@@ -33,7 +33,7 @@ STOP_ENTER_SPEED = 0.1
 STOP_LEAVE_SPEED = 1.0
 
 
-@dataclass
+@dataclass(eq=False)
 class EpisodeMetrics:
     """Metrics of one sim episode (see the module docstring).
 
@@ -77,6 +77,19 @@ class EpisodeMetrics:
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (JSON-able)."""
         return asdict(self)
+
+    def __eq__(self, other: object) -> bool:
+        # NaN (no completed vehicle) equals NaN here, so that identical runs compare equal
+        if not isinstance(other, EpisodeMetrics):
+            return NotImplemented
+        a, b = self.to_dict(), other.to_dict()
+        return a.keys() == b.keys() and all(
+            a[k] == b[k]
+            or (isinstance(a[k], float) and isinstance(b[k], float) and math.isnan(a[k]) and math.isnan(b[k]))
+            for k in a
+        )
+
+    __hash__ = None  # type: ignore[assignment]  # mutable
 
 
 class MetricsRecorder:

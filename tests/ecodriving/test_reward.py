@@ -1,0 +1,63 @@
+"""Reward formula, configuration checks and the stochastic fleet sharing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mrmel_sb3.ecodriving.reward import RewardConfig, individual_reward, share_rewards
+
+
+def test_formula_on_known_values():
+    cfg = RewardConfig()
+    # cruising 12 m/s, 1 g in the step, 0.5 m/s^2: (12 - 30*1/10 - 0 - 10*0.5) / 15
+    r = individual_reward(cfg, np.array([12.0]), np.array([1.0]), np.array([-0.5]))
+    assert r[0] == pytest.approx((12.0 - 3.0 - 5.0) / 15.0)
+    # stopped (0.2 m/s < 1 m/s), idling 0.3 g: (0.2 - 0.9 - 15) / 15
+    r = individual_reward(cfg, np.array([0.2]), np.array([0.3]), np.array([0.0]))
+    assert r[0] == pytest.approx((0.2 - 0.9 - 15.0) / 15.0)
+
+
+def test_custom_weights():
+    cfg = RewardConfig(speed_weight=2.0, emission_weight=1.0, stop_weight=0.0, accel_weight=0.0, scale=1.0)
+    r = individual_reward(cfg, np.array([3.0, 0.0]), np.array([10.0, 0.0]), np.array([1.0, 1.0]))
+    np.testing.assert_allclose(r, [6.0 - 1.0, 0.0])
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"emission_weight": -1.0}, "emission_weight"),
+        ({"scale": 0.0}, "scale"),
+        ({"fleet_probability": 1.5}, "fleet_probability"),
+        ({"stop_speed": float("nan")}, "stop_speed"),
+    ],
+)
+def test_config_validation(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        RewardConfig(**kwargs)
+
+
+def test_fleet_share_probability_is_p():
+    cfg = RewardConfig(fleet_probability=0.2)
+    rng = np.random.default_rng(0)
+    own = np.array([1.0, 2.0, 6.0])
+    n, shared_count = 5000, 0
+    for _ in range(n):
+        out, shared = share_rewards(cfg, own, rng)
+        if shared:
+            shared_count += 1
+            np.testing.assert_allclose(out, [3.0, 3.0, 3.0])
+        else:
+            np.testing.assert_allclose(out, own)
+    # binomial(5000, 0.2): sd ~ 0.0057; 4 sd
+    assert abs(shared_count / n - 0.2) < 0.023
+
+
+def test_fleet_share_extremes_and_empty():
+    rng = np.random.default_rng(1)
+    own = np.array([0.0, 1.0])
+    np.testing.assert_allclose(share_rewards(RewardConfig(fleet_probability=0.0), own, rng)[0], own)
+    np.testing.assert_allclose(share_rewards(RewardConfig(fleet_probability=1.0), own, rng)[0], [0.5, 0.5])
+    out, _ = share_rewards(RewardConfig(fleet_probability=1.0), np.zeros(0), rng)
+    assert out.shape == (0,)
