@@ -113,7 +113,7 @@ def test_inprocess_single_simulation(scenarios, scenario_cache):
     )
     try:
         obs = env.reset()
-        obs, rewards, dones, infos = env.step(np.zeros((4, 1), dtype=np.float32))
+        obs, _rewards, _dones, infos = env.step(np.zeros((4, 1), dtype=np.float32))
         assert obs.shape == (4, env.layout.size) and len(infos) == 4
     finally:
         env.close()
