@@ -61,6 +61,14 @@ DEPART_SPEED = 5.0  # m/s
 HUMAN_DRIVERS = 10
 #: Model year = REFERENCE_YEAR - age, for the emission standard.
 REFERENCE_YEAR = 2024
+#: Further netconvert options of generated networks (part of the network cache key).
+NETCONVERT_OPTIONS: tuple[str, ...] = (
+    "--no-turnarounds", "true",
+    "--junctions.corner-detail", "5",
+    "--offset.disable-normalization", "true",
+    "--tls.discard-simple", "false",
+    "--no-warnings", "true",
+)  # fmt: skip
 #: Environment variable overriding the cache directory.
 CACHE_ENV = "MRMEL_SB3_CACHE"
 
@@ -378,7 +386,9 @@ def _network_files(context: ScenarioContext) -> dict[str, str]:
 
 def network_key(context: ScenarioContext) -> str:
     """Cache key of a generated network: what shapes it, the builder version and the SUMO version."""
-    return _hash([context.network_key(), BUILDER_VERSION, FEEDER_LENGTH, LANE_WIDTH, sumo_version()])
+    return _hash(
+        [context.network_key(), BUILDER_VERSION, FEEDER_LENGTH, LANE_WIDTH, NETCONVERT_OPTIONS, sumo_version()]
+    )
 
 
 def build_network(context: ScenarioContext, cache_dir: str | Path | None = None) -> Path:
@@ -410,12 +420,8 @@ def build_network(context: ScenarioContext, cache_dir: str | Path | None = None)
             "--connection-files", str(Path(tmp, "in.con.xml")),
             "--tllogic-files", str(Path(tmp, "in.tll.xml")),
             "--output-file", str(out),
-            "--no-turnarounds", "true",
             "--default.lanewidth", f"{LANE_WIDTH}",
-            "--junctions.corner-detail", "5",
-            "--offset.disable-normalization", "true",
-            "--tls.discard-simple", "false",
-            "--no-warnings", "true",
+            *NETCONVERT_OPTIONS,
         ]  # fmt: skip
         result = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if result.returncode != 0 or not out.is_file():
