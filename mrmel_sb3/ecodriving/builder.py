@@ -19,6 +19,13 @@ shares to the right/straight/left exits, each vehicle an AV with probability ``p
 vehicle category from the vehicle mix (electric with probability ``electric_share``), human drivers with
 per-driver IDM parameters sampled around the IntersectionZoo values.
 
+Identifiers in the route file (the simulation may rely on them):
+
+- route ``"{X}{F}_{d}"``: from feeder ``XF2X`` of approach X (F = ``A`` or ``B``) through ``X2TL`` to the
+  exit of movement d (``r``, ``s``, ``l``), e.g. ``"AB_s"`` = ``AB2A A2TL TL2C``;
+- vehicle ``"{route}_{depart lane}.{k}"``, e.g. ``"AB_s_1.17"``;
+- vType ``human_<class>_<fuel>_<age>y_<driver>`` or ``av_<class>_<fuel>_<age>y`` (see :func:`make_vtypes`).
+
 Files are cached by content hash in :func:`default_cache_dir` and written atomically (temp file +
 rename), so concurrent worker processes can build the same scenario at the same time.
 """
@@ -37,12 +44,13 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from mrmel_sb3.ecodriving.context import (
+from mrmel_sb3.ecodriving.context import (  # noqa: F401  (emission_class is re-exported)
     APPROACH_NAMES,
+    REFERENCE_YEAR,
     ScenarioContext,
     SignalPhase,
-    VehicleMixEntry,
     _hash,
+    emission_class,
 )
 from mrmel_sb3.ecodriving.sumo_home import ensure_sumo_home, sumo_binary, sumo_version
 
@@ -59,8 +67,6 @@ FEEDER_SHARES: dict[str, float] = {"A": 0.1, "B": 0.9}
 DEPART_SPEED = 5.0  # m/s
 #: Number of distinct human drivers (IDM parameter sets) per vehicle category.
 HUMAN_DRIVERS = 10
-#: Model year = REFERENCE_YEAR - age, for the emission standard.
-REFERENCE_YEAR = 2024
 #: Further netconvert options of generated networks (part of the network cache key).
 NETCONVERT_OPTIONS: tuple[str, ...] = (
     "--no-turnarounds", "true",
@@ -177,40 +183,6 @@ def _atomic_write(path: Path, text: str) -> None:
     finally:
         if tmp.exists():
             tmp.unlink()
-
-
-# --- emission classes ---------------------------------------------------------------------------------
-
-_EURO_CARS = ((2020, "6d"), (2015, "6ab"), (2011, "5"), (2006, "4"), (2001, "3"), (1997, "2"), (0, "1"))
-_EURO_HEAVY = ((2014, "VI_A-C"), (2009, "V_SCR"), (2006, "IV_SCR"), (2001, "III"), (1996, "II"), (0, "I"))
-
-
-def emission_class(vehicle_class: str, fuel: str, age: int, electric: bool = False) -> str:
-    """SUMO (HBEFA 4) emission class of a vehicle category.
-
-    The model year is ``REFERENCE_YEAR - age``; the Euro standard is the one in force for new vehicles
-    that year. Electric vehicles get SUMO's ``Zero`` class.
-
-    :param vehicle_class: ``passenger``, ``delivery``, ``truck`` or ``bus``
-    :param fuel: ``gasoline`` or ``diesel``
-    :param age: vehicle age (years)
-    :param electric: battery-electric vehicle
-    :return: emission class name accepted by SUMO 1.28
-    """
-    VehicleMixEntry(vehicle_class, fuel, age, 1.0)  # validates the category
-    if electric:
-        return "Zero"
-    year = REFERENCE_YEAR - age
-    if vehicle_class in ("passenger", "delivery"):
-        euro = next(e for y, e in _EURO_CARS if year >= y)
-        petrol = "petrol" if fuel == "gasoline" else "diesel"
-        if vehicle_class == "passenger":
-            return f"HBEFA4/PC_{petrol}_Euro-{euro}"
-        return f"HBEFA4/LCV_{petrol}_M+N1-I_Euro-{euro}"
-    euro = next(e for y, e in _EURO_HEAVY if year >= y)
-    if vehicle_class == "truck":
-        return f"HBEFA4/RT_gt14-20t_Euro-{euro}"
-    return f"HBEFA4/UBus_Std_gt15-18t_Euro-{euro}"
 
 
 def make_vtypes(context: ScenarioContext) -> dict[str, VTypeInfo]:

@@ -305,6 +305,43 @@ class VehicleMixEntry:
 DEFAULT_VEHICLE_MIX: tuple[VehicleMixEntry, ...] = (VehicleMixEntry("passenger", "gasoline", 8, 1.0),)
 
 
+#: Model year = REFERENCE_YEAR - age, for the emission standard.
+REFERENCE_YEAR = 2024
+
+# --- emission classes (SUMO names, no SUMO needed to compute them) -----------------------------------
+
+_EURO_CARS = ((2020, "6d"), (2015, "6ab"), (2011, "5"), (2006, "4"), (2001, "3"), (1997, "2"), (0, "1"))
+_EURO_HEAVY = ((2014, "VI_A-C"), (2009, "V_SCR"), (2006, "IV_SCR"), (2001, "III"), (1996, "II"), (0, "I"))
+
+
+def emission_class(vehicle_class: str, fuel: str, age: int, electric: bool = False) -> str:
+    """SUMO (HBEFA 4) emission class of a vehicle category.
+
+    The model year is ``REFERENCE_YEAR - age``; the Euro standard is the one in force for new vehicles
+    that year. Electric vehicles get SUMO's ``Zero`` class.
+
+    :param vehicle_class: ``passenger``, ``delivery``, ``truck`` or ``bus``
+    :param fuel: ``gasoline`` or ``diesel``
+    :param age: vehicle age (years)
+    :param electric: battery-electric vehicle
+    :return: emission class name accepted by SUMO 1.28
+    """
+    VehicleMixEntry(vehicle_class, fuel, age, 1.0)  # validates the category
+    if electric:
+        return "Zero"
+    year = REFERENCE_YEAR - age
+    if vehicle_class in ("passenger", "delivery"):
+        euro = next(e for y, e in _EURO_CARS if year >= y)
+        petrol = "petrol" if fuel == "gasoline" else "diesel"
+        if vehicle_class == "passenger":
+            return f"HBEFA4/PC_{petrol}_Euro-{euro}"
+        return f"HBEFA4/LCV_{petrol}_M+N1-I_Euro-{euro}"
+    euro = next(e for y, e in _EURO_HEAVY if year >= y)
+    if vehicle_class == "truck":
+        return f"HBEFA4/RT_gt14-20t_Euro-{euro}"
+    return f"HBEFA4/UBus_Std_gt15-18t_Euro-{euro}"
+
+
 @dataclass(frozen=True)
 class ScenarioContext:
     """All context features of one intersection scenario.
@@ -348,6 +385,15 @@ class ScenarioContext:
         if not isinstance(self.name, str) or not self.name:
             raise ValueError(f"ScenarioContext: name={self.name!r} is invalid; must be a non-empty string")
         owner = f"ScenarioContext {self.name!r}"
+        for key, kind, items in (
+            ("approaches", ApproachContext, self.approaches),
+            ("vehicle_mix", VehicleMixEntry, self.vehicle_mix),
+        ):
+            for i, item in enumerate(items):
+                if not isinstance(item, kind):
+                    raise ValueError(f"{owner}: {key}[{i}] is a {type(item).__name__}; expected {kind.__name__}")
+        if not isinstance(self.signal, SignalPlan):
+            raise ValueError(f"{owner}: signal is a {type(self.signal).__name__}; expected SignalPlan")
         names = [a.name for a in self.approaches]
         if not 3 <= len(names) <= 4:
             raise ValueError(f"{owner}: approaches has {len(names)} entries ({names}); allowed 3 or 4")

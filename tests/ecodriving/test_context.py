@@ -232,3 +232,12 @@ def test_standard_plan_errors():
     with pytest.raises(ValueError) as error:
         standard_signal_plan(approaches, cycle=20.0, n_green_phases=4)
     _assert_one_line(error, "cycle=20.0")
+
+
+def test_wrong_types_are_refused(tiny_context):
+    with pytest.raises(ValueError) as error:
+        tiny_context.replace(signal=tiny_context.to_dict()["signal"])
+    _assert_one_line(error, "signal is a dict", "SignalPlan")
+    with pytest.raises(ValueError) as error:
+        tiny_context.replace(approaches=[a.__dict__ for a in tiny_context.approaches])
+    _assert_one_line(error, "approaches[0] is a dict")
