@@ -476,13 +476,16 @@ class ScenarioContext:
         """Exit approach of each movement of an approach, from the signal links.
 
         :param approach_name: approach name
-        :return: mapping ``{"r": "D", "s": "C", "l": "B"}`` (only the movements that exist)
+        :return: mapping ``{"r": "D", "s": "C", "l": "B"}`` (only the movements that exist; partial turns
+            ``R``/``L`` count as ``r``/``l``)
         """
         self.approach(approach_name)
         out: dict[str, str] = {}
         for link in self.signal.links:
-            if link.approach == approach_name and link.direction in ("r", "s", "l"):
-                out.setdefault(link.direction, link.to_approach)
+            # SUMO marks slight turns at skewed junctions as partial ("R", "L"): they are the right/left exits
+            direction = {"R": "r", "L": "l"}.get(link.direction, link.direction)
+            if link.approach == approach_name and direction in ("r", "s", "l"):
+                out.setdefault(direction, link.to_approach)
         return out
 
     def replace(self, **changes: Any) -> ScenarioContext:

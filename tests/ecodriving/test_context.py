@@ -241,3 +241,19 @@ def test_wrong_types_are_refused(tiny_context):
     with pytest.raises(ValueError) as error:
         tiny_context.replace(approaches=[a.__dict__ for a in tiny_context.approaches])
     _assert_one_line(error, "approaches[0] is a dict")
+
+
+def test_partial_turns_count_as_turns():
+    approaches = tuple(_approach(name=n, lanes=1) for n in "ABC")
+    links = (
+        SignalLink("A", "L", 0, "B", 0),
+        SignalLink("A", "s", 0, "C", 0),
+        SignalLink("B", "R", 0, "A", 0),
+        SignalLink("C", "s", 0, "A", 0),
+        SignalLink("C", "t", 0, "C", 0),
+    )
+    plan = SignalPlan((SignalPhase(30.0, "GGrGG"), SignalPhase(30.0, "rrGrr")), links)
+    context = ScenarioContext("skewed", approaches, plan)
+    assert context.destinations("A") == {"l": "B", "s": "C"}
+    assert context.destinations("B") == {"r": "A"}
+    assert context.destinations("C") == {"s": "A"}
