@@ -1014,12 +1014,11 @@ class SlotSimulation:
         n = self.n_slots
         rewards = np.zeros(n)
         dones = np.zeros(n, dtype=bool)
-        infos: list[dict[str, Any]] = [{} for _ in range(n)]
-        # empty slots close their dummy episode every step
+        # empty slots close their dummy episode every step (one shared zero array: cheap to pickle)
         was_empty = prev_occ_rows < 0
         dones[was_empty] = True
-        for k in np.flatnonzero(was_empty).tolist():
-            infos[k]["terminal_observation"] = self._empty_obs  # one shared array: cheap to pickle
+        empty_obs = self._empty_obs
+        infos: list[dict[str, Any]] = [{"terminal_observation": empty_obs} if e else {} for e in was_empty.tolist()]
         # vehicles that left the network this step
         left_slots: list[int] = []
         for row in self._arrived_rows:

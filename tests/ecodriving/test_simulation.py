@@ -178,3 +178,21 @@ def test_runs_on_intersectionzoo_networks(scenario_cache):
             assert np.isfinite(a).all()
         finally:
             sim.close()
+
+
+def test_draws_scenarios_from_a_scenario_set(tiny_context, scenario_cache):
+    from mrmel_sb3.ecodriving.scenarios import ScenarioSet
+
+    contexts = ScenarioSet([tiny_context.replace(name=f"tiny-{k}", penetration=1.0) for k in range(3)])
+    sim = SlotSimulation(contexts, n_slots=4, horizon=30.0, warmup=25.0, seed=5, cache_dir=scenario_cache)
+    names = []
+    try:
+        sim.reset()
+        names.append(sim.context.name)
+        for _ in range(60):
+            _, _, _, infos = sim.step(np.zeros((4, 1)))
+            if "sim_episode" in infos[0]:
+                names.append(sim.context.name)
+        assert len(names) >= 5 and set(names) <= {"tiny-0", "tiny-1", "tiny-2"} and len(set(names)) > 1
+    finally:
+        sim.close()
