@@ -74,6 +74,16 @@ class EpisodeMetrics:
     collisions: int
     guard_skips: int = 0
 
+    @property
+    def mean_travel_time(self) -> float:
+        """Alias of :attr:`travel_time` (s)."""
+        return self.travel_time
+
+    @property
+    def vehicles(self) -> int:
+        """Vehicles that departed after the warm-up (alias of :attr:`n_departed`)."""
+        return self.n_departed
+
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (JSON-able)."""
         return asdict(self)

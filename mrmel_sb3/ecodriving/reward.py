@@ -12,7 +12,7 @@ cost ~9), ``s = 1`` when ``v < stop_speed`` (1 m/s) and 0 otherwise, ``|a|`` the
 realised acceleration in m/s², and ``R = 15``: cruising at 13 m/s earns about +0.7 per step, standing
 at a red light about −1.1. Paper weights: ``w_v = 1, w_e = 30, w_s = 15, w_a = 10``.
 
-With probability ``fleet_probability`` (the paper's p = 0.2), drawn once per simulation step, every
+With probability ``p_shared`` (the paper's p = 0.2), drawn once per simulation step, every
 AV of the simulation receives the fleet reward (the mean of the AVs' own rewards) instead of its own.
 """
 
@@ -28,27 +28,27 @@ import numpy as np
 class RewardConfig:
     """Weights and units of the eco-driving reward (see the module docstring for the formula).
 
-    :param speed_weight: ``w_v``, per m/s
-    :param emission_weight: ``w_e``, per ``emission_unit`` grams of CO2 in the step
-    :param stop_weight: ``w_s``, per step spent below ``stop_speed``
-    :param accel_weight: ``w_a``, per m/s² of absolute acceleration
+    :param w_speed: ``w_v``, per m/s
+    :param w_emission: ``w_e``, per ``emission_unit`` grams of CO2 in the step
+    :param w_stop: ``w_s``, per step spent below ``stop_speed``
+    :param w_accel: ``w_a``, per m/s² of absolute acceleration
     :param emission_unit: grams of CO2 that count as one emission unit (``e_0``)
     :param stop_speed: speed (m/s) below which the vehicle counts as stopped
     :param scale: ``R``, the total is divided by it so that rewards are O(1)
-    :param fleet_probability: probability per step that all AVs share the fleet-mean reward
+    :param p_shared: probability per step that all AVs share the fleet-mean reward
     """
 
-    speed_weight: float = 1.0
-    emission_weight: float = 30.0
-    stop_weight: float = 15.0
-    accel_weight: float = 10.0
+    w_speed: float = 1.0
+    w_emission: float = 30.0
+    w_stop: float = 15.0
+    w_accel: float = 10.0
     emission_unit: float = 10.0
     stop_speed: float = 1.0
     scale: float = 15.0
-    fleet_probability: float = 0.2
+    p_shared: float = 0.2
 
     def __post_init__(self) -> None:
-        for name in ("speed_weight", "emission_weight", "stop_weight", "accel_weight", "stop_speed"):
+        for name in ("w_speed", "w_emission", "w_stop", "w_accel", "stop_speed"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"RewardConfig: {name}={value} is invalid; must be finite and >= 0")
@@ -56,8 +56,8 @@ class RewardConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"RewardConfig: {name}={value} is invalid; must be finite and > 0")
-        if not 0.0 <= self.fleet_probability <= 1.0:
-            raise ValueError(f"RewardConfig: fleet_probability={self.fleet_probability} is invalid; must be in [0, 1]")
+        if not 0.0 <= self.p_shared <= 1.0:
+            raise ValueError(f"RewardConfig: p_shared={self.p_shared} is invalid; must be in [0, 1]")
 
 
 def individual_reward(
@@ -74,10 +74,10 @@ def individual_reward(
     speed = np.asarray(speed, dtype=np.float64)
     stopped = (speed < config.stop_speed).astype(np.float64)
     total = (
-        config.speed_weight * speed
-        - config.emission_weight * np.asarray(emission_g, dtype=np.float64) / config.emission_unit
-        - config.stop_weight * stopped
-        - config.accel_weight * np.abs(np.asarray(acceleration, dtype=np.float64))
+        config.w_speed * speed
+        - config.w_emission * np.asarray(emission_g, dtype=np.float64) / config.emission_unit
+        - config.w_stop * stopped
+        - config.w_accel * np.abs(np.asarray(acceleration, dtype=np.float64))
     )
     return total / config.scale
 
@@ -93,7 +93,7 @@ def share_rewards(config: RewardConfig, own: np.ndarray, rng: np.random.Generato
     :param rng: the simulation's generator
     :return: the rewards to hand out, and whether the fleet reward was used
     """
-    shared = bool(rng.random() < config.fleet_probability)
+    shared = bool(rng.random() < config.p_shared)
     own = np.asarray(own, dtype=np.float64)
     if shared and own.size > 0:
         return np.full_like(own, own.mean()), True

@@ -19,7 +19,7 @@ def test_formula_on_known_values():
 
 
 def test_custom_weights():
-    cfg = RewardConfig(speed_weight=2.0, emission_weight=1.0, stop_weight=0.0, accel_weight=0.0, scale=1.0)
+    cfg = RewardConfig(w_speed=2.0, w_emission=1.0, w_stop=0.0, w_accel=0.0, scale=1.0)
     r = individual_reward(cfg, np.array([3.0, 0.0]), np.array([10.0, 0.0]), np.array([1.0, 1.0]))
     np.testing.assert_allclose(r, [6.0 - 1.0, 0.0])
 
@@ -27,9 +27,9 @@ def test_custom_weights():
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        ({"emission_weight": -1.0}, "emission_weight"),
+        ({"w_emission": -1.0}, "w_emission"),
         ({"scale": 0.0}, "scale"),
-        ({"fleet_probability": 1.5}, "fleet_probability"),
+        ({"p_shared": 1.5}, "p_shared"),
         ({"stop_speed": float("nan")}, "stop_speed"),
     ],
 )
@@ -39,7 +39,7 @@ def test_config_validation(kwargs, match):
 
 
 def test_fleet_share_probability_is_p():
-    cfg = RewardConfig(fleet_probability=0.2)
+    cfg = RewardConfig(p_shared=0.2)
     rng = np.random.default_rng(0)
     own = np.array([1.0, 2.0, 6.0])
     n, shared_count = 5000, 0
@@ -57,7 +57,7 @@ def test_fleet_share_probability_is_p():
 def test_fleet_share_extremes_and_empty():
     rng = np.random.default_rng(1)
     own = np.array([0.0, 1.0])
-    np.testing.assert_allclose(share_rewards(RewardConfig(fleet_probability=0.0), own, rng)[0], own)
-    np.testing.assert_allclose(share_rewards(RewardConfig(fleet_probability=1.0), own, rng)[0], [0.5, 0.5])
-    out, _ = share_rewards(RewardConfig(fleet_probability=1.0), np.zeros(0), rng)
+    np.testing.assert_allclose(share_rewards(RewardConfig(p_shared=0.0), own, rng)[0], own)
+    np.testing.assert_allclose(share_rewards(RewardConfig(p_shared=1.0), own, rng)[0], [0.5, 0.5])
+    out, _ = share_rewards(RewardConfig(p_shared=1.0), np.zeros(0), rng)
     assert out.shape == (0,)
