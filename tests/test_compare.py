@@ -98,3 +98,15 @@ def test_missing_columns(tmp_path: Path) -> None:
     path.write_text("method,city\nidm,slc\n")
     with pytest.raises(ValueError, match="lacks columns"):
         read_rows([path])
+
+
+def test_no_completed_vehicle_nan_emission(tmp_path: Path) -> None:
+    rows = [
+        ("idm", "slc", 0.0, "s0", 0, 100.0, 10),
+        ("idm", "slc", 0.0, "s1", 0, "nan", 0),  # nobody completed in the baseline: no emission comparison
+        ("m", "slc", 1.0, "s0", 0, "nan", 0),  # nobody completed: counts as the baseline's emission
+        ("m", "slc", 1.0, "s1", 0, 50.0, 3),
+    ]
+    b = compare(read_rows([write_csv(tmp_path / "a.csv", rows)]))[("m", "slc", 1.0)]
+    assert b.emission == pytest.approx(0.0)
+    assert b.throughput == pytest.approx(100.0 * (3 - 10) / 10)

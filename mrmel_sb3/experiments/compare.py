@@ -71,7 +71,9 @@ def read_rows(paths: Iterable[str | Path]) -> list[Row]:
                         value = float(row[col])
                     except (TypeError, ValueError):
                         raise ValueError(f"compare: {path}:{line}: {col}={row[col]!r} is not a number") from None
-                    if not math.isfinite(value) or value < 0:
+                    # co2_per_vehicle is NaN when no vehicle completed: allowed, handled by aggregate_benefit.
+                    nan_ok = col == "co2_per_vehicle" and math.isnan(value)
+                    if not nan_ok and (not math.isfinite(value) or value < 0):
                         raise ValueError(f"compare: {path}:{line}: {col}={row[col]!r} is invalid; must be finite >= 0")
                 rows.append(row)
     return rows
@@ -106,12 +108,20 @@ def aggregate_benefit(method: dict[Key, tuple[float, float]], baseline: dict[Key
     keys = sorted(set(method) & set(baseline))
     if not keys:
         raise ValueError("compare: the method and the baseline share no (scenario, seed) pair; evaluate both alike")
+    # Emission sums skip pairs where the baseline completed no vehicle (nothing to compare against).
+    e_set = {k for k in keys if not math.isnan(baseline[k][0])}
+
+    def method_emission(k: Key) -> float:
+        # Throughput rule: a method that loses throughput on a scenario gets no emission credit there;
+        # NaN (no completed vehicle) with the baseline's throughput means nothing completed either way.
+        e, t = method[k]
+        return baseline[k][0] if t < baseline[k][1] or math.isnan(e) else e
 
     def benefit(subset: Sequence[Key]) -> tuple[float, float]:
-        e_base = sum(baseline[k][0] for k in subset)
+        e_subset = [k for k in subset if k in e_set]
+        e_base = sum(baseline[k][0] for k in e_subset)
+        e_method = sum(method_emission(k) for k in e_subset)
         t_base = sum(baseline[k][1] for k in subset)
-        # Throughput rule: a method that loses throughput on a scenario gets no emission credit there.
-        e_method = sum(baseline[k][0] if method[k][1] < baseline[k][1] else method[k][0] for k in subset)
         t_method = sum(method[k][1] for k in subset)
         emission = 100.0 * (e_base - e_method) / e_base if e_base > 0 else 0.0
         throughput = 100.0 * (t_method - t_base) / t_base if t_base > 0 else 0.0

@@ -1,0 +1,115 @@
+"""Checkpoints that a crashed or killed training resumes from, losing at most one interval.
+
+A checkpoint is a folder ``checkpoints/step_<N>/`` holding the model (policy, optimiser, step count:
+SB3's zip), the ``VecNormalize`` statistics and the env's sampler state. ``checkpoints/latest`` names
+the newest *complete* checkpoint and is replaced atomically after every file of it is written, so a kill
+at any instant leaves the previous checkpoint usable.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import shutil
+from pathlib import Path
+from typing import Any
+
+from stable_baselines3.common.callbacks import BaseCallback
+
+LATEST = "latest"
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+    tmp.replace(path)
+
+
+def save_checkpoint(model: Any, folder: Path, keep: int = 3) -> Path:
+    """Write a checkpoint of a model (and its env stack) and point ``latest`` at it.
+
+    :param model: the SB3 model being trained
+    :param folder: the run's ``checkpoints`` folder
+    :param keep: number of checkpoints kept (older ones are deleted)
+    :return: the checkpoint folder
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    step = int(model.num_timesteps)
+    target = folder / f"step_{step:012d}"
+    tmp = folder / f".{target.name}.partial"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    model.save(tmp / "model.zip")
+    env = model.get_env()
+    if hasattr(env, "save"):  # VecNormalize statistics
+        env.save(str(tmp / "vecnormalize.pkl"))
+    raw = env.unwrapped if env is not None else None
+    state = raw.get_state() if hasattr(raw, "get_state") else None
+    with (tmp / "env_state.pkl").open("wb") as fh:
+        pickle.dump(state, fh)
+    (tmp / "meta.json").write_text(json.dumps({"num_timesteps": step}))
+    shutil.rmtree(target, ignore_errors=True)
+    tmp.rename(target)
+    _atomic_text(folder / LATEST, target.name)
+    old = sorted(p for p in folder.glob("step_*") if p.is_dir() and p != target)
+    for path in old[: max(0, len(old) - (keep - 1))]:
+        shutil.rmtree(path, ignore_errors=True)
+    return target
+
+
+def latest_checkpoint(folder: Path) -> Path | None:
+    """The newest complete checkpoint of a run, or ``None``.
+
+    :param folder: the run's ``checkpoints`` folder
+    """
+    pointer = folder / LATEST
+    if not pointer.is_file():
+        return None
+    target = folder / pointer.read_text().strip()
+    if not (target / "model.zip").is_file():
+        raise ValueError(f"checkpoint {str(target)!r} named by {str(pointer)!r} is incomplete; delete the pointer")
+    return target
+
+
+def load_env_state(checkpoint: Path) -> Any:
+    """The env sampler state saved with a checkpoint (``None`` if the env had none).
+
+    :param checkpoint: a checkpoint folder
+    """
+    path = checkpoint / "env_state.pkl"
+    if not path.is_file():
+        return None
+    with path.open("rb") as fh:
+        return pickle.load(fh)
+
+
+class CheckpointEveryCallback(BaseCallback):
+    """Save a checkpoint every ``freq`` timesteps (and at the end of training).
+
+    :param folder: the run's ``checkpoints`` folder
+    :param freq: interval in environment timesteps
+    :param keep: checkpoints kept
+    """
+
+    def __init__(self, folder: Path, freq: int, keep: int = 3) -> None:
+        super().__init__()
+        self.folder = Path(folder)
+        self.freq = int(freq)
+        self.keep = keep
+        self._next = 0
+
+    def _on_training_start(self) -> None:
+        self._next = (self.num_timesteps // self.freq + 1) * self.freq
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self._next:
+            save_checkpoint(self.model, self.folder, self.keep)
+            self._next = (self.num_timesteps // self.freq + 1) * self.freq
+        return True
+
+    def _on_training_end(self) -> None:
+        save_checkpoint(self.model, self.folder, self.keep)

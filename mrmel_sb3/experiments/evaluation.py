@@ -1,0 +1,250 @@
+"""Evaluation protocol: scenario × penetration × seed episodes, run locally or on Ray, one CSV row each.
+
+Every episode is an independent, deterministic :class:`EvalTask` (the scenario context, the seed and
+the controller fully define it), so the local process pool and the Ray backend produce bit-identical
+rows for the same tasks. The baseline (``controller="baseline"``) drives nobody: every vehicle is a
+human SUMO-IDM driver (penetration 0), as IntersectionZoo's protocol prescribes.
+"""
+
+from __future__ import annotations
+
+import functools
+import multiprocessing as mp
+import os
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from tqdm.auto import tqdm
+
+CONTROLLERS = ("baseline", "idm", "glosa", "model")
+ROW_FIELDS = (
+    "method", "city", "penetration", "scenario", "scenario_index", "seed", "co2_per_vehicle", "throughput",
+    "travel_time", "stops_per_vehicle", "vehicles", "teleports", "collisions", "latitude", "longitude",
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class EvalTask:
+    """One evaluation episode.
+
+    :param method: method name written in the row
+    :param city: city / profile name written in the row
+    :param scenario_index: position of the scenario in its set
+    :param context: the scenario context as a dict (``ScenarioContext.to_dict()``), so tasks pickle cheaply
+    :param penetration: AV penetration of the episode (ignored by the baseline, which uses 0)
+    :param seed: simulation and demand seed
+    :param horizon: episode length (s), warm-up included
+    :param warmup: warm-up (s)
+    :param controller: ``baseline``, ``idm``, ``glosa`` or ``model``
+    :param model_path: saved model (``.zip``) for ``controller="model"``
+    :param experts: expert names the model was trained with, in order
+    :param gating: gating the model was trained with
+    """
+
+    method: str
+    city: str
+    scenario_index: int
+    context: dict[str, Any]
+    penetration: float
+    seed: int
+    horizon: float
+    warmup: float
+    controller: str
+    model_path: str | None = None
+    experts: tuple[str, ...] = ()
+    gating: str = "hard"
+
+    def __post_init__(self) -> None:
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"EvalTask: controller={self.controller!r} is invalid; allowed: {list(CONTROLLERS)}")
+        if self.controller == "model" and not self.model_path:
+            raise ValueError("EvalTask: controller='model' needs model_path")
+
+
+@functools.lru_cache(maxsize=4)
+def _load_model(path: str) -> Any:
+    # One load per worker process and model, not one per episode.
+    from stable_baselines3 import PPO
+
+    return PPO.load(path, device="cpu")
+
+
+def make_controller(task: EvalTask) -> Callable[[Any], Any] | str | None:
+    """The controller ``run_controller`` expects for a task: ``None`` (humans), a name, or a policy function.
+
+    :param task: the evaluation task
+    """
+    if task.controller == "baseline":
+        return None
+    if task.controller in ("idm", "glosa"):
+        return task.controller
+    from mrmel_sb3.experiments.factory import make_mixer
+    from mrmel_sb3.mixer import MRMELController
+
+    model = _load_model(str(task.model_path))
+    return MRMELController(model, make_mixer(task.experts, task.gating))
+
+
+def run_task(task: EvalTask) -> dict[str, Any]:
+    """Run one episode and return its CSV row.
+
+    :param task: the evaluation task
+    """
+    from mrmel_sb3.ecodriving.context import ScenarioContext
+    from mrmel_sb3.ecodriving.metrics import run_controller
+
+    context = ScenarioContext.from_dict(task.context)
+    penetration = 0.0 if task.controller == "baseline" else task.penetration
+    metrics = run_controller(
+        context.replace(penetration=penetration),
+        make_controller(task),
+        seed=task.seed,
+        horizon=task.horizon,
+        warmup=task.warmup,
+    )
+    return {
+        "method": task.method,
+        "city": task.city,
+        "penetration": task.penetration if task.controller != "baseline" else 0.0,
+        "scenario": context.name,
+        "scenario_index": task.scenario_index,
+        "seed": task.seed,
+        "co2_per_vehicle": metrics.co2_per_vehicle,
+        "throughput": metrics.throughput,
+        "travel_time": metrics.mean_travel_time,
+        "stops_per_vehicle": metrics.stops_per_vehicle,
+        "vehicles": metrics.vehicles,
+        "teleports": metrics.teleports,
+        "collisions": metrics.collisions,
+        "latitude": "" if context.latitude is None else context.latitude,
+        "longitude": "" if context.longitude is None else context.longitude,
+    }
+
+
+def _init_worker() -> None:
+    # Episodes are single-threaded numpy/torch work: one thread per worker avoids oversubscription.
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def run_tasks(
+    tasks: Sequence[EvalTask],
+    backend: str = "local",
+    workers: int = 1,
+    ray_address: str | None = None,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Run tasks and return their rows in task order.
+
+    :param tasks: evaluation tasks
+    :param backend: ``local`` (worker processes on this machine) or ``ray`` (a Ray cluster)
+    :param workers: local worker processes (``1`` runs them one after another in worker process)
+    :param ray_address: Ray address (``None`` starts a local instance bound to loopback; ``"auto"`` joins
+        the cluster this machine belongs to; ``ray://host:10001`` connects a client)
+    :param progress: show a progress bar
+    """
+    if backend not in ("local", "ray"):
+        raise ValueError(f"evaluate: backend={backend!r} is invalid; allowed: ['local', 'ray']")
+    if workers < 1:
+        raise ValueError(f"evaluate: workers={workers} is invalid; must be >= 1")
+    bar = tqdm(total=len(tasks), desc="episodes", disable=not progress)
+    try:
+        if backend == "ray":
+            return _run_ray(tasks, ray_address, bar)
+        # libsumo holds one simulation per process: every episode runs in a worker, never in this process.
+        ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
+        rows: list[dict[str, Any]] = []
+        with ctx.Pool(processes=workers, initializer=_init_worker, maxtasksperchild=50) as pool:
+            for row in pool.imap(run_task, tasks):
+                rows.append(row)
+                bar.update()
+        return rows
+    finally:
+        bar.close()
+
+
+def _run_ray(tasks: Sequence[EvalTask], address: str | None, bar: Any) -> list[dict[str, Any]]:
+    try:
+        import ray
+    except ImportError:
+        raise ImportError("evaluate --backend ray needs Ray: pip install 'mrmel-sb3[ray]'") from None
+    started = False
+    if not ray.is_initialized():
+        if address is None:
+            ray.init(include_dashboard=False, num_cpus=os.cpu_count(), log_to_driver=False,
+                     _node_ip_address="127.0.0.1")  # fmt: skip
+        else:
+            ray.init(address=address, log_to_driver=False)
+        started = True
+    try:
+        remote = ray.remote(num_cpus=1)(run_task)
+        pending = {remote.remote(t): i for i, t in enumerate(tasks)}
+        rows: list[dict[str, Any] | None] = [None] * len(tasks)
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                rows[pending.pop(ref)] = ray.get(ref)
+                bar.update()
+        return rows  # type: ignore[return-value]
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def make_tasks(
+    scenarios: Iterable[Any],
+    *,
+    method: str,
+    city: str,
+    controller: str,
+    penetrations: Sequence[float],
+    seeds: Sequence[int],
+    horizon: float,
+    warmup: float,
+    model_path: str | None = None,
+    experts: Sequence[str] = (),
+    gating: str = "hard",
+) -> list[EvalTask]:
+    """The scenario × penetration × seed product (the baseline runs once per scenario and seed).
+
+    :param scenarios: scenario contexts
+    :param method: method name for the rows
+    :param city: city / profile name for the rows
+    :param controller: ``baseline``, ``idm``, ``glosa`` or ``model``
+    :param penetrations: AV penetrations
+    :param seeds: seeds
+    :param horizon: episode length (s)
+    :param warmup: warm-up (s)
+    :param model_path: model for ``controller="model"``
+    :param experts: the model's expert names
+    :param gating: the model's gating
+    """
+    pens = [0.0] if controller == "baseline" else list(penetrations)
+    return [
+        EvalTask(method, city, i, ctx.to_dict(), p, s, horizon, warmup, controller, model_path, tuple(experts), gating)
+        for i, ctx in enumerate(scenarios)
+        for p in pens
+        for s in seeds
+    ]
+
+
+def write_rows(rows: Sequence[dict[str, Any]], path: str | Path) -> Path:
+    """Write evaluation rows as CSV (atomically: a crash never leaves half a file).
+
+    :param rows: rows from :func:`run_tasks`
+    :param path: destination CSV
+    """
+    import csv
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with tmp.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(ROW_FIELDS))
+        writer.writeheader()
+        writer.writerows(rows)
+    tmp.replace(path)
+    return path

@@ -1,0 +1,187 @@
+"""Build the objects of an experiment from its config: scenario sets, experts, env stack, PPO model.
+
+Every baseline of the paper is a configuration of the same machinery: multi-task RL = ``[zero]``,
+RRL(X) = ``[X]``, MRTL = ``[glosa]``, MRMEL = the pool of five.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+
+from mrmel_sb3.experiments.config import EnvSection, ExperimentConfig
+from mrmel_sb3.experts import ConstantExpert, ZeroExpert
+from mrmel_sb3.mixer import ExpertMixer
+
+ACTIVATIONS: dict[str, type[th.nn.Module]] = {
+    "tanh": th.nn.Tanh,
+    "relu": th.nn.ReLU,
+    "elu": th.nn.ELU,
+    "leaky_relu": th.nn.LeakyReLU,
+}
+
+
+def make_experts(names: list[str] | tuple[str, ...], layout: Any = None) -> list[Any]:
+    """Experts by config name, in the given order.
+
+    :param names: among ``glosa``, ``idm``, ``const_acc``, ``const_dec``, ``zero``
+    :param layout: the eco-driving observation layout (default layout when ``None``)
+    """
+    from mrmel_sb3.ecodriving.experts import GLOSAExpert, IDMExpert
+    from mrmel_sb3.ecodriving.observation import ObservationLayout
+
+    layout = layout if layout is not None else ObservationLayout()
+    makers = {
+        "glosa": lambda: GLOSAExpert(layout),
+        "idm": lambda: IDMExpert(layout),
+        "const_acc": ConstantExpert.acceleration,
+        "const_dec": ConstantExpert.deceleration,
+        "zero": ZeroExpert,
+    }
+    experts = []
+    for name in names:
+        if name not in makers:
+            raise ValueError(f"expert {name!r} is unknown; allowed: {sorted(makers)}")
+        experts.append(makers[name]())
+    return experts
+
+
+def action_space() -> spaces.Box:
+    """The eco-driving env's action space (longitudinal acceleration, m/s²)."""
+    from mrmel_sb3.ecodriving.simulation import ACTION_HIGH, ACTION_LOW
+
+    return spaces.Box(np.float32(ACTION_LOW), np.float32(ACTION_HIGH), shape=(1,), dtype=np.float32)
+
+
+def make_mixer(names: list[str] | tuple[str, ...], gating: str = "hard", layout: Any = None) -> ExpertMixer:
+    """The mixer a model of these experts was trained with (for evaluation outside the VecEnv).
+
+    :param names: expert names, in training order
+    :param gating: ``hard`` or ``soft``
+    :param layout: observation layout (default when ``None``)
+    """
+    from mrmel_sb3.ecodriving.observation import ObservationLayout
+
+    layout = layout if layout is not None else ObservationLayout()
+    return ExpertMixer(make_experts(names, layout), action_space(), layout.observation_space(), gating=gating)  # type: ignore[arg-type]
+
+
+def scenario_sets(env: EnvSection) -> tuple[Any, Any, str]:
+    """Train and held-out test scenario sets (disjoint) and the city / profile name.
+
+    :param env: the config's env section
+    """
+    from mrmel_sb3.ecodriving.scenarios import ScenarioSet
+
+    total = env.n_train_scenarios + env.n_test_scenarios
+    if env.dataset is not None:
+        full = ScenarioSet.from_intersectionzoo(env.dataset)
+        city = full[0].city or Path(env.dataset).name
+        if len(full) < 2:
+            raise ValueError(f"env.dataset={env.dataset!r} has {len(full)} intersection; need >= 2 to hold some out")
+    else:
+        full = ScenarioSet.from_profile(env.profile, total, seed=env.scenario_seed)
+        city = str(env.profile)
+    train, test = full.train_test_split(test_fraction=env.n_test_scenarios / total, seed=env.scenario_seed)
+    return train[: env.n_train_scenarios], test[: env.n_test_scenarios], city
+
+
+def with_penetrations(scenarios: Any, penetrations: list[float]) -> Any:
+    """Every scenario at every penetration (penetration is a context feature the policy observes).
+
+    :param scenarios: a ScenarioSet
+    :param penetrations: AV penetration rates
+    """
+    from mrmel_sb3.ecodriving.scenarios import ScenarioSet
+
+    return ScenarioSet([ctx.replace(penetration=p) for ctx in scenarios for p in penetrations], name=scenarios.name)
+
+
+def make_env(cfg: ExperimentConfig, scenarios: Any, seed: int, n_sims: int | None = None) -> Any:
+    """The raw many-vehicle VecEnv of a config (no mixing, no normalisation).
+
+    :param cfg: experiment config
+    :param scenarios: scenarios to sample from
+    :param seed: env seed
+    :param n_sims: override ``env.n_sims``
+    """
+    from mrmel_sb3.ecodriving.reward import RewardConfig
+    from mrmel_sb3.ecodriving.vec_env import EcoDrivingVecEnv
+
+    r = cfg.env.reward
+    return EcoDrivingVecEnv(
+        scenarios,
+        n_sims=n_sims or cfg.env.n_sims,
+        slots_per_sim=cfg.env.slots_per_sim,
+        horizon=cfg.env.horizon,
+        warmup=cfg.env.warmup,
+        seed=seed,
+        reward_config=RewardConfig(w_emission=r.w_emission, w_stop=r.w_stop, w_accel=r.w_accel, p_shared=r.p_shared),
+    )
+
+
+def wrap_env(cfg: ExperimentConfig, raw: Any) -> Any:
+    """MRMEL mixing and reward normalisation over the raw env: ``VecNormalize(MRMELVecEnv(raw))``.
+
+    The env normalises its own observations (scales in the layout), so only rewards are normalised;
+    the active flag then stays 0/1 for the active-agent buffer.
+
+    :param cfg: experiment config
+    :param raw: the raw env from :func:`make_env`
+    """
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from mrmel_sb3.vec_env import MRMELVecEnv
+
+    layout = raw.layout
+    mixed = MRMELVecEnv(raw, make_experts(cfg.experts, layout), gating=cfg.gating,  # type: ignore[arg-type]
+                        active_key=layout.index("active"))  # fmt: skip
+    return VecNormalize(mixed, norm_obs=False, norm_reward=cfg.ppo.normalize_reward, gamma=cfg.ppo.gamma)
+
+
+def make_model(cfg: ExperimentConfig, env: Any, tensorboard_log: str | None, seed: int) -> Any:
+    """``PPO(MRMELPolicy, env)`` with the config's numbers and the active-agent rollout buffer.
+
+    :param cfg: experiment config
+    :param env: the wrapped env from :func:`wrap_env`
+    :param tensorboard_log: TensorBoard folder
+    :param seed: seed of the model
+    """
+    from stable_baselines3 import PPO
+
+    from mrmel_sb3.buffers import ActiveAgentRolloutBuffer
+    from mrmel_sb3.policies import MRMELPolicy
+
+    p, o = cfg.policy, cfg.ppo
+    active_index = env.unwrapped.layout.index("active") if hasattr(env, "unwrapped") else -1
+    return PPO(
+        MRMELPolicy,
+        env,
+        learning_rate=o.learning_rate,
+        n_steps=o.n_steps,
+        batch_size=o.batch_size,
+        n_epochs=o.n_epochs,
+        gamma=o.gamma,
+        gae_lambda=o.gae_lambda,
+        clip_range=o.clip_range,
+        ent_coef=o.ent_coef,
+        vf_coef=o.vf_coef,
+        max_grad_norm=o.max_grad_norm,
+        rollout_buffer_class=ActiveAgentRolloutBuffer,
+        rollout_buffer_kwargs={"active_index": active_index},
+        policy_kwargs={
+            "net_arch": {"pi": list(p.net_arch), "vf": list(p.net_arch)},
+            "activation_fn": ACTIVATIONS[p.activation],
+            "log_std_init": p.log_std_init,
+            "residual_entropy_weight": p.residual_entropy_weight,
+            "expert_entropy_weight": p.expert_entropy_weight,
+        },
+        tensorboard_log=tensorboard_log,
+        seed=seed,
+        device="cpu",
+        verbose=0,
+    )

@@ -1,0 +1,284 @@
+"""What the CLI runs: training with checkpoints and periodic evaluation, evaluation, the reproduction."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+
+from mrmel_sb3.callbacks import ExpertUsageCallback
+from mrmel_sb3.experiments import factory
+from mrmel_sb3.experiments.checkpoints import CheckpointEveryCallback, latest_checkpoint, load_env_state
+from mrmel_sb3.experiments.compare import aggregate_benefit, mean_by_key
+from mrmel_sb3.experiments.config import ExperimentConfig, from_dict, load_config
+from mrmel_sb3.experiments.evaluation import make_tasks, run_tasks, write_rows
+
+CONFIG_FILE = "config.yaml"
+MODEL_FILE = "model.zip"
+TB_NAME = "tb"
+
+
+@dataclass
+class RunPaths:
+    """Files of one training run folder.
+
+    :param root: the run folder
+    """
+
+    root: Path
+
+    @property
+    def config(self) -> Path:
+        return self.root / CONFIG_FILE
+
+    @property
+    def checkpoints(self) -> Path:
+        return self.root / "checkpoints"
+
+    @property
+    def tensorboard(self) -> Path:
+        return self.root / TB_NAME
+
+    @property
+    def model(self) -> Path:
+        return self.root / MODEL_FILE
+
+
+# Training ------------------------------------------------------------------------------------------
+class HeldOutEvalCallback(BaseCallback):
+    """Every ``freq`` steps, evaluate the current policy on held-out scenarios and log the benefits.
+
+    Logged (TensorBoard): ``eval/emission_benefit_pct``, ``eval/throughput_benefit_pct`` (against the
+    all-human baseline on the same scenarios and seed, IntersectionZoo's rule), per penetration
+    ``eval/p<pen>/...``, and the held-out expert shares ``eval/expert_share/<name>``.
+
+    :param cfg: experiment config
+    :param scenarios: held-out scenarios
+    :param city: city / profile name
+    :param run: run paths (the current policy is saved there to be loaded by the workers)
+    :param freq: interval in timesteps
+    """
+
+    def __init__(self, cfg: ExperimentConfig, scenarios: Any, city: str, run: RunPaths, freq: int) -> None:
+        super().__init__()
+        self.cfg, self.scenarios, self.city, self.run, self.freq = cfg, scenarios, city, run, freq
+        self._next = 0
+        self._baseline: dict[Any, tuple[float, float]] | None = None
+
+    def _on_training_start(self) -> None:
+        self._next = (self.num_timesteps // self.freq + 1) * self.freq
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self._next:
+            self._next = (self.num_timesteps // self.freq + 1) * self.freq
+            self.evaluate()
+        return True
+
+    def evaluate(self) -> dict[str, float]:
+        """Run the evaluation now and log it; returns the logged values."""
+        cfg = self.cfg
+        common = dict(city=self.city, seeds=[0], horizon=cfg.env.horizon, warmup=cfg.env.warmup,
+                      penetrations=cfg.env.penetration)  # fmt: skip
+        workers = max(1, min(cfg.env.n_sims, len(self.scenarios)))
+        if self._baseline is None:
+            rows = run_tasks(make_tasks(self.scenarios, method="idm", controller="baseline", **common),
+                             workers=workers, progress=False)  # fmt: skip
+            self._baseline = mean_by_key([{k: str(v) for k, v in r.items()} for r in rows])
+        path = self.run.root / "eval_policy.zip"
+        self.model.save(path)
+        rows = run_tasks(make_tasks(self.scenarios, method=cfg.method, controller="model", model_path=str(path),
+                                    experts=cfg.experts, gating=cfg.gating, **common),
+                         workers=workers, progress=False)  # fmt: skip
+        logged: dict[str, float] = {}
+        for pen in cfg.env.penetration:
+            sub = [{k: str(v) for k, v in r.items()} for r in rows if r["penetration"] == pen]
+            b = aggregate_benefit(mean_by_key(sub), self._baseline)
+            logged[f"eval/p{pen:g}/emission_benefit_pct"] = b.emission
+            logged[f"eval/p{pen:g}/throughput_benefit_pct"] = b.throughput
+        all_rows = [{k: str(v) for k, v in r.items()} for r in rows]
+        b = aggregate_benefit(mean_by_key(all_rows), self._baseline)
+        logged["eval/emission_benefit_pct"] = b.emission
+        logged["eval/throughput_benefit_pct"] = b.throughput
+        for name in cfg.experts:
+            shares = [float(r[f"share_{name}"]) for r in rows if f"share_{name}" in r]
+            if shares:
+                logged[f"eval/expert_share/{name}"] = sum(shares) / len(shares)
+        for key, value in logged.items():
+            self.logger.record(key, value)
+        return logged
+
+
+def _write_config(cfg: ExperimentConfig, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+
+
+def train(cfg: ExperimentConfig, run_dir: str | Path, resume: bool = False, progress_bar: bool = True) -> Path:
+    """Train a config's method; checkpoints, TensorBoard and the final model go to ``run_dir``.
+
+    :param cfg: experiment config (must be a learned method)
+    :param run_dir: run folder
+    :param resume: continue from the last checkpoint in ``run_dir`` (same config required)
+    :param progress_bar: show SB3's progress bar
+    :return: path of the final model
+    """
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    if not cfg.trains:
+        raise ValueError(
+            f"method {cfg.method!r} is the fixed controller {cfg.controller!r}; evaluate it instead of training"
+        )
+    run = RunPaths(Path(run_dir))
+    checkpoint = None
+    if resume:
+        if not run.config.is_file():
+            raise ValueError(f"--resume: {str(run.root)!r} has no {CONFIG_FILE}; nothing to resume")
+        saved = from_dict(yaml.safe_load(run.config.read_text()))
+        if saved != cfg:
+            raise ValueError(f"--resume: the config differs from the run's {str(run.config)!r}; resume with that one")
+        checkpoint = latest_checkpoint(run.checkpoints)
+        if checkpoint is None:
+            raise ValueError(f"--resume: no checkpoint in {str(run.checkpoints)!r} yet; start without --resume")
+    elif run.checkpoints.exists() and any(run.checkpoints.iterdir()):
+        raise ValueError(f"{str(run.root)!r} already holds a run; pass --resume to continue it or choose another --out")
+    _write_config(cfg, run.config)
+
+    train_set, test_set, city = factory.scenario_sets(cfg.env)
+    raw = factory.make_env(cfg, factory.with_penetrations(train_set, cfg.env.penetration), seed=cfg.train.seed)
+    try:
+        if checkpoint is not None:
+            state = load_env_state(checkpoint)
+            if state is not None:
+                raw.set_state(state)
+            mixed = factory.wrap_env(cfg, raw).venv
+            env = VecNormalize.load(str(checkpoint / "vecnormalize.pkl"), mixed) if (checkpoint / "vecnormalize.pkl").is_file() else factory.wrap_env(cfg, raw)  # fmt: skip
+            model = PPO.load(checkpoint / "model.zip", env=env, device="cpu", tensorboard_log=str(run.tensorboard))
+            print(f"resuming {cfg.method} from {checkpoint.name} at {model.num_timesteps} timesteps")
+        else:
+            env = factory.wrap_env(cfg, raw)
+            model = factory.make_model(cfg, env, str(run.tensorboard), seed=cfg.train.seed)
+        callbacks: list[BaseCallback] = [
+            ExpertUsageCallback(),
+            CheckpointEveryCallback(run.checkpoints, cfg.train.checkpoint_freq),
+        ]
+        if cfg.train.eval_freq > 0:
+            callbacks.append(HeldOutEvalCallback(cfg, test_set, city, run, cfg.train.eval_freq))
+        remaining = cfg.train.total_timesteps - model.num_timesteps
+        if remaining > 0:
+            model.learn(remaining, callback=CallbackList(callbacks), progress_bar=progress_bar,
+                        reset_num_timesteps=checkpoint is None, tb_log_name=cfg.method)  # fmt: skip
+        model.save(run.model)
+        env.save(str(run.root / "vecnormalize.pkl"))
+    finally:
+        raw.close()
+    (run.root / "done.json").write_text(json.dumps({"num_timesteps": int(model.num_timesteps), "time": time.time()}))
+    return run.model
+
+
+def train_from_config(
+    path: str | Path, overrides: Sequence[str], out: str | None, resume: bool, progress_bar: bool
+) -> Path:
+    """``mrmel-sb3 train``: load the config, train, print where the model is.
+
+    :param path: YAML config
+    :param overrides: ``--set`` strings
+    :param out: run folder (default ``<train.output_dir>/<method>``)
+    :param resume: continue from the last checkpoint
+    :param progress_bar: show the progress bar
+    """
+    cfg = load_config(path, overrides)
+    run_dir = Path(out) if out else Path(cfg.train.output_dir) / cfg.method
+    model = train(cfg, run_dir, resume=resume, progress_bar=progress_bar)
+    print(f"model: {model}\ntensorboard --logdir {run_dir / TB_NAME}")
+    return model
+
+
+# Evaluation ----------------------------------------------------------------------------------------
+def _model_and_config(what: str, config: str | None) -> tuple[Path, ExperimentConfig]:
+    path = Path(what)
+    if path.is_dir():
+        model, cfg_path = path / MODEL_FILE, Path(config) if config else path / CONFIG_FILE
+    elif path.suffix == ".zip" and path.is_file():
+        model, cfg_path = path, Path(config) if config else path.parent / CONFIG_FILE
+    else:
+        raise ValueError(
+            f"{what!r} is neither a run folder, a model .zip, nor a controller; allowed controllers: idm, glosa"
+        )
+    if not model.is_file():
+        raise ValueError(f"{str(model)!r} does not exist; train first (mrmel-sb3 train CONFIG)")
+    if not cfg_path.is_file():
+        raise ValueError(f"{str(cfg_path)!r} does not exist; pass --config with the model's training config")
+    return model, load_config(cfg_path)
+
+
+def evaluate_cli(args: argparse.Namespace) -> Path:
+    """``mrmel-sb3 evaluate``: scenario × penetration × seed episodes into a per-scenario CSV.
+
+    :param args: parsed CLI arguments
+    """
+    if args.what in ("idm", "glosa"):
+        cfg = load_config(args.config) if args.config else None
+        model_path, experts, gating = None, (), "hard"
+        # The table's IDM row is the baseline: everyone a human SUMO-IDM driver (penetration 0).
+        controller = "baseline" if args.what == "idm" else "glosa"
+        method = args.method or args.what
+    else:
+        model, cfg = _model_and_config(args.what, args.config)
+        model_path, experts, gating, controller = str(model), tuple(cfg.experts), cfg.gating, "model"
+        method = args.method or cfg.method
+    env_cfg = cfg.env if cfg is not None else ExperimentConfig(method="x", controller="idm").env
+    if args.dataset or args.profile:
+        env_cfg = type(env_cfg)(
+            **{**env_cfg.__dict__, "dataset": args.dataset, "profile": None if args.dataset else args.profile}
+        )
+        env_cfg.validate("env")
+    train_set, test_set, city = factory.scenario_sets(env_cfg)
+    scenarios = {"test": test_set, "train": train_set, "all": [*train_set, *test_set]}[args.split]
+    if args.n_scenarios is not None:
+        if args.n_scenarios < 1:
+            raise ValueError(f"--n-scenarios={args.n_scenarios} is invalid; must be >= 1")
+        scenarios = list(scenarios)[: args.n_scenarios]
+    seeds = args.seeds if args.seeds is not None else (cfg.evaluate.seeds if cfg else [0, 1, 2])
+    pens = args.penetration if args.penetration is not None else (cfg.evaluate.penetration if cfg else [0.3, 1.0])
+    for p in pens:
+        if not 0.0 <= p <= 1.0:
+            raise ValueError(f"--penetration={p} is invalid; must be in [0, 1]")
+    horizon = args.horizon if args.horizon is not None else env_cfg.horizon
+    tasks = make_tasks(scenarios, method=method, city=city, controller=controller, penetrations=pens, seeds=seeds,
+                       horizon=horizon, warmup=env_cfg.warmup, model_path=model_path, experts=experts,
+                       gating=gating)  # fmt: skip
+    rows = run_tasks(tasks, backend=args.backend, workers=args.workers, ray_address=args.ray_address)
+    return write_rows(rows, args.out)
+
+
+def time_space_cli(args: argparse.Namespace) -> Path:
+    """``mrmel-sb3 plot time-space``: record one episode's trajectories and draw them.
+
+    :param args: parsed CLI arguments
+    """
+    raise NotImplementedError
+
+
+def reproduce(args: argparse.Namespace) -> None:
+    """``mrmel-sb3 reproduce``: train every method, evaluate, tabulate and plot into ``results/``.
+
+    :param args: parsed CLI arguments
+    """
+    raise NotImplementedError
+
+
+def quickstart(timesteps: int | None, out: Path) -> None:
+    """``mrmel-sb3 quickstart``: a few minutes of MRMEL training and a readable evaluation.
+
+    :param timesteps: training budget (default: the quick-start config's)
+    :param out: run folder
+    """
+    raise NotImplementedError
