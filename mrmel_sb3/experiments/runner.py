@@ -6,7 +6,7 @@ import argparse
 import json
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -142,8 +142,12 @@ def train(cfg: ExperimentConfig, run_dir: str | Path, resume: bool = False, prog
         if not run.config.is_file():
             raise ValueError(f"--resume: {str(run.root)!r} has no {CONFIG_FILE}; nothing to resume")
         saved = from_dict(yaml.safe_load(run.config.read_text()))
-        if saved != cfg:
-            raise ValueError(f"--resume: the config differs from the run's {str(run.config)!r}; resume with that one")
+        # Only the budget may change on resume (to extend a run); anything else would mix two experiments.
+        if replace(saved, train=replace(saved.train, total_timesteps=cfg.train.total_timesteps)) != cfg:
+            raise ValueError(
+                f"--resume: the config differs from the run's {str(run.config)!r} beyond train.total_timesteps; "
+                "resume with that config"
+            )
         checkpoint = latest_checkpoint(run.checkpoints)
         if checkpoint is None:
             raise ValueError(f"--resume: no checkpoint in {str(run.checkpoints)!r} yet; start without --resume")
