@@ -21,6 +21,11 @@ MIN_ACCEL = -3.0
 MAX_ACCEL = 3.0
 
 
+def _clip(x: np.ndarray, low: float | np.ndarray, high: float | np.ndarray) -> np.ndarray:
+    """``np.clip`` without its dispatch overhead (it dominates on arrays of a few hundred entries)."""
+    return np.minimum(np.maximum(x, low), high)
+
+
 def _as_batch(obs: Any, layout: ObservationLayout, who: str) -> np.ndarray:
     arr = np.asarray(obs, dtype=np.float64)
     if arr.ndim == 1:
@@ -53,7 +58,7 @@ class _LayoutExpert:
 
     def _finish(self, accel: np.ndarray, obs: np.ndarray) -> np.ndarray:
         active = obs[:, self.layout.index("active")] > 0.5
-        accel = np.where(active, np.clip(accel, self.min_accel, self.max_accel), 0.0)
+        accel = np.where(active, _clip(accel, self.min_accel, self.max_accel), 0.0)
         return accel.astype(np.float32)[:, None]
 
 
@@ -255,7 +260,7 @@ class GLOSAExpert(_LayoutExpert):
         v = lay.raw(batch, "speed")
         d = lay.raw(batch, "stop_line_distance")
         target, must_stop = self.target_speed(batch)
-        track = np.clip((target - v) / self.tau, -self.max_decel, self.max_accel_glosa)
+        track = _clip((target - v) / self.tau, -self.max_decel, self.max_accel_glosa)
         room = np.maximum(d - self.stop_margin, 0.1)
         stop = -np.minimum(v**2 / (2.0 * room), self.max_decel)
         accel = np.where(must_stop, stop, track)

@@ -30,9 +30,12 @@ Action bounds: accelerations in ``[-3, 3]`` m/s² (:data:`ACTION_LOW`, :data:`AC
 comfortable envelope containing the paper's ±0.1 constant experts and IDM/GLOSA outputs; SUMO's own
 vType acceleration and deceleration limits (speed mode 31) may cut them further.
 
-State is read with libsumo subscriptions (speed, lane, lane position and SUMO's CO2 for every vehicle;
-leader and speed-without-TraCI for controlled AVs); followers and side-lane neighbours are found in
-numpy from lane positions (same edge only). Observations, rewards and emissions are computed in numpy.
+State is read with libsumo subscriptions (speed, lane, lane position and SUMO's CO2 for every vehicle,
+plus SUMO's speed without TraCI for controlled AVs, for the guard). Neighbours are found in numpy from
+all vehicles' lane positions: the leader along the vehicle's route (own lane, then up to two lanes
+ahead through the junction, within 250 m), the follower on the own lane, and leader/follower on the
+left and right lanes of the same edge. ``sumo_leader=True`` takes the leader from SUMO instead (a
+subscription, slower). Observations, rewards and emissions are computed in numpy.
 """
 
 from __future__ import annotations
@@ -51,7 +54,7 @@ from typing import Any
 import numpy as np
 
 from mrmel_sb3.ecodriving.emissions import EmissionInputs, EmissionModel, SumoEmissionModel, make_emission_model
-from mrmel_sb3.ecodriving.experts import MAX_ACCEL, MIN_ACCEL, IDMExpert
+from mrmel_sb3.ecodriving.experts import MAX_ACCEL, MIN_ACCEL, IDMExpert, _clip
 from mrmel_sb3.ecodriving.metrics import EpisodeMetrics, MetricsRecorder
 from mrmel_sb3.ecodriving.observation import DESTINATIONS, FAR_GAP, ObservationLayout
 from mrmel_sb3.ecodriving.reward import RewardConfig, individual_reward, share_rewards
@@ -149,6 +152,8 @@ class _NetTables:
     lane_on_approach: np.ndarray  # bool: between the ghost junction and the stop line
     lane_link: dict[tuple[int, str], int]  # (lane code, exit approach) -> TL link index
     lane_link_arr: np.ndarray  # (n_lanes, 26): the same by exit code (A=0...), -1 if none
+    next_lane: np.ndarray  # (n_lanes, 26): next lane along a route to that exit, -1 if none
+    lane_length: np.ndarray
     approach_link: dict[tuple[str, str], int]  # (approach, exit) -> first TL link index
     direction: dict[tuple[str, str], int]  # (approach, exit) -> 0 right, 1 straight, 2 left
     phase_class: np.ndarray  # (n_phases, n_links)
@@ -266,6 +271,30 @@ def _build_tables(sumo: Any, tl_id: str, context: Any) -> _NetTables:
     lane_link_arr = np.full((n, 26), -1, dtype=np.int64)
     for (lc, ex), li in lane_link.items():
         lane_link_arr[lc, _exit_code(ex)] = li
+    # next lane along a route (for the numpy leader search): internal lanes included
+    next_lane = np.full((n, 26), -1, dtype=np.int64)
+    for i, lane in enumerate(lanes):
+        if edge_class[i] == 2:
+            continue  # routes end on TL2X
+        best, best_cost = -1, np.inf
+        for lk in links[lane]:
+            succ, via = lk[0], lk[4]
+            j = code.get(succ)
+            if j is None:
+                continue
+            step = code.get(via, j) if via else j
+            if final[i]:  # into the junction: depends on the exit
+                m_out = _EXIT_EDGE.match(edge_of[j])
+                if m_out:
+                    ex = _exit_code(m_out.group(1))
+                    if next_lane[i, ex] < 0:
+                        next_lane[i, ex] = step
+                continue
+            cost = 0.0 if edge_class[i] == 1 else (down[j] if math.isfinite(down[j]) else np.inf)
+            if best < 0 or cost < best_cost:
+                best, best_cost = step, cost
+        if not final[i] and best >= 0:
+            next_lane[i, :] = best
     logic = _current_logic(sumo, tl_id)
     states = [p.state for p in logic.phases]
     durations = np.array([float(p.duration) for p in logic.phases])
@@ -309,6 +338,8 @@ def _build_tables(sumo: Any, tl_id: str, context: Any) -> _NetTables:
         lane_on_approach=on_approach,
         lane_link=lane_link,
         lane_link_arr=lane_link_arr,
+        next_lane=next_lane,
+        lane_length=length,
         approach_link=approach_link,
         direction=direction,
         phase_class=cls,
@@ -358,6 +389,8 @@ class SlotSimulation:
     :param sim_index: index of this simulation in the vectorised env (for messages)
     :param penetration: override the penetration rate of every drawn context
     :param sumo_args: extra SUMO command-line arguments
+    :param sumo_leader: take the own-lane leader from SUMO (``VAR_LEADER`` subscription, slower) instead of
+        the numpy search along the route
     :param auto_restart: start the next sim episode as soon as one ends (``False``: stop, see :attr:`finished`)
     """
 
@@ -379,6 +412,7 @@ class SlotSimulation:
         penetration: float | None = None,
         sumo_args: Sequence[str] = (),
         auto_restart: bool = True,
+        sumo_leader: bool = False,
     ) -> None:
         if not isinstance(n_slots, int | np.integer) or n_slots < 1:
             raise ValueError(f"SlotSimulation: n_slots={n_slots!r} is invalid; must be an integer >= 1")
@@ -409,6 +443,7 @@ class SlotSimulation:
         self.penetration = penetration
         self.sumo_args = tuple(sumo_args)
         self.auto_restart = bool(auto_restart)
+        self.sumo_leader = bool(sumo_leader)
         self.finished = False
         self._idm = IDMExpert(self.layout)
         self._rng = np.random.default_rng([self.seed, self.sim_index])
@@ -550,7 +585,7 @@ class SlotSimulation:
         self._base_vars = [VAR_SPEED, VAR_LANE_ID, VAR_LANEPOSITION]
         if self.emission_model.uses_sumo_co2:
             self._base_vars.append(VAR_CO2EMISSION)
-        self._av_vars = [*self._base_vars, VAR_LEADER]
+        self._av_vars = [*self._base_vars, VAR_LEADER] if self.sumo_leader else list(self._base_vars)
         if self.lane_change_guard:
             self._av_vars.append(VAR_SPEED_WITHOUT_TRACI)
         self._av_params = {VAR_LEADER: FAR_GAP}
@@ -837,7 +872,7 @@ class SlotSimulation:
         pos = cur["pos"][idx]
         vals = cur["vals"]
         d = t.lane_offset[safe] - pos
-        d = np.clip(d, -2 * lay.distance_scale, 2 * lay.distance_scale)
+        d = _clip(d, -2 * lay.distance_scale, 2 * lay.distance_scale)
         # signal
         tl = self._sumo.trafficlight.getSubscriptionResults(self.tl_id)
         phase = int(tl[TL_CURRENT_PHASE])
@@ -845,30 +880,16 @@ class SlotSimulation:
         lane_link = t.lane_link_arr[safe, self._r_exit_code[slot_rows]]
         link = np.where((lanes >= 0) & (lane_link >= 0), lane_link, self._r_default_link[slot_rows])
         n_links = t.phase_class.shape[1]
-        link = np.clip(link, 0, max(n_links - 1, 0))
+        link = _clip(link, 0, max(n_links - 1, 0))
         cls = t.phase_class[phase, link] if n_links else np.zeros(len(occ), dtype=np.int64)
         t_switch = remaining + (t.same_rest[phase, link] if n_links else 0.0)
         t_green = np.where(cls == 0, 0.0, remaining + (t.green_rest[phase, link] if n_links else 0.0))
-        # leader (SUMO, along the route) and the others (numpy, same edge)
+        # neighbours from all vehicles' lane positions (numpy); optionally SUMO's own leader
         slot_vals = [vals[i] for i in idx.tolist()]
-        try:
-            leader = list(map(_GET_LEADER, slot_vals))
-        except KeyError:  # a vehicle that got its slot this step has no leader result yet: ask once
-            get_leader = self._sumo.vehicle.getLeader
-            ids = self._ids
-            leader = [
-                v.get(VAR_LEADER) or get_leader(ids[r], FAR_GAP) or ("", -1.0)
-                for v, r in zip(slot_vals, slot_rows.tolist())
-            ]
-        lead_ids, lead_dist = zip(*leader)
-        # leader speed through the leader's row (a leader always has a subscription result)
-        lead_row = np.fromiter(map(self._row_of.get, lead_ids, repeat(-1)), dtype=np.int64, count=len(occ))
-        lead_idx = np.where(lead_row >= 0, idx_of_row[np.maximum(lead_row, 0)], -1)
-        has = lead_idx >= 0
-        lead_gap = np.where(has, np.asarray(lead_dist) + self._r_min_gap[slot_rows], FAR_GAP)
-        lead_gap = np.minimum(lead_gap, FAR_GAP)
-        lead_speed = np.where(has, cur["speed"][np.maximum(lead_idx, 0)], 0.0)
+        self._slot_exit_codes = self._r_exit_code[slot_rows]
         neigh = self._neighbours(idx, lanes, pos)
+        if self.sumo_leader:
+            neigh["leader"] = self._sumo_leaders(slot_vals, slot_rows, idx_of_row, cur["speed"])
         base = obs[occ]
         base[:] = self._slot_static[occ]
         base[:, lay.index("speed")] = speed / lay.scale("speed")
@@ -879,8 +900,6 @@ class SlotSimulation:
         ec = np.where(lanes >= 0, t.lane_edge_class[safe], 2)
         base[np.arange(len(occ)), lay.index("edge") + ec] = 1.0
         base[:, lay.index("lane_index")] = t.lane_index[safe] / lay.scale("lane_index")
-        base[:, lay.index("leader_speed")] = lead_speed / lay.scale("leader_speed")
-        base[:, lay.index("leader_gap")] = lead_gap / lay.scale("leader_gap")
         for name, (gap, sp) in neigh.items():
             base[:, lay.index(f"{name}_speed")] = sp / lay.scale(f"{name}_speed")
             base[:, lay.index(f"{name}_gap")] = gap / lay.scale(f"{name}_gap")
@@ -932,9 +951,10 @@ class SlotSimulation:
                 lead_sp = np.where(lead_ok, all_speed[li], 0.0)
                 fol_gap = np.where(fol_ok, pos - ego_len - all_pos[fi], FAR_GAP)
                 fol_sp = np.where(fol_ok, all_speed[fi], 0.0)
-                out[prefix + "leader"] = (np.clip(lead_gap, 0.0, FAR_GAP), lead_sp)
-                out[prefix + "follower"] = (np.clip(fol_gap, 0.0, FAR_GAP), fol_sp)
+                out[prefix + "leader"] = (_clip(lead_gap, 0.0, FAR_GAP), lead_sp)
+                out[prefix + "follower"] = (_clip(fol_gap, 0.0, FAR_GAP), fol_sp)
             else:
+                out["leader"] = self._leader(tl, pos, hi, order, s_lanes, s_key, all_pos, all_speed, length, key_scale)
                 # own lane follower: the vehicle just behind the ego in sorted order
                 ego_rank = np.searchsorted(s_key, q, side="left")
                 # ties (two vehicles at the same position) are rare; take the one before the ego's rank
@@ -944,19 +964,86 @@ class SlotSimulation:
                 fi = order[f_c]
                 fol_gap = np.where(fol_ok, pos - ego_len - all_pos[fi], FAR_GAP)
                 fol_sp = np.where(fol_ok, all_speed[fi], 0.0)
-                out["follower"] = (np.clip(fol_gap, 0.0, FAR_GAP), fol_sp)
+                out["follower"] = (_clip(fol_gap, 0.0, FAR_GAP), fol_sp)
         del m
         return out
+
+    def _leader(
+        self,
+        lanes: np.ndarray,
+        pos: np.ndarray,
+        hi: np.ndarray,
+        order: np.ndarray,
+        s_lanes: np.ndarray,
+        s_key: np.ndarray,
+        all_pos: np.ndarray,
+        all_speed: np.ndarray,
+        length: np.ndarray,
+        key_scale: float,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Leader along the route: ahead on the own lane, else the last vehicle of the next two lanes."""
+        t = self.tables
+        n_sorted = len(s_key)
+        m = len(lanes)
+        if n_sorted == 0 or m == 0:
+            return np.full(m, FAR_GAP), np.zeros(m)
+        valid = lanes >= 0
+        hi_c = np.minimum(hi, n_sorted - 1)
+        same = valid & (hi < n_sorted) & (s_lanes[hi_c] == lanes)
+        li = order[hi_c]
+        gap = np.where(same, all_pos[li] - length[li] - pos, np.inf)
+        speed = np.where(same, all_speed[li], 0.0)
+        exit_code = self._slot_exit_codes
+        ahead = np.where(valid, t.lane_length[np.maximum(lanes, 0)] - pos, 0.0)  # to the end of the own lane
+        lane = lanes
+        todo = valid & ~same
+        for _ in range(2):  # a junction crossing is one or two internal lanes
+            lane = np.where(todo & (lane >= 0), t.next_lane[np.maximum(lane, 0), exit_code], -1)
+            todo &= lane >= 0
+            if not todo.any():
+                break
+            first = np.searchsorted(s_key, lane * key_scale - 1.0, side="left")
+            f_c = np.minimum(first, n_sorted - 1)
+            found = todo & (first < n_sorted) & (s_lanes[f_c] == lane)
+            fi = order[f_c]
+            gap = np.where(found, ahead + all_pos[fi] - length[fi], gap)
+            speed = np.where(found, all_speed[fi], speed)
+            ahead = ahead + np.where(todo, t.lane_length[np.maximum(lane, 0)], 0.0)
+            todo &= ~found & (ahead < FAR_GAP)
+        missing = ~np.isfinite(gap) | (gap >= FAR_GAP)
+        return np.where(missing, FAR_GAP, np.maximum(gap, 0.0)), np.where(missing, 0.0, speed)
+
+    def _sumo_leaders(
+        self, slot_vals: list, slot_rows: np.ndarray, idx_of_row: np.ndarray, speeds: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """SUMO's leader (``VAR_LEADER`` subscription) of the slot vehicles: bumper gap and speed."""
+        try:
+            leader = list(map(_GET_LEADER, slot_vals))
+        except KeyError:  # a vehicle that got its slot this step has no leader result yet: ask once
+            get_leader = self._sumo.vehicle.getLeader
+            ids = self._ids
+            leader = [
+                v.get(VAR_LEADER) or get_leader(ids[r], FAR_GAP) or ("", -1.0)
+                for v, r in zip(slot_vals, slot_rows.tolist())
+            ]
+        if not leader:
+            return np.zeros(0), np.zeros(0)
+        lead_ids, lead_dist = zip(*leader)
+        lead_row = np.fromiter(map(self._row_of.get, lead_ids, repeat(-1)), dtype=np.int64, count=len(leader))
+        lead_idx = np.where(lead_row >= 0, idx_of_row[np.maximum(lead_row, 0)], -1)
+        has = lead_idx >= 0
+        gap = np.minimum(np.where(has, np.asarray(lead_dist) + self._r_min_gap[slot_rows], FAR_GAP), FAR_GAP)
+        return gap, np.where(has, speeds[np.maximum(lead_idx, 0)], 0.0)
 
     def _apply_actions(self, actions: np.ndarray) -> None:
         occ = self._occ
         if len(occ) == 0:
             return
-        a = np.clip(actions[occ, 0].astype(np.float64), ACTION_LOW, ACTION_HIGH)
+        a = _clip(actions[occ, 0].astype(np.float64), ACTION_LOW, ACTION_HIGH)
         v = self._slot_speed[occ]
         lanes = self._slot_lane[occ]
         limit = np.where(lanes >= 0, self.tables.lane_speed[np.maximum(lanes, 0)], np.inf)
-        target = np.clip(v + a * self.step_length, 0.0, limit)
+        target = _clip(v + a * self.step_length, 0.0, limit)
         apply = np.ones(len(occ), dtype=bool)
         if self.lane_change_guard:
             sumo_v = self._sumo_speed[occ]

@@ -196,3 +196,30 @@ def test_draws_scenarios_from_a_scenario_set(tiny_context, scenario_cache):
         assert len(names) >= 5 and set(names) <= {"tiny-0", "tiny-1", "tiny-2"} and len(set(names)) > 1
     finally:
         sim.close()
+
+
+def test_numpy_leader_agrees_with_sumo(full_av, scenario_cache):
+    """The numpy leader search along the route matches SUMO's own leader for most samples."""
+    sim = SlotSimulation([full_av], n_slots=64, horizon=120.0, seed=0, cache_dir=scenario_cache, sumo_leader=True)
+    lay = sim.layout
+    captured = {}
+    neighbours = sim._neighbours
+
+    def spy(idx, lanes, pos):
+        out = neighbours(idx, lanes, pos)
+        captured["numpy"] = out["leader"][0]
+        return out
+
+    sim._neighbours = spy  # type: ignore[method-assign]
+    agree = total = 0
+    try:
+        obs = sim.reset()
+        idm = IDMExpert(lay)
+        for _ in range(150):
+            obs, _, _, _ = sim.step(idm.act(obs))
+            sumo_gap = lay.raw(obs[sim._occ], "leader_gap")
+            agree += int((np.abs(sumo_gap - captured["numpy"]) < 1.0).sum())
+            total += len(sumo_gap)
+    finally:
+        sim.close()
+    assert total > 1000 and agree / total > 0.9
