@@ -87,6 +87,9 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     parser.add_argument("--slots", type=int, default=512, help="slots per simulation (enough for every AV)")
     parser.add_argument("--actions", choices=("idm", "zero", "random"), default="idm")
     parser.add_argument("--start-method", default=None, help="'inprocess' or a multiprocessing start method")
+    parser.add_argument(
+        "--no-lane-change-guard", action="store_true", help="disable the lane-change guard (saves its subscription)"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cache-dir", type=Path, default=None)
     args = parser.parse_args(argv)
@@ -122,6 +125,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         step_length=step,
         seed=args.seed,
         start_method=args.start_method,
+        lane_change_guard=not args.no_lane_change_guard,
     )
     env.set_scenario(built)
     obs = env.reset()
@@ -154,7 +158,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         f"env ({args.actions:6s}): {vehicle_steps:9d} vehicle-steps in {env_elapsed:7.2f} s = {env_rate:10.0f} /s "
         f"(uncontrolled AVs: {current.n_av_uncontrolled})"
     )
-    print(f"ratio env/raw: {env_rate / raw_rate:.3f}")
+    guard = "off" if args.no_lane_change_guard else "on"
+    print(f"ratio env/raw: {env_rate / raw_rate:.3f} (lane-change guard {guard}, start method {env.start_method})")
     return {"raw_rate": raw_rate, "env_rate": env_rate, "ratio": env_rate / raw_rate}
 
 
