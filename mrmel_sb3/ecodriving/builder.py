@@ -450,7 +450,11 @@ def _route_key(context: ScenarioContext, seed: int, horizon: float) -> str:
 def _routes_xml(
     context: ScenarioContext, topology: NetTopology, vtypes: dict[str, VTypeInfo], seed: int, horizon: float
 ) -> str:
-    rng = np.random.default_rng([seed, int(context.content_hash(), 16)])
+    # The stream ignores the penetration: the same scenario and seed give the same arrivals, routes and
+    # vehicles at every penetration (common random numbers), and the AVs at a lower penetration are a
+    # subset of those at a higher one (is_av = u < p on the same u), so a method is compared with the
+    # all-human baseline on exactly the same traffic.
+    rng = np.random.default_rng([seed, int(context.replace(penetration=0.0).content_hash(), 16)])
     routes: list[str] = []
     arrivals: list[tuple[float, str, str, int]] = []  # (depart, route id, vehicle id stem, lane)
     for approach in context.approaches:

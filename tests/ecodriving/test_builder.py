@@ -221,6 +221,24 @@ def test_routes_deterministic_from_seed(tmp_path, tiny_context_factory):
     assert a.vtypes == b.vtypes == c.vtypes  # vehicle types depend on the context only
 
 
+def test_same_traffic_at_every_penetration(tmp_path, tiny_context_factory):
+    # Methods are compared with the all-human baseline on the same scenario and seed: same vehicles.
+    import re
+
+    context = tiny_context_factory("crn", penetration=0.0)
+    runs = {
+        p: build_scenario(context.replace(penetration=p), seed=3, horizon=600.0, cache_dir=tmp_path)
+        for p in (0.0, 0.3, 1.0)
+    }
+    pattern = re.compile(r'<vehicle id="([^"]+)" type="([^"]+)" route="([^"]+)" depart="([^"]+)"')
+    vehicles = {p: pattern.findall(b.route_file.read_text()) for p, b in runs.items()}
+    assert len(vehicles[0.0]) > 20
+    strip = {p: [(v, r, d) for v, _, r, d in rows] for p, rows in vehicles.items()}
+    assert strip[0.0] == strip[0.3] == strip[1.0]
+    avs = {p: {v for v, t, _, _ in rows if t.startswith("av")} for p, rows in vehicles.items()}
+    assert not avs[0.0] and avs[0.3] <= avs[1.0] and len(avs[1.0]) == len(vehicles[1.0])
+
+
 def test_poisson_rates_shares_and_penetration(tmp_path, tiny_context_factory):
     horizon = 20_000.0
     context = tiny_context_factory("rates", penetration=0.3)
