@@ -167,6 +167,8 @@ def run_tasks(
 
 
 def _run_ray(tasks: Sequence[EvalTask], address: str | None, bar: Any) -> list[dict[str, Any]]:
+    # No usage reporting to the outside world from a research cluster (and none is reachable here).
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     try:
         import ray
     except ImportError:
