@@ -264,6 +264,7 @@ def run_controller(
     cache_dir: str | os.PathLike | None = None,
     lane_change_guard: bool = True,
     in_subprocess: bool = False,
+    on_step: Callable[[Any], None] | None = None,
 ) -> EpisodeMetrics:
     """Run one sim episode with every AV driven by one controller, and return its metrics.
 
@@ -283,6 +284,8 @@ def run_controller(
     :param lane_change_guard: apply the lane-change guard
     :param in_subprocess: run in a fresh process (libsumo holds one simulation per process); the
         controller must then be picklable
+    :param on_step: called with the simulation after every step (e.g. a trajectory recorder); runs in the
+        process of the simulation
     :return: the episode's metrics
     """
     kwargs = {
@@ -296,6 +299,7 @@ def run_controller(
         "emission_model": emission_model,
         "cache_dir": cache_dir,
         "lane_change_guard": lane_change_guard,
+        "on_step": on_step,
     }
     if in_subprocess:
         import multiprocessing as mp
@@ -318,6 +322,7 @@ def _run_controller(
     emission_model: Any,
     cache_dir: str | os.PathLike | None,
     lane_change_guard: bool,
+    on_step: Callable[[Any], None] | None = None,
 ) -> EpisodeMetrics:
     from mrmel_sb3.ecodriving.simulation import SlotSimulation
 
@@ -342,6 +347,8 @@ def _run_controller(
         while True:
             actions = None if act is None else np.asarray(act(obs), dtype=np.float64).reshape(sim.n_slots, 1)
             obs, _, _, infos = sim.step(actions)
+            if on_step is not None:
+                on_step(sim)
             if "sim_episode" in infos[0]:
                 return infos[0]["sim_episode"]
     finally:

@@ -268,7 +268,47 @@ def time_space_cli(args: argparse.Namespace) -> Path:
 
     :param args: parsed CLI arguments
     """
-    raise NotImplementedError
+    from mrmel_sb3.experiments.evaluation import EvalTask, make_controller
+    from mrmel_sb3.experiments.plots import plot_time_space
+    from mrmel_sb3.experiments.timespace import record_time_space
+
+    if args.what in ("idm", "glosa"):
+        cfg = load_config(args.config) if args.config else ExperimentConfig(method=args.what, controller=args.what)
+        task_kwargs: dict[str, Any] = {"controller": "baseline" if args.what == "idm" else "glosa"}
+        label = "all human (IDM)" if args.what == "idm" else "GLOSA"
+    else:
+        model, cfg = _model_and_config(args.what, args.config)
+        task_kwargs = {
+            "controller": "model",
+            "model_path": str(model),
+            "experts": tuple(cfg.experts),
+            "gating": cfg.gating,
+        }
+        label = cfg.method
+    env_cfg = _env_with_source(cfg.env, args.profile, args.dataset)
+    _, test_set, city = factory.scenario_sets(env_cfg)
+    if not 0 <= args.scenario < len(test_set):
+        raise ValueError(f"--scenario={args.scenario} is out of range; the test split has {len(test_set)} scenarios")
+    if not 0.0 <= args.penetration <= 1.0:
+        raise ValueError(f"--penetration={args.penetration} is invalid; must be in [0, 1]")
+    context = test_set[args.scenario]
+    penetration = 0.0 if task_kwargs["controller"] == "baseline" else args.penetration
+    task = EvalTask(cfg.method, city, args.scenario, context.to_dict(), penetration, args.seed, args.horizon,
+                    env_cfg.warmup, **task_kwargs)  # fmt: skip
+    recorder, metrics = record_time_space(context.replace(penetration=penetration), make_controller(task),
+                                          seed=args.seed, horizon=args.horizon, warmup=env_cfg.warmup)  # fmt: skip
+    title = (f"{label}, {context.name}, approach {recorder.approach}, {penetration:.0%} AVs: "
+             f"CO2 {metrics.co2_per_vehicle:.1f} g/veh, {metrics.throughput} veh")  # fmt: skip
+    return plot_time_space(recorder.trajectories, recorder.signal, 0.0, args.out, title=title)
+
+
+def _env_with_source(env_cfg: Any, profile: str | None, dataset: str | None) -> Any:
+    """The env section with ``--profile`` / ``--dataset`` applied (validated)."""
+    if not (profile or dataset):
+        return env_cfg
+    env_cfg = replace(env_cfg, dataset=dataset, profile=None if dataset else profile)
+    env_cfg.validate("env")
+    return env_cfg
 
 
 def reproduce(args: argparse.Namespace) -> None:
