@@ -1,0 +1,280 @@
+"""The ``mrmel-sb3`` command line end to end on a tiny budget: train (and resume), evaluate, compare, plot,
+and its one-line errors on bad input.
+
+One tiny MRMEL run is trained once for the module (:func:`run`) and reused. Budget: one simulation of
+4 slots, rollouts of ``N_STEPS × SLOTS = 128`` steps, 100 s episodes, 2 held-out scenarios.
+"""
+
+from __future__ import annotations
+
+import atexit
+import csv
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import pytest
+
+from mrmel_sb3.cli import main
+
+pytest.importorskip("libsumo")
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "configs" / "mrmel.yaml"
+
+# Scenario builds go to a temporary cache for the session, never ~/.cache. Set at import (collection), so
+# that the forkserver the simulations' worker processes fork from, started later, inherits it.
+if "MRMEL_SB3_CACHE" not in os.environ:
+    _CACHE = tempfile.mkdtemp(prefix="mrmel-sb3-test-cache-")
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+    os.environ["MRMEL_SB3_CACHE"] = _CACHE
+
+N_STEPS, SLOTS, N_SIMS = 32, 4, 1
+ROLLOUT = N_STEPS * SLOTS * N_SIMS  # timesteps per PPO rollout
+BUDGET = 2 * ROLLOUT  # N: a whole number of rollouts, so PPO stops exactly there
+TINY = [
+    "env.horizon=100",
+    "env.n_train_scenarios=2",
+    "env.n_test_scenarios=2",
+    "env.penetration=[1.0]",
+    f"env.n_sims={N_SIMS}",
+    f"env.slots_per_sim={SLOTS}",
+    f"ppo.n_steps={N_STEPS}",
+    "ppo.batch_size=64",
+    "ppo.n_epochs=2",
+    "policy.net_arch=[16,16]",
+    f"train.total_timesteps={BUDGET}",
+    f"train.checkpoint_freq={BUDGET // 2}",
+    f"train.eval_freq={BUDGET}",
+]
+EXPERTS = ("glosa", "idm", "const_acc", "const_dec", "zero")
+ROW_COLUMNS = [
+    "method", "city", "penetration", "scenario", "scenario_index", "seed", "co2_per_vehicle", "throughput",
+    "travel_time", "stops_per_vehicle", "vehicles", "teleports", "collisions", "latitude", "longitude",
+]  # fmt: skip
+EVAL = ["--n-scenarios", "2", "--seeds", "0", "1", "--penetration", "0.5", "--penetration", "1.0", "--horizon", "100"]
+
+
+def sets(overrides: list[str]) -> list[str]:
+    return [arg for item in overrides for arg in ("--set", item)]
+
+
+def cli(*args: str) -> int:
+    return main([str(a) for a in args])
+
+
+def one_line_error(capsys: pytest.CaptureFixture[str], *args: str) -> str:
+    """Run the CLI expecting exit status 2 and a single ``mrmel-sb3: error: ...`` line on stderr."""
+    capsys.readouterr()
+    assert cli(*args) == 2
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("mrmel-sb3: error: "), err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+def read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
+    with path.open(newline="") as fh:
+        reader = csv.DictReader(fh)
+        return list(reader.fieldnames or []), list(reader)
+
+
+def scalars(log_dir: Path) -> dict[str, list[tuple[int, float]]]:
+    from mrmel_sb3.experiments.plots import read_scalars
+
+    return {tag: list(zip(s.tolist(), v.tolist())) for tag, (s, v) in read_scalars(log_dir).items()}
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny trained MRMEL run folder (trained once for the module)."""
+    out = tmp_path_factory.mktemp("cli") / "run"
+    assert cli("train", CONFIG, "--out", out, *sets(TINY), "--no-progress") == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def evaluations(run: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Evaluation CSVs of the baseline (idm), glosa and the trained run, on the run's held-out scenarios."""
+    folder = tmp_path_factory.mktemp("eval")
+    out = {}
+    for what in ("idm", "glosa", str(run)):
+        name = Path(what).name
+        path = folder / f"{name}.csv"
+        assert cli("evaluate", what, "--config", run / "config.yaml", *EVAL, "--workers", "2", "--out", path) == 0
+        out[name] = path
+    return out
+
+
+# train ---------------------------------------------------------------------------------------------
+def test_train_writes_model_checkpoints_and_tensorboard(run: Path) -> None:
+    from stable_baselines3 import PPO
+
+    assert (run / "model.zip").is_file() and (run / "config.yaml").is_file()
+    assert PPO.load(run / "model.zip", device="cpu").num_timesteps == BUDGET
+    latest = (run / "checkpoints" / "latest").read_text().strip()
+    assert (run / "checkpoints" / latest / "model.zip").is_file()
+    assert (run / "checkpoints" / latest / "vecnormalize.pkl").is_file()
+    assert len(list((run / "checkpoints").glob("step_*"))) >= 2  # every BUDGET/2 steps and at the end
+    tags = scalars(run / "tb")
+    for name in EXPERTS:
+        assert f"mrmel/expert_share/{name}" in tags
+    assert "eval/emission_benefit_pct" in tags and "eval/throughput_benefit_pct" in tags
+    assert [step for step, _ in tags["mrmel/expert_share/glosa"]] == [ROLLOUT, 2 * ROLLOUT]
+
+
+def test_resume_extends_the_run_and_continues_its_log(run: Path, tmp_path: Path) -> None:
+    from stable_baselines3 import PPO
+
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    total = 2 * BUDGET
+    assert cli("train", CONFIG, "--out", copy, *sets([*TINY, f"train.total_timesteps={total}"]),
+               "--resume", "--no-progress") == 0  # fmt: skip
+    # PPO collects whole rollouts: the budget rounds up to a multiple of n_steps × n_envs.
+    expected = -(-total // ROLLOUT) * ROLLOUT
+    assert PPO.load(copy / "model.zip", device="cpu").num_timesteps == expected
+    assert (copy / "checkpoints" / "latest").read_text().strip() == f"step_{expected:012d}"
+    # The same TensorBoard run folder, its steps continuing after the first run's (not restarting at 0).
+    assert sorted(p.name for p in (copy / "tb").iterdir()) == ["mrmel_1"]
+    assert len(list((copy / "tb" / "mrmel_1").glob("events.out.tfevents.*"))) == 2
+    steps = [step for step, _ in scalars(copy / "tb")["mrmel/expert_share/glosa"]]
+    assert steps == list(range(ROLLOUT, expected + 1, ROLLOUT))
+
+
+def test_resume_without_a_run_is_an_error(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    line = one_line_error(capsys, "train", CONFIG, "--out", tmp_path / "nothing", *sets(TINY), "--resume")
+    assert "nothing to resume" in line
+    assert not (tmp_path / "nothing" / "checkpoints").exists()
+
+
+def test_existing_run_without_resume_is_an_error(capsys: pytest.CaptureFixture[str], run: Path) -> None:
+    before = (run / "config.yaml").read_text()
+    line = one_line_error(capsys, "train", CONFIG, "--out", run, *sets(TINY))
+    assert "already holds a run" in line and "--resume" in line
+    assert (run / "config.yaml").read_text() == before
+
+
+# evaluate ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("name", "method", "penetrations"),
+    [("idm", "idm", {0.0}), ("glosa", "glosa", {0.5, 1.0}), ("run", "mrmel", {0.5, 1.0})],
+)
+def test_evaluate_writes_one_row_per_episode(
+    evaluations: dict[str, Path], name: str, method: str, penetrations: set[float]
+) -> None:
+    columns, rows = read_csv(evaluations[name])
+    assert columns == ROW_COLUMNS
+    # scenarios × penetrations × seeds; the baseline (everyone human) once per scenario × seed
+    assert len(rows) == 2 * len(penetrations) * 2
+    assert {r["method"] for r in rows} == {method}
+    assert {float(r["penetration"]) for r in rows} == penetrations
+    assert {int(r["seed"]) for r in rows} == {0, 1}
+    assert {int(r["scenario_index"]) for r in rows} == {0, 1}
+    assert len({(r["scenario"], r["seed"], r["penetration"]) for r in rows}) == len(rows)
+
+
+def test_evaluations_share_the_held_out_scenarios(evaluations: dict[str, Path]) -> None:
+    scenarios = [{r["scenario"] for r in read_csv(path)[1]} for path in evaluations.values()]
+    assert scenarios[0] == scenarios[1] == scenarios[2]
+
+
+# compare and plot ----------------------------------------------------------------------------------
+def test_compare_writes_the_table(evaluations: dict[str, Path], tmp_path: Path) -> None:
+    out = tmp_path / "table"
+    assert cli("compare", *evaluations.values(), "--out", out) == 0
+    _, rows = read_csv(out / "table.csv")
+    assert sorted((r["method"], float(r["penetration"])) for r in rows) == [
+        ("glosa", 0.5), ("glosa", 1.0), ("mrmel", 0.5), ("mrmel", 1.0),
+    ]  # fmt: skip
+    assert all(int(r["n_scenarios"]) == 2 and int(r["n_seeds"]) == 2 for r in rows)
+    md = (out / "table.md").read_text().strip().splitlines()
+    assert len(md) == 2 + 2  # header, separator, one row per method
+    assert md[2].startswith("| glosa |") and md[3].startswith("| mrmel |")
+
+
+def test_plot_usage(run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "usage.png"
+    assert cli("plot", "usage", run / "tb", "--out", out) == 0
+    assert out.read_bytes().startswith(b"\x89PNG") and out.stat().st_size > 1000
+
+
+def test_plot_benefits(evaluations: dict[str, Path], tmp_path: Path) -> None:
+    out = tmp_path / "benefits.png"
+    assert cli("plot", "benefits", evaluations["run"], evaluations["idm"], "--method", "mrmel", "--out", out) == 0
+    assert out.read_bytes().startswith(b"\x89PNG") and out.stat().st_size > 1000
+
+
+# the console entry ---------------------------------------------------------------------------------
+def test_module_entry_point_exit_status(evaluations: dict[str, Path], tmp_path: Path) -> None:
+    ok = subprocess.run([sys.executable, "-m", "mrmel_sb3.cli", "compare", *map(str, evaluations.values()),
+                         "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert ok.returncode == 0, ok.stderr
+    assert (tmp_path / "table.md").is_file() and "wrote" in ok.stdout
+    bad = subprocess.run([sys.executable, "-m", "mrmel_sb3.cli", "train", str(CONFIG), "--set", "ppo.bogus=1"],
+                         capture_output=True, text=True, timeout=120, cwd=tmp_path)  # fmt: skip
+    assert bad.returncode == 2
+    assert bad.stderr.strip().splitlines() == [bad.stderr.strip()]
+    assert bad.stderr.startswith("mrmel-sb3: error: ppo.bogus is an unknown key")
+
+
+@pytest.mark.skipif(shutil.which("mrmel-sb3") is None, reason="console script not installed")
+def test_console_script_exit_status(tmp_path: Path) -> None:
+    done = subprocess.run(["mrmel-sb3", "evaluate", "idm", "--n-scenarios", "-1", "--out", str(tmp_path / "x.csv")],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert done.returncode == 2
+    assert done.stderr.startswith("mrmel-sb3: error: --n-scenarios=-1 is invalid")
+
+
+# bad input -----------------------------------------------------------------------------------------
+def test_unknown_key_in_set_names_its_path(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    line = one_line_error(capsys, "train", CONFIG, "--out", tmp_path / "r", "--set", "env.reward.w_bogus=1")
+    assert "env.reward.w_bogus is an unknown key" in line
+    assert not (tmp_path / "r").exists()
+
+
+def test_unknown_key_in_config_file_names_its_path(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    config = tmp_path / "bad.yaml"
+    config.write_text(CONFIG.read_text().replace("  n_sims: 2", "  n_simz: 2"))
+    line = one_line_error(capsys, "train", config, "--out", tmp_path / "r")
+    assert "env.n_simz is an unknown key" in line
+
+
+def test_bad_value_names_its_path(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    line = one_line_error(capsys, "train", CONFIG, "--out", tmp_path / "r", "--set", "ppo.learning_rate=-1")
+    assert "ppo.learning_rate=-1.0 is invalid" in line
+
+
+def test_nonexistent_config(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    line = one_line_error(capsys, "train", tmp_path / "missing.yaml", "--out", tmp_path / "r")
+    assert "missing.yaml" in line and "does not exist" in line
+
+
+@pytest.mark.parametrize("item", ["novalue", "=1", "ppo..n_steps=1"])
+def test_bad_set_syntax(capsys: pytest.CaptureFixture[str], tmp_path: Path, item: str) -> None:
+    line = one_line_error(capsys, "train", CONFIG, "--out", tmp_path / "r", "--set", item)
+    assert f"--set {item!r} is invalid" in line
+
+
+@pytest.mark.parametrize(("args", "match"), [
+    (["--n-scenarios", "-1"], "--n-scenarios=-1 is invalid"),
+    (["--n-scenarios", "0"], "--n-scenarios=0 is invalid"),
+    (["--penetration", "1.5"], "--penetration=1.5 is invalid"),
+    (["--penetration", "-0.1"], "--penetration=-0.1 is invalid"),
+])  # fmt: skip
+def test_bad_evaluate_arguments(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, args: list[str], match: str
+) -> None:
+    line = one_line_error(capsys, "evaluate", "idm", *args, "--out", tmp_path / "x.csv")
+    assert match in line
+    assert not (tmp_path / "x.csv").exists()
+
+
+def test_evaluate_unknown_target(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    line = one_line_error(capsys, "evaluate", tmp_path / "no-run", "--out", tmp_path / "x.csv")
+    assert "neither a run folder" in line
