@@ -446,7 +446,14 @@ class SlotSimulation:
         self.sumo_leader = bool(sumo_leader)
         self.finished = False
         self._idm = IDMExpert(self.layout)
-        self._rng = np.random.default_rng([self.seed, self.sim_index])
+        self._rng = np.random.default_rng([self.seed, self.sim_index])  # fleet-reward draws
+        # scenario and episode-seed draws: their own stream, so the scenario sequence does not depend on how
+        # many steps were taken (a resumed run continues it, see get_state)
+        self._sampler_rng = np.random.default_rng([self.seed, self.sim_index, 1])
+        self.excluded_scenarios: set[Any] = set()  # keys (see _draw_scenario) never drawn again
+        self.scenario_key: Any = None
+        self.scenario_name: str | None = None
+        self._starting = False  # inside _start_episode: an exception there is a scenario load failure
         self._sumo: Any = None
         self._started = False
         self._episode = 0
@@ -465,12 +472,45 @@ class SlotSimulation:
             )
 
     def _draw_scenario(self) -> Any:
-        if self._fixed_scenario is not None:
-            return self._fixed_scenario
+        """Draw the next scenario (skipping :attr:`excluded_scenarios`); sets ``scenario_key``/``scenario_name``.
+
+        The key of a scenario is its index in ``scenarios`` when they are a sequence, else its name.
+        """
+        item = self._fixed_scenario
+        if item is not None:
+            key = ("fixed", getattr(getattr(item, "context", item), "name", "?"))
+        else:
+            s, rng = self.scenarios, self._sampler_rng
+            for _ in range(10_000):  # rejection of excluded scenarios (keeps a custom sampler's weights)
+                if hasattr(s, "sample"):
+                    item = s.sample(rng)
+                    key = self._key_of(item)
+                else:
+                    key = int(rng.integers(len(s)))
+                    item = s[key]
+                if key not in self.excluded_scenarios:
+                    break
+            else:
+                left = [i for i in range(len(s)) if i not in self.excluded_scenarios] if isinstance(s, Sequence) else []
+                if not left:
+                    raise ValueError(f"SlotSimulation: every scenario is excluded ({len(self.excluded_scenarios)})")
+                key = left[int(rng.integers(len(left)))]
+                item = s[key]
+        self.scenario_key = key
+        self.scenario_name = str(getattr(getattr(item, "context", item), "name", "?"))
+        return item
+
+    def _key_of(self, item: Any) -> Any:
         s = self.scenarios
-        if hasattr(s, "sample"):
-            return s.sample(self._rng)
-        return s[int(self._rng.integers(len(s)))]
+        if isinstance(s, Sequence):
+            source, index = self.__dict__.get("_index_by_id", (None, None))
+            if source is not s:
+                index = {id(c): i for i, c in enumerate(s)}
+                self._index_by_id = (s, index)
+            key = index.get(id(item))
+            if key is not None:
+                return key
+        return str(getattr(getattr(item, "context", item), "name", "?"))
 
     def _build(self, item: Any, seed: int) -> Any:
         if hasattr(item, "net_file") and hasattr(item, "route_file"):
@@ -502,14 +542,18 @@ class SlotSimulation:
         if seed is not None:
             self.seed = int(seed)
             self._rng = np.random.default_rng([self.seed, self.sim_index])
+            self._sampler_rng = np.random.default_rng([self.seed, self.sim_index, 1])
         self._start_episode(episode_seed)
         return self._obs.copy()
 
     def _start_episode(self, episode_seed: int | None = None) -> None:
         self.finished = False
+        self._starting = True
+        item = self._draw_scenario()
         if episode_seed is None:
-            episode_seed = int(self._rng.integers(0, 2**31 - 1))
-        self.built = self._build(self._draw_scenario(), episode_seed)
+            episode_seed = int(self._sampler_rng.integers(0, 2**31 - 1))
+        self.episode_seed = episode_seed
+        self.built = self._build(item, episode_seed)
         self.context = self.built.context
         self.episode_seed = episode_seed
         self._launch(episode_seed)
@@ -521,6 +565,7 @@ class SlotSimulation:
         self._warm = False
         self._assign_free_slots()
         self._read_slots()
+        self._starting = False
 
     def _sumo_cmd(self, seed: int) -> list[str]:
         binary = "sumo-gui" if self.gui else "sumo"
@@ -1178,6 +1223,49 @@ class SlotSimulation:
 
     def __repr__(self) -> str:
         return f"SlotSimulation(n_slots={self.n_slots}, horizon={self.horizon:g}, seed={self.seed}, sim_index={self.sim_index})"
+
+    # -- sampler state (resume) and fault recovery ----------------------------------------------------------
+    def get_state(self) -> dict[str, Any]:
+        """Picklable sampler state: RNG states, episode counter, excluded scenarios, current scenario.
+
+        The SUMO state of the running episode is not part of it: :meth:`set_state` followed by
+        :meth:`reset` starts the *next* scenario of the sequence in a fresh SUMO episode.
+        """
+        return {
+            "seed": self.seed,
+            "sim_index": self.sim_index,
+            "sampler_rng": self._sampler_rng.bit_generator.state,
+            "reward_rng": self._rng.bit_generator.state,
+            "episode": self._episode,
+            "excluded_scenarios": sorted(self.excluded_scenarios, key=repr),
+            "scenario_key": self.scenario_key,
+            "scenario_name": self.scenario_name,
+            "episode_seed": getattr(self, "episode_seed", None),
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore a :meth:`get_state` state (the next episode draws the next scenario of the sequence).
+
+        :param state: the state
+        """
+        self.seed = int(state["seed"])
+        self._sampler_rng = np.random.default_rng([self.seed, self.sim_index, 1])
+        self._sampler_rng.bit_generator.state = state["sampler_rng"]
+        self._rng = np.random.default_rng([self.seed, self.sim_index])
+        self._rng.bit_generator.state = state["reward_rng"]
+        self._episode = int(state["episode"])
+        self.excluded_scenarios = set(state["excluded_scenarios"])
+        self.scenario_key = state.get("scenario_key")
+        self.scenario_name = state.get("scenario_name")
+
+    def restart_episode(self) -> np.ndarray:
+        """After a SUMO failure: close SUMO and start the next scenario in a fresh SUMO instance.
+
+        :return: slot observations of the new episode
+        """
+        self.close()
+        self._start_episode()
+        return self._obs.copy()
 
 
 DESTINATION_NAMES = DESTINATIONS
