@@ -22,7 +22,7 @@ env:
 policy:
   net_arch: [256, 256, 256, 256]   # actor and critic (the paper)
   activation: tanh
-  log_std_init: 0.0
+  log_std_init: -1.0           # initial residual std exp(-1) = 0.37 m/s²: start near the nominal (our choice)
   residual_entropy_weight: 1.0
   expert_entropy_weight: 1.0
 ppo:

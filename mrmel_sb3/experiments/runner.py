@@ -311,12 +311,128 @@ def _env_with_source(env_cfg: Any, profile: str | None, dataset: str | None) -> 
     return env_cfg
 
 
+#: Overrides of every method's config for the one-command reproduction (about 60 minutes on 2 cores).
+REPRODUCE_SETTINGS: tuple[str, ...] = (
+    "env.horizon=400",
+    "env.n_train_scenarios=32",
+    "env.n_test_scenarios=8",
+    "env.n_sims=2",
+    "env.slots_per_sim=32",
+    "train.eval_freq=0",
+    "train.checkpoint_freq=20000",
+    "evaluate.seeds=[0, 1, 2]",
+    "evaluate.penetration=[0.3, 1.0]",
+)
+REPRODUCE_BUDGET = 60_000
+#: Table order (the paper's).
+METHOD_ORDER = ("glosa", "multitask", "mrtl", "rrl_idm", "rrl_const_acc", "rrl_const_dec", "mrmel", "mrmel_soft")
+
+
+def default_configs_dir() -> Path:
+    """The packaged ``configs`` folder (one YAML per method)."""
+    return Path(__file__).resolve().parents[1] / "configs"
+
+
+def _evaluate_method(cfg: ExperimentConfig, run_dir: Path | None, out_csv: Path, workers: int) -> Path:
+    """Evaluate one method on its config's held-out scenarios (the baseline for ``idm``)."""
+    _, test_set, city = factory.scenario_sets(cfg.env)
+    common = dict(city=city, penetrations=cfg.evaluate.penetration, seeds=cfg.evaluate.seeds, horizon=cfg.env.horizon,
+                  warmup=cfg.env.warmup)  # fmt: skip
+    if cfg.trains:
+        assert run_dir is not None
+        tasks = make_tasks(test_set, method=cfg.method, controller="model", model_path=str(RunPaths(run_dir).model),
+                           experts=cfg.experts, gating=cfg.gating, **common)  # fmt: skip
+    else:
+        controller = "baseline" if cfg.controller == "idm" else str(cfg.controller)
+        tasks = make_tasks(test_set, method=cfg.method, controller=controller, **common)
+    return write_rows(run_tasks(tasks, workers=workers), out_csv)
+
+
 def reproduce(args: argparse.Namespace) -> None:
     """``mrmel-sb3 reproduce``: train every method, evaluate, tabulate and plot into ``results/``.
 
+    Interrupted reproductions resume: finished trainings and evaluations are kept, an unfinished
+    training continues from its last checkpoint.
+
     :param args: parsed CLI arguments
     """
-    raise NotImplementedError
+    from mrmel_sb3.experiments.compare import compare, read_rows, write_table
+    from mrmel_sb3.experiments.plots import per_scenario_benefits, plot_benefit_distribution, plot_expert_usage
+
+    configs_dir = Path(args.configs) if args.configs else default_configs_dir()
+    budget = args.budget if args.budget is not None else REPRODUCE_BUDGET
+    if budget < 1:
+        raise ValueError(f"--budget={budget} is invalid; must be >= 1 timestep")
+    methods = list(args.methods) if args.methods else ["idm", *METHOD_ORDER]
+    if "idm" not in methods:
+        methods.insert(0, "idm")  # the baseline every benefit is relative to
+    overrides = [*REPRODUCE_SETTINGS, f"train.total_timesteps={budget}", *args.overrides]
+    configs = {}
+    for method in methods:
+        path = configs_dir / f"{method}.yaml"
+        if not path.is_file():
+            raise ValueError(
+                f"--methods: no config {str(path)!r}; allowed: {sorted(p.stem for p in configs_dir.glob('*.yaml'))}"
+            )
+        configs[method] = load_config(path, overrides)
+    out, runs = Path(args.out), Path(args.runs)
+    started = time.time()
+    print(f"reproduce: {len(methods)} methods, budget {budget} timesteps each, settings: {' '.join(overrides)}")
+    for method, cfg in configs.items():
+        if cfg.trains:
+            run_dir = runs / method
+            done = run_dir / "done.json"
+            if done.is_file() and json.loads(done.read_text())["num_timesteps"] >= budget:
+                print(f"[{method}] trained already ({run_dir})")
+            else:
+                print(f"[{method}] training ({budget} timesteps)")
+                train(cfg, run_dir, resume=latest_checkpoint(RunPaths(run_dir).checkpoints) is not None)
+    workers = max(cfg.env.n_sims for cfg in configs.values())
+    csvs = []
+    for method, cfg in configs.items():
+        csv_path = out / "eval" / f"{method}.csv"
+        if not csv_path.is_file():
+            print(f"[{method}] evaluating on held-out scenarios")
+            _evaluate_method(cfg, runs / method if cfg.trains else None, csv_path, workers)
+        csvs.append(csv_path)
+    rows = read_rows(csvs)
+    results = compare(rows)
+    _, md_path = write_table(results, out)
+    figures = []
+    if "mrmel" in configs:
+        figures.append(plot_expert_usage(RunPaths(runs / "mrmel").tensorboard, out / "expert_usage_mrmel.png",
+                                         title="MRMEL: use of each nominal policy during training"))  # fmt: skip
+        full = [r for r in rows if r["method"] == "idm" or float(r["penetration"]) == 1.0]
+        figures.append(plot_benefit_distribution(per_scenario_benefits(full, "mrmel"), out / "benefits_mrmel_100.png",
+                                                 title="MRMEL at 100% AVs: emission benefit per scenario"))  # fmt: skip
+        ns = argparse.Namespace(what=str(runs / "mrmel"), config=None, profile=None, dataset=None, scenario=0,
+                                penetration=1.0, seed=0, horizon=configs["mrmel"].env.horizon,
+                                out=str(out / "time_space_mrmel.png"))  # fmt: skip
+        figures.append(time_space_cli(ns))
+        ns.what, ns.config, ns.out = "idm", None, str(out / "time_space_idm.png")
+        figures.append(time_space_cli(ns))
+    minutes = (time.time() - started) / 60
+    stamp = time.strftime("%Y-%m-%d")
+    seeds = configs["idm"].evaluate.seeds
+    summary = [
+        f"# Reproduction ({stamp})",
+        "",
+        f"Budget: {budget} training timesteps per method; held-out scenarios: {configs['idm'].env.n_test_scenarios} "
+        f"of profile {configs['idm'].env.profile}; seeds {seeds}; horizon {configs['idm'].env.horizon:g} s; "
+        f"wall time {minutes:.1f} min (this invocation).",
+        "",
+        f"Settings: `{' '.join(overrides)}`",
+        "",
+        "Benefits in % relative to the all-human IDM baseline (IntersectionZoo's aggregate ratio of sums, ",
+        "throughput rule applied), ± 95 % CI over seeds.",
+        "",
+        md_path.read_text(),
+        *[f"![{p.stem}]({p.name})" for p in figures],
+        "",
+    ]
+    (out / "README.md").write_text("\n".join(summary))
+    print(md_path.read_text())
+    print(f"wrote {out / 'README.md'}, {md_path} and {len(figures)} figures in {minutes:.1f} min")
 
 
 def quickstart(timesteps: int | None, out: Path) -> None:
@@ -325,4 +441,26 @@ def quickstart(timesteps: int | None, out: Path) -> None:
     :param timesteps: training budget (default: the quick-start config's)
     :param out: run folder
     """
-    raise NotImplementedError
+    from mrmel_sb3.experiments.compare import compare, read_rows, table
+
+    overrides = [f"train.total_timesteps={timesteps}"] if timesteps is not None else []
+    cfg = load_config(default_configs_dir() / "quickstart.yaml", overrides)
+    print(f"quickstart: MRMEL (pool of five: {', '.join(cfg.experts)}) on {cfg.env.n_train_scenarios} "
+          f"{cfg.env.profile} scenarios, {cfg.train.total_timesteps} timesteps; config {default_configs_dir() / 'quickstart.yaml'}")  # fmt: skip
+    run_dir = out / "run"
+    done = run_dir / "done.json"
+    if not (done.is_file() and json.loads(done.read_text())["num_timesteps"] >= cfg.train.total_timesteps):
+        train(cfg, run_dir, resume=latest_checkpoint(RunPaths(run_dir).checkpoints) is not None)
+    print(f"evaluating on {cfg.env.n_test_scenarios} held-out scenarios against the all-human baseline ...")
+    base = load_config(default_configs_dir() / "idm.yaml", [f"env.{k}={v}" for k, v in (
+        ("n_train_scenarios", cfg.env.n_train_scenarios), ("n_test_scenarios", cfg.env.n_test_scenarios),
+        ("horizon", cfg.env.horizon), ("scenario_seed", cfg.env.scenario_seed))] + [
+        f"evaluate.seeds={cfg.evaluate.seeds}", f"evaluate.penetration={cfg.evaluate.penetration}"])  # fmt: skip
+    csvs = [_evaluate_method(base, None, out / "eval_idm.csv", cfg.env.n_sims),
+            _evaluate_method(cfg, run_dir, out / "eval_mrmel.csv", cfg.env.n_sims)]  # fmt: skip
+    results = compare(read_rows(csvs))
+    header, body = table(results)
+    print("\nMRMEL vs all-human driving (positive = better; % of the baseline):")
+    for name, cell in zip(header[1:], body[0][1:]):
+        print(f"  {name:40s} {cell}")
+    print(f"\nTensorBoard: tensorboard --logdir {RunPaths(run_dir).tensorboard}\nCSV: {csvs[1]}")

@@ -1,0 +1,50 @@
+# Quick start: MRMEL (pool of five, hard gating) on a small budget that finishes in a few minutes on 2 cores.
+method: mrmel
+controller: null
+experts: [glosa, idm, const_acc, const_dec, zero]
+gating: hard
+env:
+  profile: salt-lake-city      # built-in scenario profile (or set profile: null and dataset: <IntersectionZoo city folder>)
+  dataset: null
+  n_train_scenarios: 16        # scenarios sampled for training
+  n_test_scenarios: 4          # held-out scenarios (disjoint) for evaluation
+  scenario_seed: 0
+  penetration: [0.3, 1.0]      # AV penetration rates; one is drawn per episode (penetration is a context feature)
+  horizon: 300.0               # s, including warm-up (IntersectionZoo)
+  warmup: 25.0                 # s without control, excluded from metrics
+  n_sims: 2                    # SUMO simulations in worker processes (one per core)
+  slots_per_sim: 32            # AV slots per simulation
+  reward:                      # r = v - w_emission*e - w_stop*s - w_accel*|a| (the paper)
+    w_emission: 30.0
+    w_stop: 15.0
+    w_accel: 10.0
+    p_shared: 0.2              # probability per step that all AVs get the fleet reward
+policy:
+  net_arch: [256, 256, 256, 256]   # actor and critic (the paper)
+  activation: tanh
+  log_std_init: -1.0           # initial residual std exp(-1) = 0.37 m/s²: start near the nominal (our choice)
+  residual_entropy_weight: 1.0
+  expert_entropy_weight: 1.0
+ppo:
+  learning_rate: 1.0e-4        # the paper
+  n_steps: 128                 # per slot; rollout = n_steps * n_sims * slots_per_sim
+  batch_size: 1024
+  n_epochs: 10
+  gamma: 0.99
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.0
+  vf_coef: 0.5
+  max_grad_norm: 0.5
+  normalize_reward: true       # VecNormalize(norm_obs=False, norm_reward=True): the env normalises observations
+train:
+  total_timesteps: 32768       # slot-steps (AV decisions)
+  seed: 0
+  checkpoint_freq: 8192
+  eval_freq: 0                 # 0 disables periodic evaluation on held-out scenarios
+  eval_episodes: 1
+  output_dir: runs/quickstart
+evaluate:
+  seeds: [0]
+  episodes: 1
+  penetration: [0.3, 1.0]
