@@ -37,7 +37,6 @@ from mrmel_sb3 import (
     MRMELVecEnv,
 )
 from mrmel_sb3.ecodriving.metrics import EpisodeMetrics, run_controller
-from mrmel_sb3.ecodriving.observation import ObservationLayout
 from mrmel_sb3.ecodriving.scenarios import ScenarioSet
 from mrmel_sb3.ecodriving.vec_env import EcoDrivingVecEnv
 from mrmel_sb3.experiments.compare import aggregate_benefit
@@ -70,7 +69,7 @@ def parse_args(description: str, argv: Sequence[str] | None, train: bool = True)
     p.add_argument("--n-test", type=int, default=2, help="held-out scenarios for the evaluation")
     p.add_argument("--eval-penetration", type=float, default=1.0, help="AV penetration of the evaluation episodes")
     if train:
-        p.add_argument("--timesteps", type=int, default=32768, help="training budget (AV decisions)")
+        p.add_argument("--timesteps", type=int, default=65536, help="training budget (AV decisions)")
         p.add_argument("--out", default="runs/examples", help="folder for TensorBoard logs and the model")
         p.add_argument("--paper", action="store_true", help="the paper's 4x256 networks and learning rate 1e-4")
         p.add_argument("--n-sims", type=int, default=2, help="SUMO simulations (worker processes)")
@@ -99,11 +98,13 @@ class Trained:
 
     :param model: the PPO model
     :param mixer: the :class:`~mrmel_sb3.ExpertMixer` it was trained with (experts, bounds, gating)
+    :param active_index: index of the slot's active flag in the observation
     :param seconds: training wall time
     """
 
     model: PPO
     mixer: Any
+    active_index: int
     seconds: float
 
 
@@ -152,7 +153,7 @@ def train(method: str, make_env: MakeEnv, args: argparse.Namespace) -> Trained:
         raw.close()
     print(f"trained {method} for {model.num_timesteps} steps in {seconds:.0f} s "
           f"(TensorBoard: tensorboard --logdir {Path(args.out) / 'tb'})")  # fmt: skip
-    return Trained(model, mixer, seconds)
+    return Trained(model, mixer, active, seconds)
 
 
 class UsageCounter:
@@ -230,8 +231,7 @@ def evaluate_trained(method: str, trained: Trained, args: argparse.Namespace) ->
     """
     # VecNormalize only normalised rewards, so the controller feeds the raw observation to the policy.
     controller = MRMELController(trained.model, trained.mixer, deterministic=True)
-    active = ObservationLayout().index("active")
-    return evaluate(method, UsageCounter(controller, active), args)
+    return evaluate(method, UsageCounter(controller, trained.active_index), args)
 
 
 def print_result(result: Result, args: argparse.Namespace) -> None:

@@ -128,7 +128,11 @@ def test_train_writes_model_checkpoints_and_tensorboard(run: Path) -> None:
     assert [step for step, _ in tags["mrmel/expert_share/glosa"]] == [ROLLOUT, 2 * ROLLOUT]
 
 
-def test_resume_extends_the_run_and_continues_its_log(run: Path, tmp_path: Path) -> None:
+def test_resume_extends_the_run_and_continues_its_log(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+
     from stable_baselines3 import PPO
 
     copy = tmp_path / "run"
@@ -138,7 +142,9 @@ def test_resume_extends_the_run_and_continues_its_log(run: Path, tmp_path: Path)
                "--resume", "--no-progress") == 0  # fmt: skip
     # PPO collects whole rollouts: the budget rounds up to a multiple of n_steps × n_envs.
     expected = -(-total // ROLLOUT) * ROLLOUT
+    assert f"resuming mrmel from step_{BUDGET:012d} at {BUDGET} timesteps" in capsys.readouterr().out
     assert PPO.load(copy / "model.zip", device="cpu").num_timesteps == expected
+    assert json.loads((copy / "done.json").read_text())["num_timesteps"] == expected
     assert (copy / "checkpoints" / "latest").read_text().strip() == f"step_{expected:012d}"
     # The same TensorBoard run folder, its steps continuing after the first run's (not restarting at 0).
     assert sorted(p.name for p in (copy / "tb").iterdir()) == ["mrmel_1"]
@@ -207,6 +213,14 @@ def test_plot_usage(run: Path, tmp_path: Path) -> None:
 def test_plot_benefits(evaluations: dict[str, Path], tmp_path: Path) -> None:
     out = tmp_path / "benefits.png"
     assert cli("plot", "benefits", evaluations["run"], evaluations["idm"], "--method", "mrmel", "--out", out) == 0
+    assert out.read_bytes().startswith(b"\x89PNG") and out.stat().st_size > 1000
+
+
+@pytest.mark.parametrize("what", ["run", "idm"])
+def test_plot_time_space(run: Path, tmp_path: Path, what: str) -> None:
+    out = tmp_path / "time_space.png"
+    target = run if what == "run" else what
+    assert cli("plot", "time-space", target, "--config", run / "config.yaml", "--horizon", "60", "--out", out) == 0
     assert out.read_bytes().startswith(b"\x89PNG") and out.stat().st_size > 1000
 
 
