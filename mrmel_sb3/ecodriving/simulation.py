@@ -15,7 +15,8 @@ Episode (one "sim episode" = one scenario run):
   are excluded from the metrics;
 - then every step: each AV in a slot gets ``setSpeed``-like control, a *near-instant slow-down*
   ``slowDown(v_target, 1 ms)`` with ``v_target = clip(v + a·dt, 0, lane speed limit)``: SUMO applies
-  it for the next step only, and its safe speed (leader, signal) stays in force (speed mode 31). The
+  it for the next step only, and its safe speed (leader, signal) stays in force (speed mode 25: safe
+  speed, right of way, red-light braking; no vType accel/decel caps). The
   lane-change guard of IntersectionZoo skips the action when SUMO is visibly slowing the car for a lane
   change (``|v_sumo − v_idm| ≥ 0.5`` and ``|v_sumo − v| ≥ 0.5``, with ``v_sumo`` SUMO's own speed
   without TraCI and ``v_idm`` the speed an IDM driver would have reached);
@@ -28,7 +29,7 @@ Episode (one "sim episode" = one scenario run):
 
 Action bounds: accelerations in ``[-3, 3]`` m/s² (:data:`ACTION_LOW`, :data:`ACTION_HIGH`), a
 comfortable envelope containing the paper's ±0.1 constant experts and IDM/GLOSA outputs; SUMO's own
-vType acceleration and deceleration limits (speed mode 31) may cut them further.
+vType limits do not cut them (speed mode 25); SUMO's safe speed may.
 
 State is read with libsumo subscriptions (speed, lane, lane position and SUMO's CO2 for every vehicle,
 plus SUMO's speed without TraCI for controlled AVs, for the guard). Neighbours are found in numpy from
@@ -70,6 +71,8 @@ GRIDLOCK_SPEED = 0.5
 SLOWDOWN_DURATION = 1e-3
 #: Lane-change guard threshold (m/s).
 GUARD_THRESHOLD = 0.5
+#: SUMO speed mode of controlled AVs: safe speed (1) + right of way (8) + brake hard at red (16).
+AV_SPEED_MODE = 25
 
 # libsumo / TraCI variable ids (traci.constants), fixed by the TraCI protocol
 VAR_SPEED = 0x40
@@ -634,6 +637,14 @@ class SlotSimulation:
         if self.lane_change_guard:
             self._av_vars.append(VAR_SPEED_WITHOUT_TRACI)
         self._av_params = {VAR_LEADER: FAR_GAP}
+        # libsumo: read state with per-vehicle getters of its C module instead of subscriptions (SUMO
+        # evaluates subscriptions inside simulationStep and libsumo builds a dict per vehicle: measured
+        # ~1.6x the cost of the getters); TraCI (sumo-gui) keeps the subscriptions (one round trip)
+        self._native = getattr(sumo, "_libsumo", None)
+        self._alive_ids: list[str] = []  # vehicles in the network, sorted like SUMO's result maps
+        self._alive_rows = np.zeros(0, dtype=np.int64)
+        self._alive_dirty = False
+        self._fresh = np.zeros(self.n_slots, dtype=bool)  # slot got its vehicle after the last _read_all
         # per-vehicle rows (monotonic within an episode)
         self._row_of: dict[str, int] = {}
         self._ids: list[str] = []
@@ -752,7 +763,9 @@ class SlotSimulation:
         self._r_default_link[row] = route[2]
         self._r_prev_speed[row] = np.nan
         self.metrics_recorder.on_departed(row, self._time, warm=self._warm, is_av=bool(self._r_is_av[row]))
-        sumo.vehicle.subscribe(vid, self._base_vars)
+        if self._native is None:
+            sumo.vehicle.subscribe(vid, self._base_vars)
+        self._alive_dirty = True
         if self._r_is_av[row]:  # during the warm-up it waits for the end of the warm-up
             self._pending_avs.append(row)
         self._route_of_row[row] = route
@@ -776,7 +789,14 @@ class SlotSimulation:
                 self._slot_return[slot] = 0.0
                 self._slot_len[slot] = 0
                 self._pred_idm[slot] = np.nan
-                self._sumo.vehicle.subscribe(vid, self._av_vars, parameters=self._av_params)
+                if self._native is None:
+                    self._sumo.vehicle.subscribe(vid, self._av_vars, parameters=self._av_params)
+                self._fresh[slot] = True
+                # Keep SUMO's safe speed, right of way and red-light braking, but not the vType's accel /
+                # decel caps: the policy's [-3, 3] m/s² must be realisable, and a capped brake (1.67 m/s²
+                # for the nominal car) behind a stopped queue made controlled AVs rear-end (measured: 52
+                # collisions in 300 s of GLOSA at 100 %, 4 with this mode, as many as all-human traffic).
+                self._sumo.vehicle.setSpeedMode(vid, AV_SPEED_MODE)
                 self.metrics_recorder.n_av_controlled += 1
             else:
                 keep.append(row)
@@ -833,6 +853,7 @@ class SlotSimulation:
             if row is not None:
                 self._arrived_rows.append(row)
                 rec.on_arrived(row, self._time)
+                self._alive_dirty = True
         for vid in sumo.simulation.getDepartedIDList():
             self._on_departed(vid)
         if self._warm and self._time >= self.warmup - 1e-9:
@@ -841,22 +862,44 @@ class SlotSimulation:
 
     def _read_all(self) -> None:
         sumo = self._sumo
-        res = sumo.vehicle.getAllSubscriptionResults()
-        n = len(res)
-        vals = list(res.values())
-        rows = np.fromiter(map(self._row_of.__getitem__, res), dtype=np.int64, count=n)
-        speed = np.fromiter(map(_GET_SPEED, vals), dtype=np.float64, count=n)
-        lanes = np.fromiter(map(self.tables.lane_code.__getitem__, map(_GET_LANE, vals)), dtype=np.int64, count=n)
-        pos = np.fromiter(map(_GET_POS, vals), dtype=np.float64, count=n)
+        native = self._native
+        self._fresh[:] = False
+        sumo_co2 = None
+        if native is not None:
+            # the vehicles that departed and did not arrive, in SUMO's (sorted) order, rebuilt on changes only
+            if self._alive_dirty:
+                self._alive_ids = sorted(self._row_of)
+                self._alive_rows = np.fromiter(
+                    map(self._row_of.__getitem__, self._alive_ids), dtype=np.int64, count=len(self._alive_ids)
+                )
+                self._alive_dirty = False
+            ids = self._alive_ids
+            n = len(ids)
+            res = vals = None
+            rows = self._alive_rows
+            speed = np.fromiter(map(native.vehicle_getSpeed, ids), dtype=np.float64, count=n)
+            lanes = np.fromiter(
+                map(self.tables.lane_code.__getitem__, map(native.vehicle_getLaneID, ids)), dtype=np.int64, count=n
+            )
+            pos = np.fromiter(map(native.vehicle_getLanePosition, ids), dtype=np.float64, count=n)
+            if self.emission_model.uses_sumo_co2:
+                sumo_co2 = np.fromiter(map(native.vehicle_getCO2Emission, ids), dtype=np.float64, count=n)
+        else:
+            res = sumo.vehicle.getAllSubscriptionResults()
+            n = len(res)
+            vals = list(res.values())
+            rows = np.fromiter(map(self._row_of.__getitem__, res), dtype=np.int64, count=n)
+            speed = np.fromiter(map(_GET_SPEED, vals), dtype=np.float64, count=n)
+            lanes = np.fromiter(map(self.tables.lane_code.__getitem__, map(_GET_LANE, vals)), dtype=np.int64, count=n)
+            pos = np.fromiter(map(_GET_POS, vals), dtype=np.float64, count=n)
+            if self.emission_model.uses_sumo_co2:
+                sumo_co2 = np.fromiter(map(_GET_CO2, vals), dtype=np.float64, count=n)
         prev = self._r_prev_speed[rows]
         accel = (speed - prev) / self.step_length
         accel[np.isnan(prev)] = 0.0  # first step of a vehicle
         self._r_prev_speed[rows] = speed
         safe_lanes = np.maximum(lanes, 0)
         model = self.emission_model
-        sumo_co2 = None
-        if model.uses_sumo_co2:
-            sumo_co2 = np.fromiter(map(_GET_CO2, vals), dtype=np.float64, count=n)
         if type(model) is SumoEmissionModel:  # fast path of the default model (same result)
             emission = sumo_co2 * (self.step_length / 1000.0)
             emission[self._r_electric[rows]] = 0.0
