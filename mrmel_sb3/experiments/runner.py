@@ -220,7 +220,52 @@ def _model_and_config(what: str, config: str | None) -> tuple[Path, ExperimentCo
         raise ValueError(f"{str(model)!r} does not exist; train first (mrmel-sb3 train CONFIG)")
     if not cfg_path.is_file():
         raise ValueError(f"{str(cfg_path)!r} does not exist; pass --config with the model's training config")
-    return model, load_config(cfg_path)
+    cfg = load_config(cfg_path)
+    check_model_file(model, cfg, cfg_path)
+    return model, cfg
+
+
+def check_model_file(model: Path, cfg: ExperimentConfig, cfg_path: Path | None = None) -> None:
+    """Refuse, before any episode runs, a model file that the config's experts and gating cannot drive.
+
+    Reads only the zip's ``data`` entry (the pickled spaces), not the weights.
+
+    :param model: a saved model ``.zip``
+    :param cfg: the config the model is said to be trained with
+    :param cfg_path: where that config came from (for the message)
+    :raises ValueError: unreadable zip, no MRMEL action space, other experts or gating than the config's
+    """
+    import warnings
+    import zipfile
+
+    from stable_baselines3.common.save_util import json_to_data
+
+    from mrmel_sb3.spaces import MRMELActionSpace
+
+    allowed = "allowed: a model.zip saved by mrmel-sb3 train (PPO with MRMELPolicy)"
+    try:
+        with zipfile.ZipFile(model) as archive:
+            text = archive.read("data").decode()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # an undeserialisable space is reported below, in one line
+            data = json_to_data(text)
+    except Exception as err:  # a truncated or corrupt zip fails in many ways (BadZipFile, zlib, JSON, pickle)
+        reason = " ".join(str(err).split()) or type(err).__name__
+        raise ValueError(
+            f"model file {str(model)!r} is unreadable ({type(err).__name__}: {reason}); {allowed}"
+        ) from None
+    space = data.get("action_space")
+    if not isinstance(space, MRMELActionSpace):
+        raise ValueError(
+            f"model file {str(model)!r} has action space {space}, not an MRMELActionSpace "
+            f"(another version or a plain SB3 policy); {allowed}"
+        )
+    if tuple(space.expert_names) != tuple(cfg.experts) or space.gating != cfg.gating:
+        where = f"the config {str(cfg_path)!r}" if cfg_path is not None else "the config"
+        raise ValueError(
+            f"model file {str(model)!r} was trained with experts {list(space.expert_names)} ({space.gating} gating) "
+            f"but {where} has experts={list(cfg.experts)} ({cfg.gating}); pass --config with the model's training config"
+        )
 
 
 def evaluate_cli(args: argparse.Namespace) -> Path:
