@@ -167,14 +167,19 @@ def compare(rows: Sequence[Row], baseline: str = "idm") -> dict[tuple[str, str, 
     return out
 
 
+#: Row order of the paper's Table 1 (other methods follow, alphabetically).
+PAPER_ORDER = ("idm", "glosa", "multitask", "mrtl", "rrl_idm", "rrl_const_acc", "rrl_const_dec", "mrmel", "mrmel_soft")
+
+
 def table(results: dict[tuple[str, str, float], Benefit]) -> tuple[list[str], list[list[str]]]:
-    """Table 1 layout: rows = methods, columns = city × penetration × (Emis. ↑, Thr. ↑).
+    """Table 1 layout: rows = methods (the paper's order), columns = city × penetration × (Emis. ↑, Thr. ↑).
 
     :param results: output of :func:`compare`
     :return: header and rows of formatted cells (``"6.31 ± 0.40"``, percent)
     """
     columns = sorted({(city, pen) for _, city, pen in results})
-    methods = list(dict.fromkeys(m for m, _, _ in results))
+    rank = {m: i for i, m in enumerate(PAPER_ORDER)}
+    methods = sorted({m for m, _, _ in results}, key=lambda m: (rank.get(m, len(rank)), m))
     header = ["method"]
     for city, pen in columns:
         header += [f"{city} {pen * 100:g}% Emis. ↑", f"{city} {pen * 100:g}% Thr. ↑"]

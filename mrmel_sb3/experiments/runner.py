@@ -363,12 +363,14 @@ REPRODUCE_SETTINGS: tuple[str, ...] = (
     "env.n_test_scenarios=8",
     "env.n_sims=2",
     "env.slots_per_sim=32",
+    "ppo.n_steps=32",
+    "ppo.batch_size=512",
     "train.eval_freq=0",
     "train.checkpoint_freq=20000",
     "evaluate.seeds=[0, 1, 2]",
     "evaluate.penetration=[0.3, 1.0]",
 )
-REPRODUCE_BUDGET = 60_000
+REPRODUCE_BUDGET = 80_000
 #: Table order (the paper's).
 METHOD_ORDER = ("glosa", "multitask", "mrtl", "rrl_idm", "rrl_const_acc", "rrl_const_dec", "mrmel", "mrmel_soft")
 
