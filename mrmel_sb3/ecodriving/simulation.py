@@ -958,7 +958,6 @@ class SlotSimulation:
         lanes = cur["lanes"][idx]
         safe = np.maximum(lanes, 0)
         pos = cur["pos"][idx]
-        vals = cur["vals"]
         d = t.lane_offset[safe] - pos
         d = _clip(d, -2 * lay.distance_scale, 2 * lay.distance_scale)
         # signal
@@ -973,11 +972,22 @@ class SlotSimulation:
         t_switch = remaining + (t.same_rest[phase, link] if n_links else 0.0)
         t_green = np.where(cls == 0, 0.0, remaining + (t.green_rest[phase, link] if n_links else 0.0))
         # neighbours from all vehicles' lane positions (numpy); optionally SUMO's own leader
-        slot_vals = [vals[i] for i in idx.tolist()]
+        native = self._native
+        if native is None:
+            vals = cur["vals"]
+            slot_vals = [vals[i] for i in idx.tolist()]
+        else:
+            ids = self._ids
+            slot_ids = [ids[r] for r in slot_rows.tolist()]
         self._slot_exit_codes = self._r_exit_code[slot_rows]
         neigh = self._neighbours(idx, lanes, pos)
         if self.sumo_leader:
-            neigh["leader"] = self._sumo_leaders(slot_vals, slot_rows, idx_of_row, cur["speed"])
+            if native is None:
+                leader = self._subscribed_leaders(slot_vals, slot_rows)
+            else:
+                get_leader = self._sumo.vehicle.getLeader
+                leader = [get_leader(vid, FAR_GAP) or ("", -1.0) for vid in slot_ids]
+            neigh["leader"] = self._sumo_leaders(leader, slot_rows, idx_of_row, cur["speed"])
         base = obs[occ]
         base[:] = self._slot_static[occ]
         base[:, lay.index("speed")] = speed / lay.scale("speed")
@@ -995,10 +1005,21 @@ class SlotSimulation:
         self._slot_speed[occ] = speed
         self._slot_lane[occ] = lanes
         if self.lane_change_guard:
-            try:
-                self._sumo_speed[occ] = list(map(_GET_SPEED_WO, slot_vals))
-            except KeyError:
-                self._sumo_speed[occ] = [v.get(VAR_SPEED_WITHOUT_TRACI, math.nan) for v in slot_vals]
+            if native is not None:
+                # a slot assigned after the last state read has no value yet (as with a subscription)
+                fresh = self._fresh[occ]
+                if fresh.any():
+                    wo = np.full(len(occ), math.nan)
+                    keep = np.flatnonzero(~fresh)
+                    wo[keep] = list(map(native.vehicle_getSpeedWithoutTraCI, [slot_ids[i] for i in keep.tolist()]))
+                    self._sumo_speed[occ] = wo
+                else:
+                    self._sumo_speed[occ] = list(map(native.vehicle_getSpeedWithoutTraCI, slot_ids))
+            else:
+                try:
+                    self._sumo_speed[occ] = list(map(_GET_SPEED_WO, slot_vals))
+                except KeyError:
+                    self._sumo_speed[occ] = [v.get(VAR_SPEED_WITHOUT_TRACI, math.nan) for v in slot_vals]
 
     def _neighbours(self, idx: np.ndarray, lanes: np.ndarray, pos: np.ndarray) -> dict[str, tuple]:
         """Follower and side-lane leader/follower of the slot vehicles, from all vehicles' lane positions."""
@@ -1101,19 +1122,22 @@ class SlotSimulation:
         missing = ~np.isfinite(gap) | (gap >= FAR_GAP)
         return np.where(missing, FAR_GAP, np.maximum(gap, 0.0)), np.where(missing, 0.0, speed)
 
-    def _sumo_leaders(
-        self, slot_vals: list, slot_rows: np.ndarray, idx_of_row: np.ndarray, speeds: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """SUMO's leader (``VAR_LEADER`` subscription) of the slot vehicles: bumper gap and speed."""
+    def _subscribed_leaders(self, slot_vals: list, slot_rows: np.ndarray) -> list:
+        """SUMO's leader of the slot vehicles from their ``VAR_LEADER`` subscription (TraCI)."""
         try:
-            leader = list(map(_GET_LEADER, slot_vals))
+            return list(map(_GET_LEADER, slot_vals))
         except KeyError:  # a vehicle that got its slot this step has no leader result yet: ask once
             get_leader = self._sumo.vehicle.getLeader
             ids = self._ids
-            leader = [
+            return [
                 v.get(VAR_LEADER) or get_leader(ids[r], FAR_GAP) or ("", -1.0)
                 for v, r in zip(slot_vals, slot_rows.tolist())
             ]
+
+    def _sumo_leaders(
+        self, leader: list, slot_rows: np.ndarray, idx_of_row: np.ndarray, speeds: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """SUMO's leader ``(id, distance)`` of the slot vehicles -> bumper gap and speed."""
         if not leader:
             return np.zeros(0), np.zeros(0)
         lead_ids, lead_dist = zip(*leader)
