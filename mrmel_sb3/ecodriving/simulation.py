@@ -57,7 +57,7 @@ import numpy as np
 from mrmel_sb3.ecodriving.emissions import EmissionInputs, EmissionModel, SumoEmissionModel, make_emission_model
 from mrmel_sb3.ecodriving.experts import MAX_ACCEL, MIN_ACCEL, IDMExpert, _clip
 from mrmel_sb3.ecodriving.metrics import EpisodeMetrics, MetricsRecorder
-from mrmel_sb3.ecodriving.observation import DESTINATIONS, FAR_GAP, ObservationLayout
+from mrmel_sb3.ecodriving.observation import DESTINATIONS, FAR_GAP, NEIGHBOURS, ObservationLayout
 from mrmel_sb3.ecodriving.reward import RewardConfig, individual_reward, share_rewards
 
 #: Action bounds (m/s²).
@@ -988,41 +988,59 @@ class SlotSimulation:
                 get_leader = self._sumo.vehicle.getLeader
                 leader = [get_leader(vid, FAR_GAP) or ("", -1.0) for vid in slot_ids]
             neigh["leader"] = self._sumo_leaders(leader, slot_rows, idx_of_row, cur["speed"])
-        base = obs[occ]
-        base[:] = self._slot_static[occ]
-        base[:, lay.index("speed")] = speed / lay.scale("speed")
-        base[:, lay.index("stop_line_distance")] = d / lay.scale("stop_line_distance")
-        base[np.arange(len(occ)), lay.index("phase") + cls] = 1.0
-        base[:, lay.index("time_to_switch")] = t_switch / lay.scale("time_to_switch")
-        base[:, lay.index("time_to_green")] = t_green / lay.scale("time_to_green")
-        ec = np.where(lanes >= 0, t.lane_edge_class[safe], 2)
-        base[np.arange(len(occ)), lay.index("edge") + ec] = 1.0
-        base[:, lay.index("lane_index")] = t.lane_index[safe] / lay.scale("lane_index")
-        for name, (gap, sp) in neigh.items():
-            base[:, lay.index(f"{name}_speed")] = sp / lay.scale(f"{name}_speed")
-            base[:, lay.index(f"{name}_gap")] = gap / lay.scale(f"{name}_gap")
+        cols, scales, phase_col, edge_col = self._obs_columns()
+        m = len(occ)
+        # the dynamic fields in one (m, k) block divided by their scales (element-wise as field by field)
+        block = np.empty((m, len(cols)))
+        block[:, 0] = speed
+        block[:, 1] = d
+        block[:, 2] = t_switch
+        block[:, 3] = t_green
+        block[:, 4] = t.lane_index[safe]
+        for k, name in enumerate(NEIGHBOURS):
+            gap, sp = neigh[name]
+            block[:, 5 + 2 * k] = sp
+            block[:, 6 + 2 * k] = gap
+        base = self._slot_static[occ]
+        base[:, cols] = block / scales
+        rng = np.arange(m)
+        base[rng, phase_col + cls] = 1.0
+        base[rng, edge_col + np.where(lanes >= 0, t.lane_edge_class[safe], 2)] = 1.0
         obs[occ] = base
         self._slot_speed[occ] = speed
         self._slot_lane[occ] = lanes
         if self.lane_change_guard:
             if native is not None:
+                wo = np.fromiter(map(native.vehicle_getSpeedWithoutTraCI, slot_ids), dtype=np.float64, count=m)
                 # a slot assigned after the last state read has no value yet (as with a subscription)
-                fresh = self._fresh[occ]
-                if fresh.any():
-                    wo = np.full(len(occ), math.nan)
-                    keep = np.flatnonzero(~fresh)
-                    wo[keep] = list(map(native.vehicle_getSpeedWithoutTraCI, [slot_ids[i] for i in keep.tolist()]))
-                    self._sumo_speed[occ] = wo
-                else:
-                    self._sumo_speed[occ] = list(map(native.vehicle_getSpeedWithoutTraCI, slot_ids))
+                wo[self._fresh[occ]] = math.nan
+                self._sumo_speed[occ] = wo
             else:
                 try:
                     self._sumo_speed[occ] = list(map(_GET_SPEED_WO, slot_vals))
                 except KeyError:
                     self._sumo_speed[occ] = [v.get(VAR_SPEED_WITHOUT_TRACI, math.nan) for v in slot_vals]
 
+    def _obs_columns(self) -> tuple[np.ndarray, np.ndarray, int, int]:
+        """Columns and scales of the per-step fields (speed, distance, signal times, lane index, neighbours)."""
+        cached = self.__dict__.get("_obs_cols")
+        if cached is None or cached[0] is not self.layout:
+            lay = self.layout
+            names = ["speed", "stop_line_distance", "time_to_switch", "time_to_green", "lane_index"]
+            for n in NEIGHBOURS:
+                names += [f"{n}_speed", f"{n}_gap"]
+            cols = np.array([lay.index(n) for n in names], dtype=np.int64)
+            scales = np.array([lay.scale(n) for n in names], dtype=np.float64)
+            cached = (lay, (cols, scales, lay.index("phase"), lay.index("edge")))
+            self._obs_cols = cached
+        return cached[1]
+
     def _neighbours(self, idx: np.ndarray, lanes: np.ndarray, pos: np.ndarray) -> dict[str, tuple]:
-        """Follower and side-lane leader/follower of the slot vehicles, from all vehicles' lane positions."""
+        """Follower and side-lane leader/follower of the slot vehicles, from all vehicles' lane positions.
+
+        The own, left and right target lanes are searched in one batch (3 x the slots): the same
+        element-wise arithmetic as one search per lane, fewer numpy calls.
+        """
         cur = self._current
         all_lanes = cur["lanes"]
         all_pos = cur["pos"]
@@ -1036,46 +1054,40 @@ class SlotSimulation:
         s_key = s_lanes * key_scale + s_pos
         ego_len = self._r_length[all_rows[idx]]
         t = self.tables
-        out: dict[str, tuple] = {}
         m = len(idx)
-        targets = {
-            "": lanes,
-            "left_": np.where(lanes >= 0, t.lane_left[np.maximum(lanes, 0)], -1),
-            "right_": np.where(lanes >= 0, t.lane_right[np.maximum(lanes, 0)], -1),
+        n_sorted = len(s_key)
+        safe = np.maximum(lanes, 0)
+        valid = lanes >= 0
+        # target lanes: own, left, right (-1: none)
+        tl = np.concatenate([lanes, np.where(valid, t.lane_left[safe], -1), np.where(valid, t.lane_right[safe], -1)])
+        pos3 = np.concatenate([pos, pos, pos])
+        q = tl * key_scale + pos3
+        hi = s_key.searchsorted(q, side="right")
+        lo = s_key.searchsorted(q, side="left") - 1  # the vehicle just behind (on the own lane: behind the ego)
+        valid3 = tl >= 0
+        # followers of the three target lanes
+        lo_c = np.maximum(lo, 0)
+        fol_ok = valid3 & (lo >= 0) & (s_lanes[lo_c] == tl)
+        fi = order[lo_c]
+        fol_gap = _clip(
+            np.where(fol_ok, pos3 - np.concatenate([ego_len, ego_len, ego_len]) - all_pos[fi], FAR_GAP), 0.0, FAR_GAP
+        )
+        fol_sp = np.where(fol_ok, all_speed[fi], 0.0)
+        # leaders of the side lanes: the first vehicle strictly ahead
+        hs, ts, ps = hi[m:], tl[m:], pos3[m:]
+        hi_c = np.minimum(hs, n_sorted - 1)
+        lead_ok = valid3[m:] & (hs < n_sorted) & (s_lanes[hi_c] == ts)
+        li = order[hi_c]
+        lead_gap = _clip(np.where(lead_ok, all_pos[li] - length[li] - ps, FAR_GAP), 0.0, FAR_GAP)
+        lead_sp = np.where(lead_ok, all_speed[li], 0.0)
+        return {
+            "leader": self._leader(lanes, pos, hi[:m], order, s_lanes, s_key, all_pos, all_speed, length, key_scale),
+            "follower": (fol_gap[:m], fol_sp[:m]),
+            "left_leader": (lead_gap[:m], lead_sp[:m]),
+            "left_follower": (fol_gap[m : 2 * m], fol_sp[m : 2 * m]),
+            "right_leader": (lead_gap[m:], lead_sp[m:]),
+            "right_follower": (fol_gap[2 * m :], fol_sp[2 * m :]),
         }
-        for prefix, tl in targets.items():
-            q = tl * key_scale + pos
-            # leader: first vehicle strictly ahead on the target lane (skip the ego on its own lane)
-            hi = np.searchsorted(s_key, q, side="right")
-            lo = np.searchsorted(s_key, q, side="left") - 1
-            valid_lane = tl >= 0
-            if prefix != "":
-                hi_ok = valid_lane & (hi < len(s_key))
-                hi_c = np.minimum(hi, len(s_key) - 1)
-                lead_ok = hi_ok & (s_lanes[hi_c] == tl)
-                lo_c = np.maximum(lo, 0)
-                fol_ok = valid_lane & (lo >= 0) & (s_lanes[lo_c] == tl)
-                li, fi = order[hi_c], order[lo_c]
-                lead_gap = np.where(lead_ok, all_pos[li] - length[li] - pos, FAR_GAP)
-                lead_sp = np.where(lead_ok, all_speed[li], 0.0)
-                fol_gap = np.where(fol_ok, pos - ego_len - all_pos[fi], FAR_GAP)
-                fol_sp = np.where(fol_ok, all_speed[fi], 0.0)
-                out[prefix + "leader"] = (_clip(lead_gap, 0.0, FAR_GAP), lead_sp)
-                out[prefix + "follower"] = (_clip(fol_gap, 0.0, FAR_GAP), fol_sp)
-            else:
-                out["leader"] = self._leader(tl, pos, hi, order, s_lanes, s_key, all_pos, all_speed, length, key_scale)
-                # own lane follower: the vehicle just behind the ego in sorted order
-                ego_rank = np.searchsorted(s_key, q, side="left")
-                # ties (two vehicles at the same position) are rare; take the one before the ego's rank
-                f = ego_rank - 1
-                f_c = np.maximum(f, 0)
-                fol_ok = valid_lane & (f >= 0) & (s_lanes[f_c] == tl)
-                fi = order[f_c]
-                fol_gap = np.where(fol_ok, pos - ego_len - all_pos[fi], FAR_GAP)
-                fol_sp = np.where(fol_ok, all_speed[fi], 0.0)
-                out["follower"] = (_clip(fol_gap, 0.0, FAR_GAP), fol_sp)
-        del m
-        return out
 
     def _leader(
         self,
@@ -1168,11 +1180,10 @@ class SlotSimulation:
             self._pred_idm[occ] = v + self._idm.acceleration(self._obs[occ]) * self.step_length
         native = getattr(self._sumo, "_libsumo", None)  # skip libsumo's Python wrapper
         slow_down = getattr(native, "vehicle_slowDown", None) or self._sumo.vehicle.slowDown
-        ids = self._ids
-        rows = self._slot_row[occ]
-        for r, tv, ok in zip(rows.tolist(), target.tolist(), apply.tolist()):
-            if ok:
-                slow_down(ids[r], tv, SLOWDOWN_DURATION)
+        rows = self._slot_row[occ][apply]
+        vids = map(self._ids.__getitem__, rows.tolist())
+        for _ in map(slow_down, vids, target[apply].tolist(), repeat(SLOWDOWN_DURATION)):
+            pass
 
     def check_actions(self, actions: np.ndarray, offset: int = 0, who: str = "SlotSimulation") -> np.ndarray:
         """Validate a ``(n_slots, 1)`` action batch; raise on NaN/inf naming the first bad slot.
