@@ -107,14 +107,15 @@ class MRMELDistribution(Distribution):
         """
         mean = head_output[..., : self.residual_dim]
         logits = masked_logits(head_output[..., self.residual_dim :], expert_mask)
-        self.categorical = Categorical(logits=logits)
+        # The head's outputs are valid by construction: skip torch's per-call argument validation (hot path).
+        self.categorical = Categorical(logits=logits, validate_args=False)
         if self.gating == "soft":
             if nominal_actions is None:
                 raise ValueError("MRMELDistribution: soft gating needs nominal_actions of shape (n, K, d); got None")
             # Centre the Gaussian on the gated mixture of nominals: the gradient reaches the gate here.
             mean = mean + th.einsum("nk,nkd->nd", self.categorical.probs, nominal_actions)
         self.mean = mean
-        self.gaussian = Normal(mean, th.ones_like(mean) * log_std.exp())
+        self.gaussian = Normal(mean, th.ones_like(mean) * log_std.exp(), validate_args=False)
         return self
 
     def _expert_part(self, index: th.Tensor) -> th.Tensor:
