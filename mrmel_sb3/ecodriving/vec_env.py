@@ -61,6 +61,7 @@ import signal
 import time
 import traceback
 import warnings
+import weakref
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -77,6 +78,7 @@ from mrmel_sb3.ecodriving.reward import RewardConfig
 from mrmel_sb3.ecodriving.simulation import ACTION_HIGH, ACTION_LOW, SlotSimulation
 
 logger = logging.getLogger(__name__)
+_IN_PROCESS: weakref.WeakSet[EcoDrivingVecEnv] = weakref.WeakSet()  # in-process envs (libsumo: one per process)
 
 
 def _peek_scenario(sim: SlotSimulation, after_episode: bool = False) -> dict[str, Any]:
@@ -359,6 +361,14 @@ class EcoDrivingVecEnv(VecEnv):
         self.remotes: list[Any] = []
         self._ctx: Any = None
         if start_method == "inprocess":
+            if any(not getattr(env, "closed", True) for env in _IN_PROCESS):
+                warnings.warn(
+                    "EcoDrivingVecEnv: another start_method='inprocess' env is open in this process; libsumo runs one "
+                    "simulation per process, so their simulations will clash (close it first or use worker processes)",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+            _IN_PROCESS.add(self)
             self.remotes = [_InProcess(self._kwargs[0])]
         else:
             self._ctx = mp.get_context(start_method)
