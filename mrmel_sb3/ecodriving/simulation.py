@@ -31,8 +31,11 @@ Action bounds: accelerations in ``[-3, 3]`` m/s² (:data:`ACTION_LOW`, :data:`AC
 comfortable envelope containing the paper's ±0.1 constant experts and IDM/GLOSA outputs; SUMO's own
 vType limits do not cut them (speed mode 25); SUMO's safe speed may.
 
-State is read with libsumo subscriptions (speed, lane, lane position and SUMO's CO2 for every vehicle,
-plus SUMO's speed without TraCI for controlled AVs, for the guard). Neighbours are found in numpy from
+State is read after each step with libsumo's per-vehicle getters (speed, lane, lane position and
+SUMO's CO2 for every vehicle, plus SUMO's speed without TraCI for controlled AVs, for the guard):
+subscriptions give the same values but SUMO evaluates them inside ``simulationStep`` and libsumo builds a
+dict per vehicle, which cost about 1.5x as much; through TraCI (``gui=True``) they stay subscriptions,
+one round trip per step. Neighbours are found in numpy from
 all vehicles' lane positions: the leader along the vehicle's route (own lane, then up to two lanes
 ahead through the junction, within 250 m), the follower on the own lane, and leader/follower on the
 left and right lanes of the same edge. ``sumo_leader=True`` takes the leader from SUMO instead (a
@@ -397,6 +400,9 @@ class SlotSimulation:
     :param auto_restart: start the next sim episode as soon as one ends (``False``: stop, see :attr:`finished`)
     """
 
+    #: read libsumo state with per-vehicle getters (``False``: subscriptions, as through TraCI; same values)
+    _use_getters = True
+
     def __init__(
         self,
         scenarios: Any,
@@ -640,7 +646,7 @@ class SlotSimulation:
         # libsumo: read state with per-vehicle getters of its C module instead of subscriptions (SUMO
         # evaluates subscriptions inside simulationStep and libsumo builds a dict per vehicle: measured
         # ~1.6x the cost of the getters); TraCI (sumo-gui) keeps the subscriptions (one round trip)
-        self._native = getattr(sumo, "_libsumo", None)
+        self._native = getattr(sumo, "_libsumo", None) if self._use_getters else None
         self._alive_ids: list[str] = []  # vehicles in the network, sorted like SUMO's result maps
         self._alive_rows = np.zeros(0, dtype=np.int64)
         self._alive_dirty = False
@@ -805,6 +811,23 @@ class SlotSimulation:
         self._pending_avs = []
 
     def _static_features(self, row: int) -> np.ndarray:
+        # the same for every vehicle of one route and vehicle kind in an episode: cached per episode
+        key = (
+            self._route_of_row[row],
+            self._r_electric[row],
+            self._r_vclass[row],
+            self._r_fuel[row],
+            self._r_age[row],
+        )
+        cache = self.__dict__.get("_static_cache")
+        if cache is None or cache[0] is not self.tables:
+            cache = self._static_cache = (self.tables, {})
+        out = cache[1].get(key)
+        if out is None:
+            out = cache[1][key] = self._compute_static_features(row)
+        return out
+
+    def _compute_static_features(self, row: int) -> np.ndarray:
         lay = self.layout
         out = np.zeros(lay.size, dtype=np.float32)
         ctx = self.context
