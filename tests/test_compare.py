@@ -83,6 +83,14 @@ def test_table_layout_and_files(tmp_path: Path) -> None:
     [
         ([("m", "slc", 1.0, "s0", 0, 1.0, 1)], "no rows of the baseline"),
         ([("idm", "slc", 0.0, "s0", 0, 1.0, 1), ("m", "slc", 1.0, "s9", 0, 1.0, 1)], "share no"),
+        (
+            [
+                ("idm", "slc", 0.0, "s0", 0, 1.0, 1),
+                ("m", "slc", 1.0, "s0", 0, 1.0, 1),
+                ("m", "slc", 1.0, "s0", 1, 1.0, 1),
+            ],
+            r"no rows for 1 \(scenario, seed\) pairs of the method, e.g. \('s0', 1\)",
+        ),
         ([("idm", "slc", 0.0, "s0", 0, "abc", 1)], "co2_per_vehicle='abc' is not a number"),
         ([("idm", "slc", 0.0, "s0", 0, -1, 1)], "must be finite >= 0"),
     ],

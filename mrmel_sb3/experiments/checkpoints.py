@@ -88,7 +88,7 @@ def load_env_state(checkpoint: Path) -> Any:
 
 
 class CheckpointEveryCallback(BaseCallback):
-    """Save a checkpoint every ``freq`` timesteps (and at the end of training).
+    """Save a checkpoint at the first rollout boundary after every ``freq`` timesteps (and at the end).
 
     :param folder: the run's ``checkpoints`` folder
     :param freq: interval in environment timesteps
@@ -106,10 +106,14 @@ class CheckpointEveryCallback(BaseCallback):
         self._next = (self.num_timesteps // self.freq + 1) * self.freq
 
     def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_start(self) -> None:
+        # Here the previous rollout has been trained on: the saved step count is what the model learnt
+        # from (a checkpoint in the middle of a rollout would count steps that a resume never trains on).
         if self.num_timesteps >= self._next:
             save_checkpoint(self.model, self.folder, self.keep)
             self._next = (self.num_timesteps // self.freq + 1) * self.freq
-        return True
 
     def _on_training_end(self) -> None:
         save_checkpoint(self.model, self.folder, self.keep)

@@ -108,6 +108,13 @@ def aggregate_benefit(method: dict[Key, tuple[float, float]], baseline: dict[Key
     keys = sorted(set(method) & set(baseline))
     if not keys:
         raise ValueError("compare: the method and the baseline share no (scenario, seed) pair; evaluate both alike")
+    missing = sorted(set(method) - set(baseline))
+    if missing:
+        # Scoring only the shared pairs would quietly compare different scenario sets.
+        raise ValueError(
+            f"compare: the baseline has no rows for {len(missing)} (scenario, seed) pairs of the method, e.g. "
+            f"{missing[0]}; evaluate the baseline on the same scenarios and seeds (same --config)"
+        )
     # Emission sums skip pairs where the baseline completed no vehicle (nothing to compare against).
     e_set = {k for k in keys if not math.isnan(baseline[k][0])}
 
