@@ -12,7 +12,7 @@ warm-up episodes (``--warmup-episodes``) and at the end, the growth per episode 
 squares slope of RSS over episodes), and per episode SUMO's teleports and collisions
 (:class:`~mrmel_sb3.ecodriving.metrics.EpisodeMetrics`).
 
-    python benchmarks/soak.py                       # ~5 minutes: 1200 episodes of 60-100 s
+    python benchmarks/soak.py                       # 3-5 minutes: 1200 episodes of 60-100 s
     python benchmarks/soak.py --episodes 50 --restart close --out /tmp/soak
 
 Output (``--out``, default ``benchmarks/results/soak``): ``soak.csv`` (one row per episode),
@@ -190,9 +190,7 @@ def _plot(path: Path, ep: np.ndarray, rss: np.ndarray, w: int, summary: dict) ->
 
 
 def _report(path: Path, args: argparse.Namespace, s: dict, rows: list[dict]) -> None:
-    import libsumo  # noqa: F401  (version below)
-
-    from mrmel_sb3.ecodriving.builder import sumo_version
+    import libsumo
 
     by_scenario: dict[str, list[dict]] = {}
     for r in rows:
@@ -206,7 +204,7 @@ def _report(path: Path, args: argparse.Namespace, s: dict, rows: list[dict]) -> 
         "",
         f"{s['episodes']} sim episodes of {args.horizon_min:g}-{args.horizon_max:g} s (warm-up {args.warmup:g} s), "
         f"{args.slots} slots driven by the IDM expert, SUMO restarted every episode with `{s['restart']}`; "
-        f"{len(by_scenario)} scenarios; {s['wall_s']:.0f} s wall. SUMO {sumo_version()}, Python "
+        f"{len(by_scenario)} scenarios; {s['wall_s']:.0f} s wall. SUMO {getattr(libsumo, '__version__', '?')}, Python "
         f"{platform.python_version()}, {platform.machine()}.",
         "",
         "| | value |",
@@ -232,7 +230,7 @@ def _report(path: Path, args: argparse.Namespace, s: dict, rows: list[dict]) -> 
 
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--episodes", type=int, default=1200, help="sim episodes (default 1200: ~5 minutes on 1 core)")
+    p.add_argument("--episodes", type=int, default=1200, help="sim episodes (default 1200: 3-5 minutes)")
     p.add_argument("--horizon-min", type=float, default=60.0, help="shortest episode (s, warm-up included)")
     p.add_argument("--horizon-max", type=float, default=100.0, help="longest episode (s)")
     p.add_argument("--warmup", type=float, default=25.0, help="uncontrolled warm-up of each episode (s)")
