@@ -59,6 +59,7 @@ def sumo_binary(name: str) -> str:
 
 
 @functools.lru_cache(maxsize=1)
+@functools.lru_cache(maxsize=1)
 def sumo_version() -> str:
     """Version of the SUMO installation, e.g. ``"1.28.0"`` (read from ``netconvert --version``).
 
@@ -67,5 +68,6 @@ def sumo_version() -> str:
     :return: version string, ``"unknown"`` when it cannot be parsed
     """
     out = subprocess.run([sumo_binary("netconvert"), "--version"], capture_output=True, text=True, check=False)
-    match = re.search(r"Version\s+(\S+)", out.stdout + out.stderr)
+    # "Eclipse SUMO netconvert 1.28.0" (older releases print "... Version 1.9.2")
+    match = re.search(r"(?:netconvert|Version)\s+v?(\d+\.\d+(?:\.\d+)?\S*)", out.stdout + out.stderr)
     return match.group(1) if match else "unknown"

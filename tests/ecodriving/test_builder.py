@@ -356,3 +356,12 @@ def test_ensure_sumo_home(monkeypatch):
     monkeypatch.setitem(sys.modules, "sumo", None)  # as if the wheel were not installed
     with pytest.raises(ImportError, match=r"pip install mrmel-sb3\[sumo\]"):
         ensure_sumo_home()
+
+
+def test_sumo_version_is_parsed():
+    # Part of the network cache key: "unknown" would keep stale networks across SUMO upgrades.
+    import importlib.metadata
+
+    from mrmel_sb3.ecodriving.sumo_home import sumo_version
+
+    assert sumo_version() == importlib.metadata.version("eclipse-sumo")
