@@ -7,6 +7,8 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
+
 SCRIPT = textwrap.dedent(
     """
     import sys
@@ -70,3 +72,12 @@ def test_core_plugin_imports_and_trains_without_sumo() -> None:
     last = result.stdout.strip().splitlines()[-1]
     assert last.startswith("OK ")
     assert "'mrmel_sb3.policies'" in last and "'mrmel_sb3.vec_env'" in last
+
+
+def test_every_public_name_resolves() -> None:
+    import mrmel_sb3
+
+    for name in mrmel_sb3.__all__:
+        assert getattr(mrmel_sb3, name) is not None
+    with pytest.raises(AttributeError, match="no attribute 'Nope'"):
+        mrmel_sb3.Nope  # noqa: B018
