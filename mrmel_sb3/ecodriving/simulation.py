@@ -50,6 +50,7 @@ import operator
 import os
 import re
 import time
+import weakref
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from itertools import repeat
@@ -74,6 +75,8 @@ GRIDLOCK_SPEED = 0.5
 SLOWDOWN_DURATION = 1e-3
 #: Lane-change guard threshold (m/s).
 GUARD_THRESHOLD = 0.5
+#: The SlotSimulation that holds this process's libsumo simulation (libsumo has one per process).
+_LIBSUMO_OWNER: weakref.ref[SlotSimulation] | None = None
 #: SUMO speed mode of controlled AVs: safe speed (1) + right of way (8) + brake hard at red (16).
 AV_SPEED_MODE = 25
 
@@ -615,6 +618,16 @@ class SlotSimulation:
         if self._started:
             self._sumo.load(cmd[1:])
         else:
+            global _LIBSUMO_OWNER
+            if not self.gui:
+                owner = _LIBSUMO_OWNER() if _LIBSUMO_OWNER is not None else None
+                if owner is not None and owner is not self and owner._started:
+                    # libsumo is one global simulation per process: a second one would silently share it.
+                    raise RuntimeError(
+                        f"SlotSimulation: another simulation ({owner!r}) holds libsumo in this process; "
+                        "close it first or run each simulation in its own process (EcoDrivingVecEnv does)"
+                    )
+                _LIBSUMO_OWNER = weakref.ref(self)
             self._sumo.start(cmd)
             self._started = True
         self._episode += 1

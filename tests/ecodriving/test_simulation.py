@@ -223,3 +223,20 @@ def test_numpy_leader_agrees_with_sumo(full_av, scenario_cache):
     finally:
         sim.close()
     assert total > 1000 and agree / total > 0.9
+
+
+def test_second_libsumo_simulation_in_one_process_is_refused(tiny_context, scenario_cache):
+    # libsumo holds one simulation per process: a second SlotSimulation would silently share it.
+    from mrmel_sb3.ecodriving.simulation import SlotSimulation
+
+    first = SlotSimulation([tiny_context], n_slots=2, horizon=40.0, cache_dir=scenario_cache)
+    second = SlotSimulation([tiny_context], n_slots=2, horizon=40.0, cache_dir=scenario_cache)
+    first.reset()
+    try:
+        with pytest.raises(RuntimeError, match="holds libsumo in this process") as err:
+            second.reset()
+        assert "\n" not in str(err.value)
+    finally:
+        first.close()
+    second.reset()  # free again once the first one is closed
+    second.close()
