@@ -73,7 +73,19 @@ class _ActiveSamplesMixin:
             )
         return np.random.permutation(np.flatnonzero(mask))
 
-    def _iterate(self, indices: np.ndarray, batch_size: int | None) -> Generator[Any, None, None]:
+    def _active_batches(self, batch_size: int | None) -> Generator[Any, None, None]:
+        # SB3's get(), restricted to the active samples.
+        assert self.full, "the rollout buffer must be full before sampling"  # type: ignore[attr-defined]
+        if not self.generator_ready:  # type: ignore[has-type]
+            if isinstance(self.observations, dict):
+                for key, obs in self.observations.items():
+                    self.observations[key] = self.swap_and_flatten(obs)  # type: ignore[attr-defined]
+            else:
+                self.observations = self.swap_and_flatten(self.observations)  # type: ignore[attr-defined]
+            for name in ("actions", "values", "log_probs", "advantages", "returns"):
+                self.__dict__[name] = self.swap_and_flatten(self.__dict__[name])  # type: ignore[attr-defined]
+            self.generator_ready = True
+        indices = self._active_indices()
         if batch_size is None:
             batch_size = len(indices)
         for start in range(0, len(indices), max(batch_size, 1)):
@@ -122,12 +134,7 @@ class ActiveAgentRolloutBuffer(_ActiveSamplesMixin, RolloutBuffer):
         super().__init__(buffer_size, observation_space, action_space, device, gae_lambda, gamma, n_envs)
 
     def get(self, batch_size: int | None = None) -> Generator[RolloutBufferSamples, None, None]:  # type: ignore[override]
-        assert self.full, "the rollout buffer must be full before sampling"
-        if not self.generator_ready:
-            for name in ("observations", "actions", "values", "log_probs", "advantages", "returns"):
-                self.__dict__[name] = self.swap_and_flatten(self.__dict__[name])
-            self.generator_ready = True
-        yield from self._iterate(self._active_indices(), batch_size)
+        yield from self._active_batches(batch_size)
 
 
 class ActiveAgentDictRolloutBuffer(_ActiveSamplesMixin, DictRolloutBuffer):
@@ -160,11 +167,4 @@ class ActiveAgentDictRolloutBuffer(_ActiveSamplesMixin, DictRolloutBuffer):
         super().__init__(buffer_size, observation_space, action_space, device, gae_lambda, gamma, n_envs)
 
     def get(self, batch_size: int | None = None) -> Generator[DictRolloutBufferSamples, None, None]:  # type: ignore[override]
-        assert self.full, "the rollout buffer must be full before sampling"
-        if not self.generator_ready:
-            for key, obs in self.observations.items():
-                self.observations[key] = self.swap_and_flatten(obs)
-            for name in ("actions", "values", "log_probs", "advantages", "returns"):
-                self.__dict__[name] = self.swap_and_flatten(self.__dict__[name])
-            self.generator_ready = True
-        yield from self._iterate(self._active_indices(), batch_size)
+        yield from self._active_batches(batch_size)
