@@ -55,3 +55,12 @@ def test_reproduce_bad_method_is_one_line(tmp_path: Path, capsys) -> None:
     assert main(["reproduce", "--methods", "nope", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("mrmel-sb3: error: --methods: no config") and "\n" not in err
+
+
+def test_quickstart_prints_a_benefit_table(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    monkeypatch.setenv("MRMEL_SB3_CACHE", str(tmp_path / "cache"))
+    assert main(["quickstart", "--timesteps", "256", "--out", str(tmp_path / "qs")]) == 0
+    out = capsys.readouterr().out
+    assert "MRMEL vs all-human driving" in out
+    assert out.count("Emis. ↑") == 2 and out.count("Thr. ↑") == 2  # 30 % and 100 %
+    assert (tmp_path / "qs" / "run" / "model.zip").is_file() and (tmp_path / "qs" / "eval_mrmel.csv").is_file()
