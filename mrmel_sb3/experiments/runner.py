@@ -370,7 +370,7 @@ REPRODUCE_SETTINGS: tuple[str, ...] = (
     "evaluate.seeds=[0, 1, 2]",
     "evaluate.penetration=[0.3, 1.0]",
 )
-REPRODUCE_BUDGET = 80_000
+REPRODUCE_BUDGET = 300_000
 #: Table order (the paper's).
 METHOD_ORDER = ("glosa", "multitask", "mrtl", "rrl_idm", "rrl_const_acc", "rrl_const_dec", "mrmel", "mrmel_soft")
 
