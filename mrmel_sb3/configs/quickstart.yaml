@@ -1,4 +1,5 @@
 # Quick start: MRMEL (pool of five, hard gating) on a small budget that finishes in a few minutes on 2 cores.
+# Not the paper's network: a 64x64 net with lr 3e-4 learns faster at this budget (configs/mrmel.yaml has the paper's).
 method: mrmel
 controller: null
 experts: [glosa, idm, const_acc, const_dec, zero]
@@ -20,15 +21,15 @@ env:
     w_accel: 10.0
     p_shared: 0.2              # probability per step that all AVs get the fleet reward
 policy:
-  net_arch: [256, 256, 256, 256]   # actor and critic (the paper)
+  net_arch: [64, 64]           # actor and critic (the paper: [256, 256, 256, 256])
   activation: tanh
   log_std_init: -1.0           # initial residual std exp(-1) = 0.37 m/s²: start near the nominal (our choice)
   residual_entropy_weight: 1.0
   expert_entropy_weight: 1.0
 ppo:
-  learning_rate: 1.0e-4        # the paper
-  n_steps: 128                 # per slot; rollout = n_steps * n_sims * slots_per_sim
-  batch_size: 1024
+  learning_rate: 3.0e-4        # the paper: 1.0e-4
+  n_steps: 32                  # per slot; rollout = n_steps * n_sims * slots_per_sim
+  batch_size: 512
   n_epochs: 10
   gamma: 0.99
   gae_lambda: 0.95
@@ -38,7 +39,7 @@ ppo:
   max_grad_norm: 0.5
   normalize_reward: true       # VecNormalize(norm_obs=False, norm_reward=True): the env normalises observations
 train:
-  total_timesteps: 32768       # slot-steps (AV decisions)
+  total_timesteps: 65536       # slot-steps (AV decisions)
   seed: 0
   checkpoint_freq: 8192
   eval_freq: 0                 # 0 disables periodic evaluation on held-out scenarios
