@@ -31,20 +31,13 @@ EXAMPLES_DIR = Path(__file__).resolve().parents[1] / "examples"
 if str(EXAMPLES_DIR) not in sys.path:
     sys.path.insert(0, str(EXAMPLES_DIR))
 
+from pendulum_mrmel import PPO_KWARGS as EXAMPLE_PPO_KWARGS  # noqa: E402
+
 METHODS: tuple[str, ...] = ("PPO", "MRMEL")
 ENV_ID = "Pendulum-v1"
-#: rl-zoo's tuned PPO Pendulum-v1 setting (``use_sde`` dropped: MRMEL refuses gSDE).
-PPO_KWARGS: dict[str, Any] = {
-    "n_steps": 1024,
-    "batch_size": 64,
-    "gae_lambda": 0.95,
-    "gamma": 0.9,
-    "n_epochs": 10,
-    "ent_coef": 0.0,
-    "learning_rate": 1e-3,
-    "clip_range": 0.2,
-    "use_sde": False,
-}
+#: rl-zoo's tuned PPO Pendulum-v1 setting, shared with the example (gSDE off: MRMEL refuses it), with
+#: SB3's default minibatch of 64 spelled out.
+PPO_KWARGS: dict[str, Any] = {**EXAMPLE_PPO_KWARGS, "batch_size": 64, "use_sde": False}
 N_ENVS = 4
 NET_ARCH: dict[str, list[int]] = {"pi": [64, 64], "vf": [64, 64]}
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "pendulum"
