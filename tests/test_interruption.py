@@ -45,7 +45,9 @@ CONFIG = ROOT / "configs" / "mrmel.yaml"
 N_SIMS, SLOTS, N_STEPS = 2, 8, 16
 ROLLOUT = N_SIMS * SLOTS * N_STEPS  # 256 timesteps per PPO rollout
 INTERVAL = 400  # checkpoint interval (a multiple of the 16 steps per env step)
-BUDGET = 2000
+# The first run's budget is out of reach, so it is always killed mid-run however fast the machine is; the
+# resumed run extends from the newest checkpoint by two rollouts (only the budget may change on resume).
+FIRST_BUDGET = 10_000_000
 TINY = [
     "env.horizon=120",
     "env.n_train_scenarios=4",
@@ -56,16 +58,15 @@ TINY = [
     "ppo.batch_size=64",
     "ppo.n_epochs=2",
     "policy.net_arch=[32,32]",
-    f"train.total_timesteps={BUDGET}",
     f"train.checkpoint_freq={INTERVAL}",
     "train.eval_freq=0",
 ]
 START_TIMEOUT = 60.0  # s until the first checkpoint must exist
 
 
-def _command(out: Path, resume: bool) -> list[str]:
+def _command(out: Path, resume: bool, budget: int) -> list[str]:
     cmd = [sys.executable, "-m", "mrmel_sb3.cli", "train", str(CONFIG), "--out", str(out), "--no-progress"]
-    for item in TINY:
+    for item in [*TINY, f"train.total_timesteps={budget}"]:
         cmd += ["--set", item]
     return [*cmd, "--resume"] if resume else cmd
 
@@ -141,7 +142,7 @@ def interrupted(tmp_path_factory: pytest.TempPathFactory) -> dict:
     run, cache = base / "run", Path(tempfile.mkdtemp(prefix="mrmel-sb3-interrupt-cache-"))
     try:
         log = (base / "first.log").open("w")
-        proc = subprocess.Popen(_command(run, resume=False), stdout=log, stderr=subprocess.STDOUT,
+        proc = subprocess.Popen(_command(run, resume=False, budget=FIRST_BUDGET), stdout=log, stderr=subprocess.STDOUT,
                                 env=_env(cache), start_new_session=True)  # fmt: skip
         pgid = proc.pid  # a new session's leader: its group id is its pid
         deadline = time.monotonic() + START_TIMEOUT
@@ -176,7 +177,8 @@ def interrupted(tmp_path_factory: pytest.TempPathFactory) -> dict:
         snapshot = base / "checkpoint_at_kill"
         shutil.copytree(newest, snapshot)  # the resumed run deletes old checkpoints (keeps 3)
 
-        resumed = subprocess.run(_command(run, resume=True), capture_output=True, text=True, env=_env(cache),
+        budget = _step_of(newest) + 2 * ROLLOUT
+        resumed = subprocess.run(_command(run, resume=True, budget=budget), capture_output=True, text=True, env=_env(cache),
                                  timeout=240, start_new_session=True)  # fmt: skip
         return {
             "run": run,
@@ -188,6 +190,7 @@ def interrupted(tmp_path_factory: pytest.TempPathFactory) -> dict:
             "checkpoints_at_kill": checkpoints_at_kill,
             "done_at_kill": done_at_kill,
             "resumed": resumed,
+            "budget": budget,
         }
     finally:
         shutil.rmtree(cache, ignore_errors=True)
@@ -228,7 +231,7 @@ def test_reaches_the_budget(interrupted: dict) -> None:
 
     _resumed_at(interrupted)
     model = PPO.load(interrupted["run"] / "model.zip", device="cpu")
-    assert model.num_timesteps >= BUDGET
+    assert model.num_timesteps >= interrupted["budget"]
     assert (interrupted["run"] / "done.json").is_file()
 
 
