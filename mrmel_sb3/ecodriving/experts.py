@@ -14,7 +14,7 @@ import numpy as np
 from gymnasium import spaces
 
 from mrmel_sb3.ecodriving.observation import FAR_GAP, ObservationLayout
-from mrmel_sb3.experts import ConstantExpert, ZeroExpert
+from mrmel_sb3.experts import paper_generic_experts
 
 #: Action bounds of the eco-driving env (m/s²): see :mod:`mrmel_sb3.ecodriving.simulation`.
 MIN_ACCEL = -3.0
@@ -276,10 +276,4 @@ def paper_expert_pool(layout: ObservationLayout | None = None) -> list[Any]:
     :param layout: the env's observation layout (default layout when ``None``)
     """
     layout = layout if layout is not None else ObservationLayout()
-    return [
-        GLOSAExpert(layout),
-        IDMExpert(layout),
-        ConstantExpert.acceleration(),
-        ConstantExpert.deceleration(),
-        ZeroExpert(),
-    ]
+    return [GLOSAExpert(layout), IDMExpert(layout), *paper_generic_experts()]

@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import csv
 from collections import defaultdict
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -167,21 +166,6 @@ def per_scenario_benefits(
         out.append({"scenario": scenario, "emission_benefit_pct": b.emission, "throughput_benefit_pct": b.throughput,
                     "latitude": sub[0].get("latitude", ""), "longitude": sub[0].get("longitude", "")})  # fmt: skip
     return out
-
-
-def write_rows(rows: Sequence[Mapping[str, Any]], path: str | Path) -> Path:
-    """Write dict rows as CSV (header from the first row).
-
-    :param rows: rows to write
-    :param path: destination
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    return path
 
 
 def _save(fig: Any, out_file: str | Path) -> Path:
