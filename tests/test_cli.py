@@ -125,6 +125,7 @@ def test_train_writes_model_checkpoints_and_tensorboard(run: Path) -> None:
     for name in EXPERTS:
         assert f"mrmel/expert_share/{name}" in tags
     assert "eval/emission_benefit_pct" in tags and "eval/throughput_benefit_pct" in tags
+    assert [value for _, value in tags["env/faults"]] == [0.0, 0.0]  # no SUMO fault in a healthy run
     assert [step for step, _ in tags["mrmel/expert_share/glosa"]] == [ROLLOUT, 2 * ROLLOUT]
 
 

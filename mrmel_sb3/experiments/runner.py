@@ -115,6 +115,18 @@ class HeldOutEvalCallback(BaseCallback):
         return logged
 
 
+class FaultLogCallback(BaseCallback):
+    """Log the simulation faults survived so far (``env/faults``) and the excluded scenarios per rollout."""
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        raw = self.model.get_env().unwrapped  # type: ignore[union-attr]
+        self.logger.record("env/faults", len(getattr(raw, "fault_log", ())))
+        self.logger.record("env/excluded_scenarios", len(getattr(raw, "excluded_scenarios", ())))
+
+
 def _write_config(cfg: ExperimentConfig, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
@@ -171,6 +183,7 @@ def train(cfg: ExperimentConfig, run_dir: str | Path, resume: bool = False, prog
             model = factory.make_model(cfg, env, str(run.tensorboard), seed=cfg.train.seed)
         callbacks: list[BaseCallback] = [
             ExpertUsageCallback(),
+            FaultLogCallback(),
             CheckpointEveryCallback(run.checkpoints, cfg.train.checkpoint_freq),
         ]
         if cfg.train.eval_freq > 0:
