@@ -56,8 +56,8 @@ class HeldOutEvalCallback(BaseCallback):
     """Every ``freq`` steps, evaluate the current policy on held-out scenarios and log the benefits.
 
     Logged (TensorBoard): ``eval/emission_benefit_pct``, ``eval/throughput_benefit_pct`` (against the
-    all-human baseline on the same scenarios and seed, IntersectionZoo's rule), per penetration
-    ``eval/p<pen>/...``, and the held-out expert shares ``eval/expert_share/<name>``.
+    all-human baseline on the same scenarios and seed, IntersectionZoo's rule) and per penetration
+    ``eval/p<pen>/...``. (Expert shares during training come from :class:`ExpertUsageCallback`.)
 
     :param cfg: experiment config
     :param scenarios: held-out scenarios
@@ -90,7 +90,7 @@ class HeldOutEvalCallback(BaseCallback):
         if self._baseline is None:
             rows = run_tasks(make_tasks(self.scenarios, method="idm", controller="baseline", **common),
                              workers=workers, progress=False)  # fmt: skip
-            self._baseline = mean_by_key([{k: str(v) for k, v in r.items()} for r in rows])
+            self._baseline = mean_by_key(rows)
         path = self.run.root / "eval_policy.zip"
         self.model.save(path)
         rows = run_tasks(make_tasks(self.scenarios, method=cfg.method, controller="model", model_path=str(path),
@@ -98,18 +98,12 @@ class HeldOutEvalCallback(BaseCallback):
                          workers=workers, progress=False)  # fmt: skip
         logged: dict[str, float] = {}
         for pen in cfg.env.penetration:
-            sub = [{k: str(v) for k, v in r.items()} for r in rows if r["penetration"] == pen]
-            b = aggregate_benefit(mean_by_key(sub), self._baseline)
+            b = aggregate_benefit(mean_by_key([r for r in rows if r["penetration"] == pen]), self._baseline)
             logged[f"eval/p{pen:g}/emission_benefit_pct"] = b.emission
             logged[f"eval/p{pen:g}/throughput_benefit_pct"] = b.throughput
-        all_rows = [{k: str(v) for k, v in r.items()} for r in rows]
-        b = aggregate_benefit(mean_by_key(all_rows), self._baseline)
+        b = aggregate_benefit(mean_by_key(rows), self._baseline)
         logged["eval/emission_benefit_pct"] = b.emission
         logged["eval/throughput_benefit_pct"] = b.throughput
-        for name in cfg.experts:
-            shares = [float(r[f"share_{name}"]) for r in rows if f"share_{name}" in r]
-            if shares:
-                logged[f"eval/expert_share/{name}"] = sum(shares) / len(shares)
         for key, value in logged.items():
             self.logger.record(key, value)
         return logged
