@@ -4,21 +4,25 @@ controller: null
 experts: [idm]
 gating: hard
 env:
-  profile: salt-lake-city      # built-in scenario profile (or set profile: null and dataset: <IntersectionZoo city folder>)
-  dataset: null
-  n_train_scenarios: 64        # scenarios sampled for training
-  n_test_scenarios: 8          # held-out scenarios (disjoint) for evaluation
+  dataset: salt-lake-city      # the 282 real intersections built in (or an IntersectionZoo city folder; or dataset: null, profile: <synthetic profile>)
+  profile: null
+  tasks: approach              # IntersectionZoo's tasks: intersection x approach, inflow on that approach only
+  eval_split: test             # held-out tasks from the test split (validation: for choosing settings)
+  n_train_scenarios: 64        # tasks drawn from the train split
+  n_test_scenarios: 8          # held-out tasks (other intersections) for evaluation
   scenario_seed: 0
   penetration: [0.3, 1.0]      # AV penetration rates; one is drawn per episode (penetration is a context feature)
   horizon: 1000.0              # s, including warm-up (IntersectionZoo)
   warmup: 25.0                 # s without control, excluded from metrics
   n_sims: 2                    # SUMO simulations in worker processes (one per core)
-  slots_per_sim: 32            # AV slots per simulation
-  reward:                      # r = v - w_emission*e - w_stop*s - w_accel*|a| (the paper)
+  slots_per_sim: 128           # AV slots per simulation, the same in evaluation (a reached cap shows as env/uncontrolled_av_share)
+  reward:                      # r = (v - v_lim) - w_emission*e - w_stop*s - w_accel*|a| (the paper's form, travel-time-consistent speed term)
     w_emission: 30.0
     w_stop: 15.0
     w_accel: 10.0
-    p_shared: 0.2              # probability per step that all AVs get the fleet reward
+    p_shared: 0.2              # probability per vehicle and step of the fleet reward
+    speed_term: deficit        # v - v_lim (sums to a travel-time cost); 'speed' is the paper's literal v
+    fleet: lane                # IntersectionZoo: mean over the vehicle's lane, humans included; 'simulation': over all AVs
 policy:
   net_arch: [256, 256, 256, 256]   # actor and critic (the paper)
   activation: tanh

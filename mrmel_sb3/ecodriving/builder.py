@@ -46,6 +46,7 @@ import numpy as np
 
 from mrmel_sb3.ecodriving.context import (  # noqa: F401  (emission_class is re-exported)
     APPROACH_NAMES,
+    GENERATED_APPROACH_NAMES,
     REFERENCE_YEAR,
     ScenarioContext,
     SignalPhase,
@@ -57,7 +58,7 @@ from mrmel_sb3.ecodriving.sumo_home import ensure_sumo_home, sumo_binary, sumo_v
 ensure_sumo_home()
 
 #: Bump when the generated files change for the same context.
-BUILDER_VERSION = 1
+BUILDER_VERSION = 2
 #: Length of the feeder edges ``XA2X`` and ``XB2X`` of generated networks (m).
 FEEDER_LENGTH = 100.0
 #: Lane width of generated networks (m), as in IntersectionZoo.
@@ -89,6 +90,10 @@ _NOMINAL: dict[str, dict[str, float]] = {
     "truck": {"accel": 0.45, "decel": 1.4, "tau": 0.6, "min_gap": 3.0, "length": 7.1},
     "bus": {"accel": 0.5, "decel": 1.4, "tau": 0.6, "min_gap": 3.0, "length": 12.0},
 }
+# IntersectionZoo's AV vType (IDM, speedFactor 1): it can accelerate and brake beyond a human driver while
+# SUMO's safe speed still holds. With the human vType an AV could never be faster than a human: SUMO's safe
+# speed for an IDM vehicle already contains its (human) IDM acceleration. Heavier AV classes keep their length.
+AV_PARAMS: dict[str, float] = {"accel": 2.6, "decel": 4.5, "tau": 1.0, "min_gap": 2.0}
 # Per-driver spread (log-normal sigma) of the human IDM parameters.
 _SPREAD = {"accel": 0.15, "decel": 0.15, "tau": 0.2, "min_gap": 0.15}
 
@@ -190,7 +195,7 @@ def make_vtypes(context: ScenarioContext) -> dict[str, VTypeInfo]:
 
     Per vehicle-mix entry (and its electric variant when ``electric_share > 0``): :data:`HUMAN_DRIVERS`
     human types ``human_<class>_<fuel>_<age>y_<k>`` with sampled IDM parameters, and one AV type
-    ``av_<class>_<fuel>_<age>y`` with the nominal parameters.
+    ``av_<class>_<fuel>_<age>y`` with IntersectionZoo's AV parameters (:data:`AV_PARAMS`).
 
     :param context: the scenario context
     :return: vType id -> info, in a fixed order
@@ -217,7 +222,7 @@ def make_vtypes(context: ScenarioContext) -> dict[str, VTypeInfo]:
                     for key, sigma in _SPREAD.items()
                 }
                 out[f"human_{stem}_{k}"] = VTypeInfo(is_av=False, **common, **params)
-            params = {key: nominal[key] for key in _SPREAD}
+            params = dict(AV_PARAMS)
             out[f"av_{stem}"] = VTypeInfo(is_av=True, **common, **params)
     return out
 
@@ -300,6 +305,12 @@ def read_topology(net_file: str | Path, tl_id: str = "TL") -> NetTopology:
 
 def _network_files(context: ScenarioContext) -> dict[str, str]:
     """Plain-XML inputs of netconvert for a generated network."""
+    names = context.approach_names
+    if not (3 <= len(names) <= 4 and set(names) <= set(GENERATED_APPROACH_NAMES)):
+        raise ValueError(
+            f"ScenarioContext {context.name!r}: approaches {list(names)} cannot be generated; generated networks "
+            f"have 3 or 4 of {', '.join(GENERATED_APPROACH_NAMES)} (give net_file for other layouts)"
+        )
     nodes = ['    <node id="TL" x="0" y="0" z="0" type="traffic_light" tl="TL"/>']
     edges: list[str] = []
     connections: list[str] = []
@@ -457,7 +468,7 @@ def _routes_xml(
     rng = np.random.default_rng([seed, int(context.replace(penetration=0.0).content_hash(), 16)])
     routes: list[str] = []
     arrivals: list[tuple[float, str, str, int]] = []  # (depart, route id, vehicle id stem, lane)
-    for approach in context.approaches:
+    for approach in context.inflow_approaches:  # a single-approach task: the other approaches stay empty
         chain = topology.approach_edges.get(approach.name)
         if chain is None:
             raise ValueError(f"ScenarioContext {context.name!r}: the network has no approach edge {approach.name}2TL")

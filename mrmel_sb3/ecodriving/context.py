@@ -23,8 +23,13 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
-#: Approach names, clockwise from north.
-APPROACH_NAMES: tuple[str, ...] = ("A", "B", "C", "D")
+#: Approach names. Generated networks use the first four, clockwise from north; imported IntersectionZoo
+#: networks have up to six legs (``A``..``F``); ``G`` and ``H`` leave room for larger ones.
+APPROACH_NAMES: tuple[str, ...] = ("A", "B", "C", "D", "E", "F", "G", "H")
+#: Approaches of generated networks (:mod:`~mrmel_sb3.ecodriving.builder`), clockwise from north.
+GENERATED_APPROACH_NAMES: tuple[str, ...] = ("A", "B", "C", "D")
+#: Number of approaches with lanes a context may have (IntersectionZoo has 2 to 5; generated: 3 or 4).
+APPROACHES_RANGE = (1, len(APPROACH_NAMES))
 #: Movements of a link: right, straight, left, turnaround, partial right, partial left (SUMO ``dir``).
 DIRECTIONS: tuple[str, ...] = ("r", "s", "l", "t", "R", "L")
 #: SUMO signal state characters.
@@ -361,6 +366,8 @@ class ScenarioContext:
     :param intersection_id: dataset intersection id, when imported
     :param latitude: latitude of the intersection (deg), when known
     :param longitude: longitude of the intersection (deg), when known
+    :param task_approach: the IntersectionZoo task's approach: only this approach gets inflow, the others
+        stay empty (``None``: every approach gets its demand, the whole intersection at once)
     """
 
     name: str
@@ -377,6 +384,7 @@ class ScenarioContext:
     intersection_id: str | None = None
     latitude: float | None = None
     longitude: float | None = None
+    task_approach: str | None = None
     _index: dict[str, ApproachContext] = field(init=False, repr=False, compare=False, hash=False)
 
     def __post_init__(self) -> None:
@@ -395,11 +403,16 @@ class ScenarioContext:
         if not isinstance(self.signal, SignalPlan):
             raise ValueError(f"{owner}: signal is a {type(self.signal).__name__}; expected SignalPlan")
         names = [a.name for a in self.approaches]
-        if not 3 <= len(names) <= 4:
-            raise ValueError(f"{owner}: approaches has {len(names)} entries ({names}); allowed 3 or 4")
+        low, high = APPROACHES_RANGE
+        if not low <= len(names) <= high:
+            raise ValueError(f"{owner}: approaches has {len(names)} entries ({names}); allowed {low} to {high}")
         if names != sorted(set(names)):
             raise ValueError(f"{owner}: approaches names={names} are invalid; must be unique and sorted")
         object.__setattr__(self, "_index", {a.name: a for a in self.approaches})
+        if self.task_approach is not None and self.task_approach not in self._index:
+            raise ValueError(
+                f"{owner}: task_approach={self.task_approach!r} is not an approach; allowed None or {', '.join(names)}"
+            )
         self._check_links(owner)
         if len(self.turn_shares) != 3 or any(
             not isinstance(s, int | float) or not math.isfinite(s) or s < 0 for s in self.turn_shares
@@ -448,6 +461,13 @@ class ScenarioContext:
     def approach_names(self) -> tuple[str, ...]:
         """Names of the approaches, sorted."""
         return tuple(self._index)
+
+    @property
+    def inflow_approaches(self) -> tuple[ApproachContext, ...]:
+        """The approaches that get inflow: the task's approach only, or all of them."""
+        if self.task_approach is None:
+            return self.approaches
+        return (self._index[self.task_approach],)
 
     def approach(self, name: str) -> ApproachContext:
         """The approach with this name.
@@ -581,7 +601,7 @@ def turn_target(approach: str, direction: str) -> str:
     :return: exit approach name
     """
     shift = {"r": 3, "s": 2, "l": 1}[direction]
-    return APPROACH_NAMES[(APPROACH_NAMES.index(approach) + shift) % 4]
+    return GENERATED_APPROACH_NAMES[(GENERATED_APPROACH_NAMES.index(approach) + shift) % 4]
 
 
 def standard_links(lanes: Mapping[str, int]) -> tuple[SignalLink, ...]:
@@ -707,5 +727,11 @@ def make_context(
     :param kwargs: other :class:`ScenarioContext` fields
     """
     approaches = tuple(sorted(approaches, key=lambda a: a.name))
+    names = [a.name for a in approaches]
+    if not (3 <= len(names) <= 4 and set(names) <= set(GENERATED_APPROACH_NAMES)):
+        raise ValueError(
+            f"make_context {name!r}: approaches {names} are invalid; generated intersections have 3 or 4 of "
+            f"{', '.join(GENERATED_APPROACH_NAMES)}"
+        )
     signal = standard_signal_plan(approaches, cycle, n_green_phases, offset)
     return ScenarioContext(name=name, approaches=approaches, signal=signal, **kwargs)

@@ -70,7 +70,7 @@ def idm_acceleration(
     max_accel: float = 0.74,
     comfort_decel: float = 1.67,
     min_gap: float = 2.2,
-    time_headway: float = 1.0,
+    time_headway: float = 0.3,
     delta: float = 4.0,
 ) -> np.ndarray:
     """Intelligent Driver Model acceleration (Treiber & Kesting), vectorised.
@@ -95,6 +95,43 @@ def idm_acceleration(
     return max_accel * (1.0 - (v / v0) ** delta - interaction)
 
 
+def idm_step_acceleration(
+    speed: np.ndarray,
+    gap: np.ndarray,
+    leader_speed: np.ndarray,
+    desired_speed: np.ndarray,
+    step_length: float = 0.5,
+    stepping: float = 0.25,
+    **params: float,
+) -> np.ndarray:
+    """Mean IDM acceleration over one simulation step, integrated in sub-steps as SUMO does.
+
+    SUMO integrates its IDM in sub-steps of ``idmStepping`` (0.25 s by default) with the leader at constant
+    speed; one explicit Euler step of 0.5 s with a 0.3 s headway oscillates in queues (measured: twice the
+    CO2 of SUMO's own IDM drivers). This returns ``(v(t + dt) - v(t)) / dt`` of that integration.
+
+    :param speed: ego speeds, m/s
+    :param gap: bumper-to-bumper gaps, m (``inf``: free road)
+    :param leader_speed: leader speeds, m/s
+    :param desired_speed: desired speeds, m/s
+    :param step_length: simulation step ``dt``, s
+    :param stepping: sub-step length, s (SUMO's ``idmStepping``)
+    :param params: IDM parameters of :func:`idm_acceleration`
+    :return: accelerations, m/s²
+    """
+    n_sub = max(1, round(step_length / stepping))
+    h = step_length / n_sub
+    v0 = np.maximum(np.asarray(speed, dtype=np.float64), 0.0)
+    v = v0.copy()
+    s = np.asarray(gap, dtype=np.float64).copy()
+    for _ in range(n_sub):
+        a = idm_acceleration(v, s, leader_speed, desired_speed, **params)
+        v_new = np.maximum(v + a * h, 0.0)
+        s = s - (0.5 * (v + v_new) - leader_speed) * h  # inf stays inf
+        v = v_new
+    return (v - v0) / step_length
+
+
 class IDMExpert(_LayoutExpert):
     """The paper's human-like driver: IDM on the own-lane leader and the signal.
 
@@ -102,8 +139,9 @@ class IDMExpert(_LayoutExpert):
     (``d ≥ v² / (2b)``), acts as a standing leader at the stop line while the vehicle is before it
     (``stop_line_distance > 0``); the effective leader is the nearer of that and the real leader.
     A missing leader (gap ≥ 250 m, the layout's far value) is a free road. The desired speed is the
-    approach speed limit. Defaults are the human-car figures of IntersectionZoo's calibration
-    (a = 0.74 m/s², b = 1.67 m/s², s0 = 2.2 m) with a 1 s time headway.
+    approach speed limit. Defaults are the human drivers' parameters, IntersectionZoo's calibrated car
+    (a = 0.74 m/s², b = 1.67 m/s², s0 = 2.2 m, T = 0.3 s, δ = 4), so that the expert drives like the humans
+    it stands for (checked against SUMO's own IDM in ``tests/ecodriving/test_idm_vs_sumo.py``).
 
     :param layout: observation layout (default layout when ``None``)
     :param max_accel: IDM ``a``, m/s²
@@ -114,6 +152,8 @@ class IDMExpert(_LayoutExpert):
     :param min_accel: lower clip of the output, m/s²
     :param max_output: upper clip of the output, m/s²
     :param name: name used in logs
+    :param step_length: simulation step the acceleration is held for, s
+    :param stepping: IDM integration sub-step, s (SUMO's ``idmStepping``; see :func:`idm_step_acceleration`)
     """
 
     def __init__(
@@ -122,13 +162,21 @@ class IDMExpert(_LayoutExpert):
         max_accel: float = 0.74,
         comfort_decel: float = 1.67,
         min_gap: float = 2.2,
-        time_headway: float = 1.0,
+        time_headway: float = 0.3,
         delta: float = 4.0,
         min_accel: float = MIN_ACCEL,
         max_output: float = MAX_ACCEL,
         name: str = "idm",
+        step_length: float = 0.5,
+        stepping: float = 0.25,
     ) -> None:
         super().__init__(layout, min_accel, max_output)
+        if not (step_length > 0 and stepping > 0):
+            raise ValueError(
+                f"IDMExpert: step_length={step_length}, stepping={stepping} are invalid; both must be > 0 s"
+            )
+        self.step_length = float(step_length)
+        self.stepping = float(stepping)
         for label, value in (
             ("max_accel", max_accel),
             ("comfort_decel", comfort_decel),
@@ -168,7 +216,9 @@ class IDMExpert(_LayoutExpert):
         use_light = light & (d < gap)
         gap = np.where(use_light, d, gap)
         lead_v = np.where(use_light, 0.0, lead_v)
-        return idm_acceleration(v, gap, lead_v, lay.raw(obs, "speed_limit"), **self.params)
+        return idm_step_acceleration(
+            v, gap, lead_v, lay.raw(obs, "speed_limit"), self.step_length, self.stepping, **self.params
+        )
 
     def act(self, obs: Any) -> np.ndarray:
         batch = _as_batch(obs, self.layout, self.name)

@@ -14,7 +14,14 @@ rebuilt); the context is derived from it:
   including approaches without lanes (their value is ignored). veh/h/lane = AADT × peak factor (0.084),
   capped at 900. Mapping by name fixes the original code's shift of inflows when an approach has no
   lanes;
-- latitude and longitude: from ``summary.csv`` when present.
+- latitude and longitude: from ``summary.csv`` when present;
+- tasks: IntersectionZoo's tasks are one approach of one intersection (``single_approach``): only that
+  approach gets inflow. :func:`load_intersectionzoo` returns one context per approach with inflow
+  (``tasks="approach"``, the default, named ``"<city>/<id>/<approach>"``) or one per intersection with
+  inflow on every approach (``tasks="intersection"``).
+
+Every leg count of the dataset is supported (2 to 6 legs, 1 to 5 approaches with lanes). A built-in dataset
+is named instead of a folder (:mod:`~mrmel_sb3.ecodriving.datasets`, e.g. ``"salt-lake-city"``).
 """
 
 from __future__ import annotations
@@ -183,10 +190,8 @@ def context_from_intersection(
     unsupported = sorted(set(names) - set(APPROACH_NAMES))
     if unsupported:
         raise UnsupportedIntersection(f"{where} has legs {unsupported}; supported legs are {', '.join(APPROACH_NAMES)}")
-    if not 3 <= len(incoming) <= 4:
-        raise UnsupportedIntersection(
-            f"{where} has {len(incoming)} approach(es) with lanes {incoming}; supported 3 or 4"
-        )
+    if not incoming:
+        raise UnsupportedIntersection(f"{where} has no approach with lanes (no edge X2{TL_ID})")
 
     # edge chains X2TL [-> X2TL_intern ...] -> TL
     outgoing_of: dict[str, set[str]] = {}
@@ -296,24 +301,42 @@ def context_from_intersection(
         raise UnsupportedIntersection(f"{where}: {error}") from None
 
 
+TASKS = ("approach", "intersection")
+
+
 def load_intersectionzoo(
     path: str | os.PathLike[str],
     penetration: float = 0.0,
     *,
-    skip_unsupported: bool = False,
+    tasks: str = "approach",
+    skip_unsupported: bool = True,
+    cache_dir: str | os.PathLike[str] | None = None,
     **kwargs: object,
 ) -> list[ScenarioContext]:
-    """Contexts of a city folder (or of one intersection folder).
+    """Contexts of a city folder (or of one intersection folder, or of a built-in dataset by name).
 
-    :param path: city folder with intersection subfolders (and optionally ``summary.csv``), or one
-        intersection folder (``summary.csv`` is then looked up in its parent)
+    :param path: city folder with intersection subfolders (and optionally ``summary.csv``), one
+        intersection folder (``summary.csv`` is then looked up in its parent), or the name of a built-in
+        dataset (``"salt-lake-city"``, see :mod:`~mrmel_sb3.ecodriving.datasets`)
     :param penetration: AV penetration rate of every scenario
-    :param skip_unsupported: skip (with a warning) intersections a context cannot represent, e.g. with
-        5 legs, instead of raising; malformed files always raise
+    :param tasks: ``"approach"``: one task per approach with inflow, only that approach gets inflow
+        (IntersectionZoo's and the paper's tasks); ``"intersection"``: one task per intersection with inflow
+        on every approach
+    :param skip_unsupported: skip intersections a context cannot represent (named together in one warning)
+        instead of raising; malformed files always raise
+    :param cache_dir: where a built-in dataset is extracted (default: the builder's cache)
     :param kwargs: options of :func:`context_from_intersection` (``peak_factor``, ``demand_cap``,
         ``turn_shares``, ``temperature``, ``humidity``, ``vehicle_mix``, ``electric_share``)
-    :return: contexts, in natural order of the intersection ids
+    :return: contexts, in natural order of the intersection ids (then approaches)
     """
+    if tasks not in TASKS:
+        raise ValueError(f"load_intersectionzoo: tasks={tasks!r} is invalid; allowed {', '.join(map(repr, TASKS))}")
+    from mrmel_sb3.ecodriving.datasets import dataset_path, is_dataset_name
+
+    label = str(path)
+    if is_dataset_name(path):
+        kwargs.setdefault("city", label)  # not the extraction folder's name
+        path = dataset_path(str(path), cache_dir=cache_dir)
     folders = find_intersections(path)
     contexts: list[ScenarioContext] = []
     summaries: dict[Path, dict[str, tuple[float, float]]] = {}
@@ -323,22 +346,28 @@ def load_intersectionzoo(
         if city_folder not in summaries:
             summaries[city_folder] = read_summary(city_folder)
         try:
-            contexts.append(
-                context_from_intersection(
-                    folder,
-                    penetration,
-                    location=summaries[city_folder].get(folder.name),
-                    **kwargs,  # type: ignore[arg-type]
-                )
+            context = context_from_intersection(
+                folder,
+                penetration,
+                location=summaries[city_folder].get(folder.name),
+                **kwargs,  # type: ignore[arg-type]
             )
         except UnsupportedIntersection as error:
             if not skip_unsupported:
                 raise
             skipped.append(f"{folder.name} ({error})")
+            continue
+        if tasks == "intersection":
+            contexts.append(context)
+            continue
+        for approach in context.approaches:
+            if approach.demand > 0:  # an approach without inflow is no task
+                contexts.append(context.replace(name=f"{context.name}/{approach.name}", task_approach=approach.name))
     if skipped:
         warnings.warn(
-            f"IntersectionZoo {path}: skipped {len(skipped)} unsupported intersection(s): {skipped[0]}...", stacklevel=2
+            f"IntersectionZoo {label}: skipped {len(skipped)} unsupported intersection(s): {'; '.join(skipped)}",
+            stacklevel=2,
         )
     if not contexts:
-        raise ValueError(f"IntersectionZoo {path}: no supported intersection")
+        raise ValueError(f"IntersectionZoo {label}: no supported intersection")
     return contexts

@@ -11,8 +11,12 @@ the episode ended (the IntersectionZoo protocol). For them:
 - ``stops_per_vehicle``: mean number of stops (speed falling below 0.1 m/s, counted again only after
   the vehicle exceeded 1 m/s).
 
-Counts over the whole episode: ``teleports``, ``collisions``, AVs that had a slot
-(``n_av_controlled``) and AVs driven by SUMO for lack of a free slot (``n_av_uncontrolled``).
+Counts over the whole episode: ``teleports``, ``collisions`` (each collision once; SUMO's
+``getCollidingVehiclesNumber`` counts both vehicles, kept as ``colliding_vehicles``), SUMO readings replaced
+because they were sentinel values (``sentinel_readings``, a fault of the step), AVs that had a slot
+(``n_av_controlled``), AVs that were in the control region without a free slot at some step
+(``n_av_uncontrolled``) and the share of AV-steps in the control region that SUMO drove for lack of a slot
+(``uncontrolled_av_share``, 0 when every AV was controlled).
 
 The baseline of a scenario is the same scenario and seed with everyone human:
 ``run_controller(context, None, seed, penetration=0.0)``.
@@ -54,6 +58,10 @@ class EpisodeMetrics:
     :param teleports: SUMO teleports
     :param collisions: SUMO collisions
     :param guard_skips: actions skipped by the lane-change guard
+    :param colliding_vehicles: vehicles involved in collisions (two per collision)
+    :param sentinel_readings: SUMO readings replaced because they were sentinel values
+    :param av_steps_controlled: AV-steps in the control region with a slot
+    :param av_steps_uncontrolled: AV-steps in the control region without one (SUMO drove)
     """
 
     scenario: str
@@ -73,6 +81,20 @@ class EpisodeMetrics:
     teleports: int
     collisions: int
     guard_skips: int = 0
+    colliding_vehicles: int = 0
+    sentinel_readings: int = 0
+    av_steps_controlled: int = 0
+    av_steps_uncontrolled: int = 0
+
+    @property
+    def uncontrolled_av_share(self) -> float:
+        """Share of the AV-steps in the control region that SUMO drove for lack of a free slot."""
+        total = self.av_steps_controlled + self.av_steps_uncontrolled
+        return self.av_steps_uncontrolled / total if total else 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (JSON-able), with :attr:`uncontrolled_av_share`."""
+        return {**asdict(self), "uncontrolled_av_share": self.uncontrolled_av_share}
 
     @property
     def mean_travel_time(self) -> float:
@@ -83,10 +105,6 @@ class EpisodeMetrics:
     def vehicles(self) -> int:
         """Vehicles that departed after the warm-up (alias of :attr:`n_departed`)."""
         return self.n_departed
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain dict (JSON-able)."""
-        return asdict(self)
 
     def __eq__(self, other: object) -> bool:
         # NaN (no completed vehicle) equals NaN here, so that identical runs compare equal
@@ -123,6 +141,10 @@ class MetricsRecorder:
         self.n_av_controlled = 0
         self.n_av_uncontrolled = 0
         self.guard_skips = 0
+        self.colliding_vehicles = 0
+        self.sentinel_readings = 0
+        self.av_steps_controlled = 0
+        self.av_steps_uncontrolled = 0
         self.warmup_end = 0.0
         self._cap = 0
         self._grow(1024)
@@ -223,6 +245,10 @@ class MetricsRecorder:
             teleports=int(self.teleports),
             collisions=int(self.collisions),
             guard_skips=int(self.guard_skips),
+            colliding_vehicles=int(self.colliding_vehicles),
+            sentinel_readings=int(self.sentinel_readings),
+            av_steps_controlled=int(self.av_steps_controlled),
+            av_steps_uncontrolled=int(self.av_steps_uncontrolled),
         )
 
 

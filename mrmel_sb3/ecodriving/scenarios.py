@@ -43,6 +43,9 @@ FILE_VERSION = 1
 PEAK_FACTOR = 0.084
 #: Demand cap (veh/h/lane), as in IntersectionZoo.
 DEMAND_CAP = 900.0
+#: Train / validation / test shares of :meth:`ScenarioSet.split_by_intersection` and its fixed seed.
+SPLIT_FRACTIONS = (0.7, 0.15, 0.15)
+SPLIT_SEED = 2026
 
 _MPH = 0.44704
 Knots = tuple[tuple[float, float], ...]
@@ -306,18 +309,21 @@ class ScenarioSet(Sequence[ScenarioContext]):
 
     @classmethod
     def from_intersectionzoo(cls, path: str | os.PathLike[str], penetration: float = 0.0, **kwargs: Any) -> ScenarioSet:
-        """Import IntersectionZoo intersections (a city folder or one intersection folder).
+        """Import IntersectionZoo tasks: a built-in dataset by name, a city folder or one intersection folder.
 
-        See :func:`mrmel_sb3.ecodriving.intersectionzoo.load_intersectionzoo` for the options.
+        ``ScenarioSet.from_intersectionzoo("salt-lake-city")`` gives the 282 real Salt Lake City intersections
+        shipped with the package, one task per approach (IntersectionZoo's tasks). See
+        :func:`mrmel_sb3.ecodriving.intersectionzoo.load_intersectionzoo` for the options (``tasks``, ...).
 
-        :param path: city folder (subfolders with ``net.net.xml`` + ``inflows.txt``) or one intersection folder
+        :param path: ``"salt-lake-city"``, a city folder (subfolders with ``net.net.xml`` + ``inflows.txt``) or
+            one intersection folder
         :param penetration: AV penetration rate of every imported scenario
         :param kwargs: further options of ``load_intersectionzoo``
         """
         from mrmel_sb3.ecodriving.intersectionzoo import load_intersectionzoo
 
         contexts = load_intersectionzoo(path, penetration=penetration, **kwargs)
-        return cls(contexts, name=f"intersectionzoo:{Path(path).name}")
+        return cls(contexts, name=f"intersectionzoo:{Path(str(path)).name}")
 
     # --- sequence protocol ------------------------------------------------------------------------------
 
@@ -393,6 +399,45 @@ class ScenarioSet(Sequence[ScenarioContext]):
         train = [c for c in self._contexts if c.network_key() not in test_keys]
         test = [c for c in self._contexts if c.network_key() in test_keys]
         return ScenarioSet(train, name=f"{self.name} [train]"), ScenarioSet(test, name=f"{self.name} [test]")
+
+    def split_by_intersection(
+        self, fractions: tuple[float, float, float] = SPLIT_FRACTIONS, seed: int = SPLIT_SEED
+    ) -> dict[str, ScenarioSet]:
+        """Train, validation and test sets, split by intersection (all tasks of one intersection together).
+
+        The protocol of the experiments: choose settings on ``"validation"``, report ``"test"``. With the
+        defaults the Salt Lake City dataset splits into 197 / 42 / 43 intersections.
+
+        :param fractions: shares of the intersections in (train, validation, test), summing to 1
+        :param seed: shuffling seed (the documented default :data:`SPLIT_SEED`)
+        :return: ``{"train": ..., "validation": ..., "test": ...}``, each keeping the original order
+        """
+        if len(fractions) != 3 or any(f < 0 for f in fractions) or abs(sum(fractions) - 1) > 1e-6:
+            raise ValueError(f"split_by_intersection: fractions={fractions!r} is invalid; need 3 shares summing to 1")
+        keys = list(dict.fromkeys(c.network_key() for c in self._contexts))
+        if len(keys) < 3:
+            raise ValueError(f"split_by_intersection: the set has {len(keys)} intersection(s); need at least 3")
+        order = np.random.default_rng(seed).permutation(len(keys))
+        n_val = max(1, round(fractions[1] * len(keys)))
+        n_test = max(1, round(fractions[2] * len(keys)))
+        part = {keys[i]: "test" for i in order[:n_test]}
+        part.update({keys[i]: "validation" for i in order[n_test : n_test + n_val]})
+        out = {}
+        for name in ("train", "validation", "test"):
+            chosen = [c for c in self._contexts if part.get(c.network_key(), "train") == name]
+            out[name] = ScenarioSet(chosen, name=f"{self.name} [{name}]")
+        return out
+
+    def subsample(self, n: int, seed: int = 0) -> ScenarioSet:
+        """``n`` contexts drawn without replacement (all of them when ``n >= len(self)``), in original order.
+
+        :param n: number of contexts
+        :param seed: drawing seed
+        """
+        if n >= len(self._contexts):
+            return self
+        pick = np.sort(np.random.default_rng(seed).choice(len(self._contexts), size=n, replace=False))
+        return ScenarioSet([self._contexts[int(i)] for i in pick], name=self.name)
 
     # --- files ------------------------------------------------------------------------------------------
 

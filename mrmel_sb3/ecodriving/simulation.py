@@ -10,7 +10,8 @@ Episode (one "sim episode" = one scenario run):
 
 - a scenario context is drawn (seeded RNG of the simulation), built into SUMO files
   (:func:`~mrmel_sb3.ecodriving.builder.build_scenario`, seed drawn per episode) and started with
-  ``--step-length 0.5 --time-to-teleport -1 --collision.check-junctions --seed <episode seed>``;
+  ``--step-length 0.5 --time-to-teleport -1 --collision.check-junctions --collision.action none
+  --seed <episode seed>`` (IntersectionZoo's options);
 - warm-up (default 25 s = 50 steps): SUMO drives everyone; vehicles that departed during the warm-up
   are excluded from the metrics;
 - then every step: each AV in a slot gets ``setSpeed``-like control, a *near-instant slow-down*
@@ -20,9 +21,10 @@ Episode (one "sim episode" = one scenario run):
   lane-change guard of IntersectionZoo skips the action when SUMO is visibly slowing the car for a lane
   change (``|v_sumo − v_idm| ≥ 0.5`` and ``|v_sumo − v| ≥ 0.5``, with ``v_sumo`` SUMO's own speed
   without TraCI and ``v_idm`` the speed an IDM driver would have reached);
-- AVs that depart take the lowest free slot; AVs beyond ``n_slots`` are driven by SUMO's own model
-  (their vType's IDM) and counted in :attr:`EpisodeMetrics.n_av_uncontrolled`; they are still AVs for
-  the penetration rate and in the metrics;
+- AVs are controlled in IntersectionZoo's control region — the incoming approach, the junction and the
+  exit; on the feeders SUMO drives them. An AV that enters the region takes the lowest free slot
+  (:mod:`~mrmel_sb3.ecodriving.slots`); while no slot is free SUMO drives it (its vType's IDM) and the
+  AV-step counts in :attr:`EpisodeMetrics.uncontrolled_av_share`;
 - the episode ends at the horizon (default 1000 s including the warm-up) or at a gridlock (more than
   150 vehicles in the network and a mean speed below 0.5 m/s): active slots are truncated, the metrics
   of the episode are handed out, a new scenario is drawn and started.
@@ -30,6 +32,12 @@ Episode (one "sim episode" = one scenario run):
 Action bounds: accelerations in ``[-3, 3]`` m/s² (:data:`ACTION_LOW`, :data:`ACTION_HIGH`), a
 comfortable envelope containing the paper's ±0.1 constant experts and IDM/GLOSA outputs; SUMO's own
 vType limits do not cut them (speed mode 25); SUMO's safe speed may.
+
+One concept per module: the network tables (:mod:`~mrmel_sb3.ecodriving.network`), the vehicle state
+table and its sentinel checks (:mod:`~mrmel_sb3.ecodriving.vehicles`), slot allocation
+(:mod:`~mrmel_sb3.ecodriving.slots`), the neighbour search (:mod:`~mrmel_sb3.ecodriving.neighbours`), the
+reward (:mod:`~mrmel_sb3.ecodriving.reward`) and metrics (:mod:`~mrmel_sb3.ecodriving.metrics`); this module
+runs SUMO and puts them together.
 
 State is read after each step with libsumo's per-vehicle getters (speed, lane, lane position and
 SUMO's CO2 for every vehicle, plus SUMO's speed without TraCI for controlled AVs, for the guard):
@@ -48,11 +56,9 @@ import contextlib
 import math
 import operator
 import os
-import re
 import time
 import weakref
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from itertools import repeat
 from typing import Any
 
@@ -61,8 +67,18 @@ import numpy as np
 from mrmel_sb3.ecodriving.emissions import EmissionInputs, EmissionModel, SumoEmissionModel, make_emission_model
 from mrmel_sb3.ecodriving.experts import MAX_ACCEL, MIN_ACCEL, IDMExpert, _clip
 from mrmel_sb3.ecodriving.metrics import EpisodeMetrics, MetricsRecorder
+from mrmel_sb3.ecodriving.neighbours import find_neighbours
+from mrmel_sb3.ecodriving.network import build_tables
 from mrmel_sb3.ecodriving.observation import DESTINATIONS, FAR_GAP, NEIGHBOURS, ObservationLayout
-from mrmel_sb3.ecodriving.reward import RewardConfig, individual_reward, share_rewards
+from mrmel_sb3.ecodriving.reward import RewardConfig, individual_reward, share_rewards, share_rewards_by_lane
+from mrmel_sb3.ecodriving.slots import SlotAllocator
+from mrmel_sb3.ecodriving.vehicles import (
+    MAX_SPEED,
+    VAR_LEADER,
+    VAR_SPEED_WITHOUT_TRACI,
+    VehicleState,
+    VehicleTable,
+)
 
 #: Action bounds (m/s²).
 ACTION_LOW = MIN_ACCEL
@@ -79,49 +95,12 @@ GUARD_THRESHOLD = 0.5
 _LIBSUMO_OWNER: weakref.ref[SlotSimulation] | None = None
 #: SUMO speed mode of controlled AVs: safe speed (1) + right of way (8) + brake hard at red (16).
 AV_SPEED_MODE = 25
-
-# libsumo / TraCI variable ids (traci.constants), fixed by the TraCI protocol
-VAR_SPEED = 0x40
-VAR_LANE_ID = 0x51
-VAR_LANEPOSITION = 0x56
-VAR_CO2EMISSION = 0x60
-VAR_LEADER = 0x68
-VAR_SPEED_WITHOUT_TRACI = 0xB1
+#: SUMO ``--collision.action`` values.
+COLLISION_ACTIONS = ("none", "warn", "teleport", "remove")
 TL_CURRENT_PHASE = 0x28
 TL_NEXT_SWITCH = 0x2D
-
-_ROW_ARRAYS = (
-    "_r_is_av",
-    "_r_electric",
-    "_r_length",
-    "_r_min_gap",
-    "_r_age",
-    "_r_vclass",
-    "_r_fuel",
-    "_r_emclass",
-    "_r_prev_speed",
-    "_r_exit",
-    "_r_exit_code",
-    "_r_default_link",
-)
-_APPROACH_EDGE = re.compile(r"^([A-Z])2(?:TL)(_intern)?$")
-_EXIT_EDGE = re.compile(r"^TL2([A-Z])$")
-_GET_SPEED = operator.itemgetter(VAR_SPEED)
-_GET_LANE = operator.itemgetter(VAR_LANE_ID)
-_GET_POS = operator.itemgetter(VAR_LANEPOSITION)
-_GET_CO2 = operator.itemgetter(VAR_CO2EMISSION)
 _GET_LEADER = operator.itemgetter(VAR_LEADER)
 _GET_SPEED_WO = operator.itemgetter(VAR_SPEED_WITHOUT_TRACI)
-
-
-class _LaneCodes(dict):
-    """Lane id -> code; unknown lanes (should not happen) map to -1."""
-
-    def __missing__(self, key: str) -> int:
-        return -1
-
-
-_DIRECTION_CLASS = {"r": 0, "R": 0, "s": 1, "l": 2, "L": 2, "t": 2}
 
 
 def _sumo_module(gui: bool) -> Any:
@@ -135,248 +114,6 @@ def _sumo_module(gui: bool) -> Any:
     import libsumo
 
     return libsumo
-
-
-def _phase_class(state: str) -> int:
-    """0 green (may pass), 1 yellow, 2 red (anything that must stop: r, s, u)."""
-    if state in "gGoO":
-        return 0
-    if state in "yY":
-        return 1
-    return 2
-
-
-@dataclass
-class _NetTables:
-    """Per-lane and per-link lookup tables of one network (built once per scenario start)."""
-
-    lane_code: dict[str, int]
-    lane_offset: np.ndarray  # d = lane_offset - lanePosition  (signed distance to the stop line)
-    lane_edge_class: np.ndarray  # 0 incoming, 1 junction, 2 outgoing
-    lane_index: np.ndarray
-    lane_speed: np.ndarray
-    lane_grade: np.ndarray
-    lane_left: np.ndarray  # code of the lane to the left on the same edge, -1 if none
-    lane_right: np.ndarray
-    lane_on_approach: np.ndarray  # bool: between the ghost junction and the stop line
-    lane_link: dict[tuple[int, str], int]  # (lane code, exit approach) -> TL link index
-    lane_link_arr: np.ndarray  # (n_lanes, 26): the same by exit code (A=0...), -1 if none
-    next_lane: np.ndarray  # (n_lanes, 26): next lane along a route to that exit, -1 if none
-    lane_length: np.ndarray
-    approach_link: dict[tuple[str, str], int]  # (approach, exit) -> first TL link index
-    direction: dict[tuple[str, str], int]  # (approach, exit) -> 0 right, 1 straight, 2 left
-    phase_class: np.ndarray  # (n_phases, n_links)
-    same_rest: np.ndarray  # (n_phases, n_links): time the class lasts after the phase ends
-    green_rest: np.ndarray  # (n_phases, n_links): time to next green after the phase ends (0 if green)
-    cycle: float
-
-
-def _build_tables(sumo: Any, tl_id: str, context: Any) -> _NetTables:
-    lanes = list(sumo.lane.getIDList())
-    code = _LaneCodes((lane, i) for i, lane in enumerate(lanes))
-    n = len(lanes)
-    edge_of = [sumo.lane.getEdgeID(lane) for lane in lanes]
-    length = np.array([sumo.lane.getLength(lane) for lane in lanes])
-    speed = np.array([sumo.lane.getMaxSpeed(lane) for lane in lanes])
-    index = np.array([int(lane.rsplit("_", 1)[1]) for lane in lanes], dtype=np.int64)
-    links = {lane: sumo.lane.getLinks(lane) for lane in lanes}
-
-    tl_prefix = f":{tl_id}_"
-    edge_class = np.zeros(n, dtype=np.int64)
-    for i, (lane, edge) in enumerate(zip(lanes, edge_of)):
-        if lane.startswith(tl_prefix):
-            edge_class[i] = 1
-        elif (
-            _EXIT_EDGE.match(edge)
-            or not (edge.startswith(":") or "2" in edge)
-            or (_EXIT_EDGE.match(edge) is None and edge.startswith(f"{tl_id}2"))
-        ):
-            edge_class[i] = 2
-    # lanes of the last approach edge: their links enter the TL junction
-    final = np.array([any(lk[4].startswith(tl_prefix) for lk in links[lane]) for lane in lanes], dtype=bool)
-    # distance from the lane end to the stop line, following links towards TL (incoming region only)
-    down = np.full(n, np.inf)
-    down[final] = 0.0
-    for _ in range(8):  # a handful of edges at most between a feeder and TL
-        changed = False
-        for i, lane in enumerate(lanes):
-            if final[i] or edge_class[i] != 0:
-                continue
-            best = down[i]
-            for lk in links[lane]:
-                succ, via = lk[0], lk[4]
-                j = code.get(succ)
-                if j is None or not math.isfinite(down[j]):
-                    continue
-                via_len = length[code[via]] if via in code else 0.0
-                best = min(best, via_len + length[j] + down[j])
-            if best < down[i]:
-                down[i], changed = best, True
-        if not changed:
-            break
-    # d = offset - lanePosition; past the stop line offset = -(distance already driven in the junction)
-    offset = np.zeros(n)
-    for i in range(n):
-        if edge_class[i] == 0:
-            offset[i] = length[i] + (down[i] if math.isfinite(down[i]) else 0.0)
-    past = np.full(n, np.nan)
-    fed_by_internal = {lk[0] for i in range(n) if edge_class[i] == 1 for lk in links[lanes[i]]}
-    for i in range(n):
-        if edge_class[i] == 1 and lanes[i] not in fed_by_internal:
-            past[i] = 0.0  # first piece of a junction crossing
-    for _ in range(4):  # internal lanes of TL come in at most a few pieces
-        for i in range(n):
-            if edge_class[i] != 1 or np.isnan(past[i]):
-                continue
-            for lk in links[lanes[i]]:
-                j = code.get(lk[0])
-                if j is not None and edge_class[j] in (1, 2):
-                    cand = past[i] - length[i]
-                    past[j] = cand if np.isnan(past[j]) else min(past[j], cand)
-    offset[edge_class >= 1] = np.nan_to_num(past[edge_class >= 1], nan=0.0)
-    approach_edge = np.array([bool(_APPROACH_EDGE.match(e)) for e in edge_of], dtype=bool)
-    on_approach = approach_edge | np.array(
-        [e.startswith(":") and not e.startswith(tl_prefix) and "_intern" in e for e in edge_of], dtype=bool
-    )
-    # left/right neighbour lanes on the same edge
-    by_edge: dict[tuple[str, int], int] = {(edge_of[i], int(index[i])): i for i in range(n)}
-    left = np.array([by_edge.get((edge_of[i], int(index[i]) + 1), -1) for i in range(n)], dtype=np.int64)
-    right = np.array([by_edge.get((edge_of[i], int(index[i]) - 1), -1) for i in range(n)], dtype=np.int64)
-
-    # grade: context grade on the approach (rise towards TL), minus the exit approach's grade on TL2X
-    grade = np.zeros(n)
-    names = {a.name: a for a in getattr(context, "approaches", ())}
-    for i, e in enumerate(edge_of):
-        m = _APPROACH_EDGE.match(e)
-        if m and m.group(1) in names:
-            grade[i] = names[m.group(1)].grade
-        m = _EXIT_EDGE.match(e)
-        if m and m.group(1) in names:
-            grade[i] = -names[m.group(1)].grade
-
-    # signal links
-    controlled = sumo.trafficlight.getControlledLinks(tl_id)
-    lane_link: dict[tuple[int, str], int] = {}
-    approach_link: dict[tuple[str, str], int] = {}
-    direction: dict[tuple[str, str], int] = {}
-    dir_of_via: dict[str, str] = {}
-    for lane in lanes:
-        for lk in links[lane]:
-            if lk[4]:
-                dir_of_via[lk[4]] = lk[6]
-    for li, conns in enumerate(controlled):
-        for conn in conns:
-            in_lane, out_lane, via = conn[0], conn[1], conn[2]
-            m_in = _APPROACH_EDGE.match(sumo.lane.getEdgeID(in_lane))
-            m_out = _EXIT_EDGE.match(sumo.lane.getEdgeID(out_lane))
-            if not m_in or not m_out or in_lane not in code:
-                continue
-            key = (m_in.group(1), m_out.group(1))
-            lane_link.setdefault((code[in_lane], key[1]), li)
-            approach_link.setdefault(key, li)
-            if key not in direction:
-                direction[key] = _DIRECTION_CLASS.get(dir_of_via.get(via, "s"), 1)
-
-    lane_link_arr = np.full((n, 26), -1, dtype=np.int64)
-    for (lc, ex), li in lane_link.items():
-        lane_link_arr[lc, _exit_code(ex)] = li
-    # next lane along a route (for the numpy leader search): internal lanes included
-    next_lane = np.full((n, 26), -1, dtype=np.int64)
-    for i, lane in enumerate(lanes):
-        if edge_class[i] == 2:
-            continue  # routes end on TL2X
-        best, best_cost = -1, np.inf
-        for lk in links[lane]:
-            succ, via = lk[0], lk[4]
-            j = code.get(succ)
-            if j is None:
-                continue
-            step = code.get(via, j) if via else j
-            if final[i]:  # into the junction: depends on the exit
-                m_out = _EXIT_EDGE.match(edge_of[j])
-                if m_out:
-                    ex = _exit_code(m_out.group(1))
-                    if next_lane[i, ex] < 0:
-                        next_lane[i, ex] = step
-                continue
-            cost = 0.0 if edge_class[i] == 1 else (down[j] if math.isfinite(down[j]) else np.inf)
-            if best < 0 or cost < best_cost:
-                best, best_cost = step, cost
-        if not final[i] and best >= 0:
-            next_lane[i, :] = best
-    logic = _current_logic(sumo, tl_id)
-    states = [p.state for p in logic.phases]
-    durations = np.array([float(p.duration) for p in logic.phases])
-    n_links = max((len(s) for s in states), default=0)
-    cls = np.array([[_phase_class(s[k]) if k < len(s) else 0 for k in range(n_links)] for s in states], dtype=np.int64)
-    n_phases = len(states)
-    cycle = float(durations.sum())
-    same_rest = np.zeros((n_phases, n_links))
-    green_rest = np.zeros((n_phases, n_links))
-    cap = 2.0 * cycle
-    for p in range(n_phases):
-        for k in range(n_links):
-            total, q = 0.0, (p + 1) % n_phases
-            for _ in range(n_phases - 1):
-                if cls[q, k] != cls[p, k]:
-                    break
-                total += durations[q]
-                q = (q + 1) % n_phases
-            else:
-                total = cap  # never changes
-            same_rest[p, k] = min(total, cap)
-            if cls[p, k] == 0:
-                continue
-            total, q, found = 0.0, (p + 1) % n_phases, False
-            for _ in range(n_phases - 1):
-                if cls[q, k] == 0:
-                    found = True
-                    break
-                total += durations[q]
-                q = (q + 1) % n_phases
-            green_rest[p, k] = total if found else cap
-    return _NetTables(
-        lane_code=code,
-        lane_offset=offset,
-        lane_edge_class=edge_class,
-        lane_index=index,
-        lane_speed=speed,
-        lane_grade=grade,
-        lane_left=left,
-        lane_right=right,
-        lane_on_approach=on_approach,
-        lane_link=lane_link,
-        lane_link_arr=lane_link_arr,
-        next_lane=next_lane,
-        lane_length=length,
-        approach_link=approach_link,
-        direction=direction,
-        phase_class=cls,
-        same_rest=same_rest,
-        green_rest=green_rest,
-        cycle=cycle,
-    )
-
-
-def _exit_code(name: str) -> int:
-    """Exit approach letter -> 0..25 (0 for an unknown exit)."""
-    return ord(name) - ord("A") if len(name) == 1 and "A" <= name <= "Z" else 0
-
-
-def _current_logic(sumo: Any, tl_id: str) -> Any:
-    program = sumo.trafficlight.getProgram(tl_id)
-    logics = sumo.trafficlight.getAllProgramLogics(tl_id)
-    for logic in logics:
-        if logic.programID == program:
-            return logic
-    return logics[0]
-
-
-def _resolve_vtype(vtypes: dict[str, Any], type_id: str) -> Any:
-    info = vtypes.get(type_id)
-    if info is None:  # e.g. "av_x@vehicle" copies SUMO makes of a vType
-        info = vtypes.get(type_id.split("@", 1)[0])
-    return info
 
 
 class SlotSimulation:
@@ -401,6 +138,9 @@ class SlotSimulation:
     :param sumo_leader: take the own-lane leader from SUMO (``VAR_LEADER`` subscription, slower) instead of
         the numpy search along the route
     :param auto_restart: start the next sim episode as soon as one ends (``False``: stop, see :attr:`finished`)
+    :param collision_action: SUMO's ``--collision.action``: ``"none"`` (IntersectionZoo's: vehicles go on,
+        the collision is counted), ``"warn"``, ``"teleport"`` (SUMO's default; libsumo then returns sentinel
+        values for the teleported vehicles, which are caught and counted) or ``"remove"``
     """
 
     #: read libsumo state with per-vehicle getters (``False``: subscriptions, as through TraCI; same values)
@@ -425,6 +165,7 @@ class SlotSimulation:
         sumo_args: Sequence[str] = (),
         auto_restart: bool = True,
         sumo_leader: bool = False,
+        collision_action: str = "none",
     ) -> None:
         if not isinstance(n_slots, int | np.integer) or n_slots < 1:
             raise ValueError(f"SlotSimulation: n_slots={n_slots!r} is invalid; must be an integer >= 1")
@@ -435,6 +176,10 @@ class SlotSimulation:
         if not (isinstance(horizon, int | float) and horizon > warmup + step_length):
             raise ValueError(
                 f"SlotSimulation: horizon={horizon!r} is invalid; must exceed warmup + one step ({warmup + step_length} s)"
+            )
+        if collision_action not in COLLISION_ACTIONS:
+            raise ValueError(
+                f"SlotSimulation: collision_action={collision_action!r} is invalid; allowed {', '.join(COLLISION_ACTIONS)}"
             )
         if penetration is not None and not 0.0 <= penetration <= 1.0:
             raise ValueError(f"SlotSimulation: penetration={penetration!r} is invalid; must be in [0, 1]")
@@ -456,6 +201,7 @@ class SlotSimulation:
         self.sumo_args = tuple(sumo_args)
         self.auto_restart = bool(auto_restart)
         self.sumo_leader = bool(sumo_leader)
+        self.collision_action = collision_action
         self.finished = False
         self._idm = IDMExpert(self.layout)
         self._rng = np.random.default_rng([self.seed, self.sim_index])  # fleet-reward draws
@@ -575,7 +321,7 @@ class SlotSimulation:
         for _ in range(n_warm):
             self._advance(control=False)
         self._warm = False
-        self._assign_free_slots()
+        self._assign_slots()
         self._read_slots()
         self._starting = False
 
@@ -596,6 +342,8 @@ class SlotSimulation:
             "--time-to-teleport",
             "-1",
             "--collision.check-junctions",
+            "--collision.action",
+            self.collision_action,
             "--seed",
             str(seed),
             "--no-step-log",
@@ -644,51 +392,37 @@ class SlotSimulation:
         sumo = self._sumo
         tl_id = getattr(self.built, "tl_id", "TL")
         self.tl_id = tl_id
-        self.tables = _build_tables(sumo, tl_id, self.context)
+        self.tables = build_tables(sumo, tl_id, self.context)
         sumo.trafficlight.subscribe(tl_id, [TL_CURRENT_PHASE, TL_NEXT_SWITCH])
-        self._vtypes = dict(self.built.vtypes)
-        self._vtype_cache: dict[str, tuple] = {}
-        self._route_cache: dict[str, tuple] = {}
-        self._base_vars = [VAR_SPEED, VAR_LANE_ID, VAR_LANEPOSITION]
-        if self.emission_model.uses_sumo_co2:
-            self._base_vars.append(VAR_CO2EMISSION)
-        self._av_vars = [*self._base_vars, VAR_LEADER] if self.sumo_leader else list(self._base_vars)
+        self.vehicles = VehicleTable(
+            sumo,
+            self.tables,
+            dict(self.built.vtypes),
+            self.step_length,
+            read_co2=self.emission_model.uses_sumo_co2,
+            use_getters=self._use_getters,
+        )
+        self._native = self.vehicles.native
+        self._av_vars = list(self.vehicles.base_vars) + ([VAR_LEADER] if self.sumo_leader else [])
         if self.lane_change_guard:
             self._av_vars.append(VAR_SPEED_WITHOUT_TRACI)
         self._av_params = {VAR_LEADER: FAR_GAP}
-        # libsumo: read state with per-vehicle getters of its C module instead of subscriptions (SUMO
-        # evaluates subscriptions inside simulationStep and libsumo builds a dict per vehicle: measured
-        # ~1.6x the cost of the getters); TraCI (sumo-gui) keeps the subscriptions (one round trip)
-        self._native = getattr(sumo, "_libsumo", None) if self._use_getters else None
-        self._alive_ids: list[str] = []  # vehicles in the network, sorted like SUMO's result maps
-        self._alive_rows = np.zeros(0, dtype=np.int64)
-        self._alive_dirty = False
-        self._fresh = np.zeros(self.n_slots, dtype=bool)  # slot got its vehicle after the last _read_all
-        # per-vehicle rows (monotonic within an episode)
-        self._row_of: dict[str, int] = {}
-        self._ids: list[str] = []
-        self._route_of_row: dict[int, tuple] = {}
-        for name in _ROW_ARRAYS:  # drop the previous episode's per-vehicle arrays
-            self.__dict__.pop(name, None)
-        self._cap = 0
-        self._n_rows = 0
-        self._grow(1024)
-        # slots
-        self._slot_row = np.full(self.n_slots, -1, dtype=np.int64)
-        self._slot_of_row: dict[int, int] = {}
+        self._fresh = np.zeros(self.n_slots, dtype=bool)  # slot got its vehicle after the last state read
+        self.slots = SlotAllocator(self.n_slots)
         self._slot_static = np.zeros((self.n_slots, self.layout.size), dtype=np.float32)
         self._slot_return = np.zeros(self.n_slots)
         self._slot_len = np.zeros(self.n_slots, dtype=np.int64)
         self._obs = self.layout.empty(self.n_slots)
+        self._occ = np.zeros(0, dtype=np.int64)
         self._empty_obs = self.layout.empty(1)[0]
         self._pred_idm = np.full(self.n_slots, np.nan)
         self._sumo_speed = np.full(self.n_slots, np.nan)
         self._slot_speed = np.zeros(self.n_slots)
         self._slot_lane = np.full(self.n_slots, -1, dtype=np.int64)
-        self._pending_avs: list[int] = []  # AV rows waiting for a free slot, in departure order
         self._warm = self.warmup > 0
         self._time = float(sumo.simulation.getTime())
         self._steps = 0
+        self._arrived_rows: list[int] = []
         ctx = self.context
         self.metrics_recorder = MetricsRecorder(
             scenario=getattr(ctx, "name", "?"),
@@ -699,139 +433,56 @@ class SlotSimulation:
         )
         self._temperature = float(getattr(ctx, "temperature", 20.0))
         self._humidity = float(getattr(ctx, "humidity", 50.0))
-        self._current: dict[str, Any] = {}
+        self.state: VehicleState | None = None
+        self._emission = np.zeros(0)
 
-    def _grow(self, need: int) -> None:
-        if need <= self._cap:
+    @property
+    def _slot_row(self) -> np.ndarray:
+        """Vehicle row of each slot (``-1``: empty)."""
+        return self.slots.slot_row
+
+    @property
+    def _ids(self) -> list[str]:
+        return self.vehicles.ids
+
+    # -- slots ------------------------------------------------------------------------------------------
+    def _assign_slots(self) -> None:
+        """Free slots to the AVs in the control region that have none (departure order), and count AV-steps."""
+        state, veh = self.state, self.vehicles
+        if state is None or len(state) == 0:
             return
-        cap = max(need, 2 * self._cap)
-
-        def grow(arr: np.ndarray | None, fill: Any, dtype: Any) -> np.ndarray:
-            out = np.full(cap, fill, dtype=dtype)
-            if arr is not None:
-                out[: len(arr)] = arr
-            return out
-
-        g = getattr
-        self._r_is_av = grow(g(self, "_r_is_av", None), False, bool)
-        self._r_electric = grow(g(self, "_r_electric", None), False, bool)
-        self._r_length = grow(g(self, "_r_length", None), 5.0, np.float64)
-        self._r_min_gap = grow(g(self, "_r_min_gap", None), 2.5, np.float64)
-        self._r_age = grow(g(self, "_r_age", None), 0.0, np.float64)
-        self._r_vclass = grow(g(self, "_r_vclass", None), "", object)
-        self._r_fuel = grow(g(self, "_r_fuel", None), "", object)
-        self._r_emclass = grow(g(self, "_r_emclass", None), "", object)
-        self._r_prev_speed = grow(g(self, "_r_prev_speed", None), np.nan, np.float64)
-        self._r_exit = grow(g(self, "_r_exit", None), "", object)
-        self._r_exit_code = grow(g(self, "_r_exit_code", None), 0, np.int64)
-        self._r_default_link = grow(g(self, "_r_default_link", None), -1, np.int64)
-        self._cap = cap
-
-    # -- departures / slots ---------------------------------------------------------------------------
-    def _on_departed(self, vid: str) -> None:
+        rows, lanes = state.rows, state.lanes
+        in_region = self.tables.lane_controlled[np.maximum(lanes, 0)] & (lanes >= 0)
+        cand = rows[veh.is_av[rows] & in_region & (veh.slot[rows] < 0)]
+        cand.sort()
+        slots, new_rows = self.slots.assign(cand, veh.slot)
+        if len(cand) > len(new_rows):
+            left_out = cand[len(new_rows) :]
+            fresh = left_out[~veh.ever_uncontrolled[left_out]]
+            veh.ever_uncontrolled[fresh] = True
+            self.metrics_recorder.n_av_uncontrolled += len(fresh)
+        if len(new_rows) == 0:
+            return
         sumo = self._sumo
-        row = self._n_rows
-        self._n_rows += 1
-        self._grow(self._n_rows)
-        self._row_of[vid] = row
-        self._ids.append(vid)
-        type_id = sumo.vehicle.getTypeID(vid)
-        cached = self._vtype_cache.get(type_id)
-        if cached is None:
-            info = _resolve_vtype(self._vtypes, type_id)
-            if info is None:  # a vType unknown to the builder: treat by its id prefix
-                is_av = type_id.startswith("av")
-                cached = (is_av, False, 5.0, 2.5, 0.0, "passenger", "gasoline", "")
-            else:
-                cached = (
-                    bool(info.is_av),
-                    bool(info.electric),
-                    float(getattr(info, "length", 5.0)),
-                    float(getattr(info, "min_gap", 2.5)),
-                    float(info.age),
-                    str(info.vehicle_class),
-                    str(info.fuel),
-                    str(info.emission_class),
-                )
-            self._vtype_cache[type_id] = cached
-        (
-            self._r_is_av[row],
-            self._r_electric[row],
-            self._r_length[row],
-            self._r_min_gap[row],
-            self._r_age[row],
-            self._r_vclass[row],
-            self._r_fuel[row],
-            self._r_emclass[row],
-        ) = cached
-        route_id = sumo.vehicle.getRouteID(vid)
-        route = self._route_cache.get(route_id)
-        if route is None:
-            approach, exit_ = "", ""
-            for edge in sumo.vehicle.getRoute(vid):
-                m = _APPROACH_EDGE.match(edge)
-                if m:
-                    approach = m.group(1)
-                m = _EXIT_EDGE.match(edge)
-                if m:
-                    exit_ = m.group(1)
-            route = (approach, exit_, self.tables.approach_link.get((approach, exit_), 0))
-            self._route_cache[route_id] = route
-        self._r_exit[row] = route[1]
-        self._r_exit_code[row] = _exit_code(route[1])
-        self._r_default_link[row] = route[2]
-        self._r_prev_speed[row] = np.nan
-        self.metrics_recorder.on_departed(row, self._time, warm=self._warm, is_av=bool(self._r_is_av[row]))
-        if self._native is None:
-            sumo.vehicle.subscribe(vid, self._base_vars)
-        self._alive_dirty = True
-        if self._r_is_av[row]:  # during the warm-up it waits for the end of the warm-up
-            self._pending_avs.append(row)
-        self._route_of_row[row] = route
-
-    def _assign_free_slots(self) -> None:
-        if not self._pending_avs:
-            return
-        free = np.flatnonzero(self._slot_row < 0)
-        keep: list[int] = []
-        k = 0
-        for row in self._pending_avs:
-            vid = self._ids[row]
-            if vid not in self._row_of:  # left already
-                continue
-            if k < len(free):
-                slot = int(free[k])
-                k += 1
-                self._slot_row[slot] = row
-                self._slot_of_row[row] = slot
-                self._slot_static[slot] = self._static_features(row)
-                self._slot_return[slot] = 0.0
-                self._slot_len[slot] = 0
-                self._pred_idm[slot] = np.nan
-                if self._native is None:
-                    self._sumo.vehicle.subscribe(vid, self._av_vars, parameters=self._av_params)
-                self._fresh[slot] = True
-                # Keep SUMO's safe speed, right of way and red-light braking, but not the vType's accel /
-                # decel caps: the policy's [-3, 3] m/s² must be realisable, and a capped brake (1.67 m/s²
-                # for the nominal car) behind a stopped queue made controlled AVs rear-end (measured: 52
-                # collisions in 300 s of GLOSA at 100 %, 4 with this mode, as many as all-human traffic).
-                self._sumo.vehicle.setSpeedMode(vid, AV_SPEED_MODE)
-                self.metrics_recorder.n_av_controlled += 1
-            else:
-                keep.append(row)
-        # AVs that found no slot now stay with SUMO's driver for good (counted once)
-        self.metrics_recorder.n_av_uncontrolled += len(keep)
-        self._pending_avs = []
+        for slot, row in zip(slots.tolist(), new_rows.tolist()):
+            vid = veh.ids[row]
+            self._slot_static[slot] = self._static_features(row)
+            self._slot_return[slot] = 0.0
+            self._slot_len[slot] = 0
+            self._pred_idm[slot] = np.nan
+            if self._native is None:
+                sumo.vehicle.subscribe(vid, self._av_vars, parameters=self._av_params)
+            self._fresh[slot] = True
+            # Keep SUMO's safe speed, right of way and red-light braking, but not the vType's accel / decel
+            # caps: the policy's [-3, 3] m/s² must be realisable (a capped brake behind a stopped queue made
+            # controlled AVs rear-end: measured 52 collisions in 300 s of GLOSA at 100 % with the human vType).
+            sumo.vehicle.setSpeedMode(vid, AV_SPEED_MODE)
+        self.metrics_recorder.n_av_controlled += len(new_rows)
 
     def _static_features(self, row: int) -> np.ndarray:
         # the same for every vehicle of one route and vehicle kind in an episode: cached per episode
-        key = (
-            self._route_of_row[row],
-            self._r_electric[row],
-            self._r_vclass[row],
-            self._r_fuel[row],
-            self._r_age[row],
-        )
+        veh = self.vehicles
+        key = (veh.route_of_row[row], veh.electric[row], veh.vclass[row], veh.fuel[row], veh.age[row])
         cache = self.__dict__.get("_static_cache")
         if cache is None or cache[0] is not self.tables:
             cache = self._static_cache = (self.tables, {})
@@ -842,9 +493,10 @@ class SlotSimulation:
 
     def _compute_static_features(self, row: int) -> np.ndarray:
         lay = self.layout
+        veh = self.vehicles
         out = np.zeros(lay.size, dtype=np.float32)
         ctx = self.context
-        approach_name, exit_name, _ = self._route_of_row[row]
+        approach_name, exit_name, _ = veh.route_of_row[row]
         d = self.tables.direction.get((approach_name, exit_name), 1)
         out[lay.index("destination") + d] = 1.0
 
@@ -864,12 +516,12 @@ class SlotSimulation:
         put("cycle", self.tables.cycle)
         put("temperature", self._temperature)
         put("humidity", self._humidity)
-        put("electric", float(self._r_electric[row]))
-        if self._r_vclass[row] in lay.vehicle_classes:
-            out[lay.index("vehicle_class") + lay.vehicle_classes.index(self._r_vclass[row])] = 1.0
-        if self._r_fuel[row] in lay.fuels:
-            out[lay.index("fuel") + lay.fuels.index(self._r_fuel[row])] = 1.0
-        put("age", float(self._r_age[row]))
+        put("electric", float(veh.electric[row]))
+        if veh.vclass[row] in lay.vehicle_classes:
+            out[lay.index("vehicle_class") + lay.vehicle_classes.index(veh.vclass[row])] = 1.0
+        if veh.fuel[row] in lay.fuels:
+            out[lay.index("fuel") + lay.fuels.index(veh.fuel[row])] = 1.0
+        put("age", float(veh.age[row]))
         put("active", 1.0)
         return out
 
@@ -881,127 +533,97 @@ class SlotSimulation:
         self._time = float(sumo.simulation.getTime())
         self._steps += 1
         rec = self.metrics_recorder
-        rec.collisions += sumo.simulation.getCollidingVehiclesNumber()
+        colliding = sumo.simulation.getCollidingVehiclesNumber()
+        if colliding:  # getCollidingVehiclesNumber counts vehicles: two per collision
+            rec.colliding_vehicles += colliding
+            rec.collisions += len(sumo.simulation.getCollisions())
         rec.teleports += sumo.simulation.getStartingTeleportNumber()
+        veh = self.vehicles
         self._arrived_rows = []
         for vid in sumo.simulation.getArrivedIDList():
-            row = self._row_of.pop(vid, None)
+            row = veh.remove(vid)
             if row is not None:
                 self._arrived_rows.append(row)
                 rec.on_arrived(row, self._time)
-                self._alive_dirty = True
         for vid in sumo.simulation.getDepartedIDList():
-            self._on_departed(vid)
+            row = veh.add(vid)
+            rec.on_departed(row, self._time, warm=self._warm, is_av=bool(veh.is_av[row]))
         if self._warm and self._time >= self.warmup - 1e-9:
             rec.warmup_end = self._time
-        self._read_all()
-
-    def _read_all(self) -> None:
-        sumo = self._sumo
-        native = self._native
         self._fresh[:] = False
-        sumo_co2 = None
-        if native is not None:
-            # the vehicles that departed and did not arrive, in SUMO's (sorted) order, rebuilt on changes only
-            if self._alive_dirty:
-                self._alive_ids = sorted(self._row_of)
-                self._alive_rows = np.fromiter(
-                    map(self._row_of.__getitem__, self._alive_ids), dtype=np.int64, count=len(self._alive_ids)
-                )
-                self._alive_dirty = False
-            ids = self._alive_ids
-            n = len(ids)
-            res = vals = None
-            rows = self._alive_rows
-            speed = np.fromiter(map(native.vehicle_getSpeed, ids), dtype=np.float64, count=n)
-            lanes = np.fromiter(
-                map(self.tables.lane_code.__getitem__, map(native.vehicle_getLaneID, ids)), dtype=np.int64, count=n
-            )
-            pos = np.fromiter(map(native.vehicle_getLanePosition, ids), dtype=np.float64, count=n)
-            if self.emission_model.uses_sumo_co2:
-                sumo_co2 = np.fromiter(map(native.vehicle_getCO2Emission, ids), dtype=np.float64, count=n)
-        else:
-            res = sumo.vehicle.getAllSubscriptionResults()
-            n = len(res)
-            vals = list(res.values())
-            rows = np.fromiter(map(self._row_of.__getitem__, res), dtype=np.int64, count=n)
-            speed = np.fromiter(map(_GET_SPEED, vals), dtype=np.float64, count=n)
-            lanes = np.fromiter(map(self.tables.lane_code.__getitem__, map(_GET_LANE, vals)), dtype=np.int64, count=n)
-            pos = np.fromiter(map(_GET_POS, vals), dtype=np.float64, count=n)
-            if self.emission_model.uses_sumo_co2:
-                sumo_co2 = np.fromiter(map(_GET_CO2, vals), dtype=np.float64, count=n)
-        prev = self._r_prev_speed[rows]
-        accel = (speed - prev) / self.step_length
-        accel[np.isnan(prev)] = 0.0  # first step of a vehicle
-        self._r_prev_speed[rows] = speed
-        safe_lanes = np.maximum(lanes, 0)
+        state = self.state = veh.read()
+        rec.sentinel_readings += state.n_sentinels
+        self._emission = self._emissions(state)
+        lanes = state.lanes
+        on_approach = self.tables.lane_on_approach[np.maximum(lanes, 0)] & (lanes >= 0)
+        rec.on_step(state.rows, state.speed, self._emission, on_approach, warm=self._warm)
+
+    def _emissions(self, state: VehicleState) -> np.ndarray:
+        """CO2 (g) of every vehicle in the network during the last step."""
+        n = len(state)
+        veh = self.vehicles
+        rows = state.rows
         model = self.emission_model
         if type(model) is SumoEmissionModel:  # fast path of the default model (same result)
-            emission = sumo_co2 * (self.step_length / 1000.0)
-            emission[self._r_electric[rows]] = 0.0
-        elif n:
-            inputs = EmissionInputs(
-                speed=speed,
-                acceleration=accel,
-                grade=self.tables.lane_grade[safe_lanes],
-                temperature=np.full(n, self._temperature),
-                humidity=np.full(n, self._humidity),
-                electric=self._r_electric[rows],
-                vehicle_class=self._r_vclass[rows],
-                fuel=self._r_fuel[rows],
-                age=self._r_age[rows],
-                emission_class=self._r_emclass[rows],
-                step_length=self.step_length,
-                sumo_co2=sumo_co2,
-            )
-            emission = np.asarray(model(inputs), dtype=np.float64)
-        else:
-            emission = np.zeros(0)
-        on_approach = self.tables.lane_on_approach[safe_lanes] & (lanes >= 0)
-        self.metrics_recorder.on_step(rows, speed, emission, on_approach, warm=self._warm)
-        idx_of_row = np.full(self._n_rows, -1, dtype=np.int64)
-        idx_of_row[rows] = np.arange(n)
-        self._current = {
-            "idx_of_row": idx_of_row,
-            "res": res,
-            "vals": vals,
-            "rows": rows,
-            "speed": speed,
-            "lanes": lanes,
-            "pos": pos,
-            "accel": accel,
-            "emission": emission,
-        }
+            emission = state.sumo_co2 * (self.step_length / 1000.0)
+            emission[veh.electric[rows]] = 0.0
+            return emission
+        if n == 0:
+            return np.zeros(0)
+        inputs = EmissionInputs(
+            speed=state.speed,
+            acceleration=state.accel,
+            grade=self.tables.lane_grade[np.maximum(state.lanes, 0)],
+            temperature=np.full(n, self._temperature),
+            humidity=np.full(n, self._humidity),
+            electric=veh.electric[rows],
+            vehicle_class=veh.vclass[rows],
+            fuel=veh.fuel[rows],
+            age=veh.age[rows],
+            emission_class=veh.emclass[rows],
+            step_length=self.step_length,
+            sumo_co2=state.sumo_co2,
+        )
+        emission = np.asarray(model(inputs), dtype=np.float64)
+        bad = ~np.isfinite(emission) | (emission < 0)
+        if bad.any():  # a user model's NaN must not reach a reward or a metric
+            self.metrics_recorder.sentinel_readings += int(bad.sum())
+            emission = np.where(bad, 0.0, emission)
+        return emission
+
+    def _speed_limit(self, lanes: np.ndarray) -> np.ndarray:
+        return np.where(lanes >= 0, self.tables.lane_speed[np.maximum(lanes, 0)], 0.0)
 
     def _read_slots(self) -> None:
         """Observations of the occupied slots from the current state (numpy)."""
-        cur = self._current
+        state = self.state
         lay = self.layout
         t = self.tables
+        veh = self.vehicles
         obs = self._obs
         obs[:] = 0.0
-        occ = np.flatnonzero(self._slot_row >= 0)
+        occ = self.slots.occupied()
         self._occ = occ
-        if len(occ) == 0 or not cur:
+        if len(occ) == 0 or state is None:
             return
-        idx_of_row = cur["idx_of_row"]
-        slot_rows = self._slot_row[occ]
-        idx = idx_of_row[slot_rows]
+        slot_rows = self.slots.slot_row[occ]
+        idx = state.idx_of_row[slot_rows]
         present = idx >= 0  # a slot vehicle is always present (arrivals were removed), but stay safe
         occ, idx, slot_rows = occ[present], idx[present], slot_rows[present]
         self._occ = occ
-        speed = cur["speed"][idx]
-        lanes = cur["lanes"][idx]
+        speed = state.speed[idx]
+        lanes = state.lanes[idx]
         safe = np.maximum(lanes, 0)
-        pos = cur["pos"][idx]
+        pos = state.pos[idx]
         d = t.lane_offset[safe] - pos
         d = _clip(d, -2 * lay.distance_scale, 2 * lay.distance_scale)
         # signal
         tl = self._sumo.trafficlight.getSubscriptionResults(self.tl_id)
         phase = int(tl[TL_CURRENT_PHASE])
         remaining = max(float(tl[TL_NEXT_SWITCH]) - self._time, 0.0)
-        lane_link = t.lane_link_arr[safe, self._r_exit_code[slot_rows]]
-        link = np.where((lanes >= 0) & (lane_link >= 0), lane_link, self._r_default_link[slot_rows])
+        exit_codes = veh.exit_code[slot_rows]
+        lane_link = t.lane_link_arr[safe, exit_codes]
+        link = np.where((lanes >= 0) & (lane_link >= 0), lane_link, veh.default_link[slot_rows])
         n_links = t.phase_class.shape[1]
         link = _clip(link, 0, max(n_links - 1, 0))
         cls = t.phase_class[phase, link] if n_links else np.zeros(len(occ), dtype=np.int64)
@@ -1010,20 +632,18 @@ class SlotSimulation:
         # neighbours from all vehicles' lane positions (numpy); optionally SUMO's own leader
         native = self._native
         if native is None:
-            vals = cur["vals"]
+            vals = state.vals or []
             slot_vals = [vals[i] for i in idx.tolist()]
         else:
-            ids = self._ids
-            slot_ids = [ids[r] for r in slot_rows.tolist()]
-        self._slot_exit_codes = self._r_exit_code[slot_rows]
-        neigh = self._neighbours(idx, lanes, pos)
+            slot_ids = [veh.ids[r] for r in slot_rows.tolist()]
+        neigh = self._neighbours(idx, exit_codes)
         if self.sumo_leader:
             if native is None:
                 leader = self._subscribed_leaders(slot_vals, slot_rows)
             else:
                 get_leader = self._sumo.vehicle.getLeader
                 leader = [get_leader(vid, FAR_GAP) or ("", -1.0) for vid in slot_ids]
-            neigh["leader"] = self._sumo_leaders(leader, slot_rows, idx_of_row, cur["speed"])
+            neigh["leader"] = self._sumo_leaders(leader, slot_rows, state.idx_of_row, state.speed)
         cols, scales, phase_col, edge_col = self._obs_columns()
         m = len(occ)
         # the dynamic fields in one (m, k) block divided by their scales (element-wise as field by field)
@@ -1050,12 +670,18 @@ class SlotSimulation:
                 wo = np.fromiter(map(native.vehicle_getSpeedWithoutTraCI, slot_ids), dtype=np.float64, count=m)
                 # a slot assigned after the last state read has no value yet (as with a subscription)
                 wo[self._fresh[occ]] = math.nan
+                wo[~((wo >= 0) & (wo <= MAX_SPEED))] = math.nan  # a sentinel: no guard decision this step
                 self._sumo_speed[occ] = wo
             else:
                 try:
                     self._sumo_speed[occ] = list(map(_GET_SPEED_WO, slot_vals))
                 except KeyError:
                     self._sumo_speed[occ] = [v.get(VAR_SPEED_WITHOUT_TRACI, math.nan) for v in slot_vals]
+
+    def _neighbours(self, idx: np.ndarray, exit_codes: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Neighbours of the slot vehicles at ``idx`` of the current state (:func:`find_neighbours`)."""
+        assert self.state is not None
+        return find_neighbours(self.tables, self.state, self.vehicles.length, idx, exit_codes)
 
     def _obs_columns(self) -> tuple[np.ndarray, np.ndarray, int, int]:
         """Columns and scales of the per-step fields (speed, distance, signal times, lane index, neighbours)."""
@@ -1071,112 +697,13 @@ class SlotSimulation:
             self._obs_cols = cached
         return cached[1]
 
-    def _neighbours(self, idx: np.ndarray, lanes: np.ndarray, pos: np.ndarray) -> dict[str, tuple]:
-        """Follower and side-lane leader/follower of the slot vehicles, from all vehicles' lane positions.
-
-        The own, left and right target lanes are searched in one batch (3 x the slots): the same
-        element-wise arithmetic as one search per lane, fewer numpy calls.
-        """
-        cur = self._current
-        all_lanes = cur["lanes"]
-        all_pos = cur["pos"]
-        all_speed = cur["speed"]
-        all_rows = cur["rows"]
-        length = self._r_length[all_rows]
-        order = np.lexsort((all_pos, all_lanes))
-        s_lanes = all_lanes[order]
-        s_pos = all_pos[order]
-        key_scale = 1e5  # lane positions are < 100 km
-        s_key = s_lanes * key_scale + s_pos
-        ego_len = self._r_length[all_rows[idx]]
-        t = self.tables
-        m = len(idx)
-        n_sorted = len(s_key)
-        safe = np.maximum(lanes, 0)
-        valid = lanes >= 0
-        # target lanes: own, left, right (-1: none)
-        tl = np.concatenate([lanes, np.where(valid, t.lane_left[safe], -1), np.where(valid, t.lane_right[safe], -1)])
-        pos3 = np.concatenate([pos, pos, pos])
-        q = tl * key_scale + pos3
-        hi = s_key.searchsorted(q, side="right")
-        lo = s_key.searchsorted(q, side="left") - 1  # the vehicle just behind (on the own lane: behind the ego)
-        valid3 = tl >= 0
-        # followers of the three target lanes
-        lo_c = np.maximum(lo, 0)
-        fol_ok = valid3 & (lo >= 0) & (s_lanes[lo_c] == tl)
-        fi = order[lo_c]
-        fol_gap = _clip(
-            np.where(fol_ok, pos3 - np.concatenate([ego_len, ego_len, ego_len]) - all_pos[fi], FAR_GAP), 0.0, FAR_GAP
-        )
-        fol_sp = np.where(fol_ok, all_speed[fi], 0.0)
-        # leaders of the side lanes: the first vehicle strictly ahead
-        hs, ts, ps = hi[m:], tl[m:], pos3[m:]
-        hi_c = np.minimum(hs, n_sorted - 1)
-        lead_ok = valid3[m:] & (hs < n_sorted) & (s_lanes[hi_c] == ts)
-        li = order[hi_c]
-        lead_gap = _clip(np.where(lead_ok, all_pos[li] - length[li] - ps, FAR_GAP), 0.0, FAR_GAP)
-        lead_sp = np.where(lead_ok, all_speed[li], 0.0)
-        return {
-            "leader": self._leader(lanes, pos, hi[:m], order, s_lanes, s_key, all_pos, all_speed, length, key_scale),
-            "follower": (fol_gap[:m], fol_sp[:m]),
-            "left_leader": (lead_gap[:m], lead_sp[:m]),
-            "left_follower": (fol_gap[m : 2 * m], fol_sp[m : 2 * m]),
-            "right_leader": (lead_gap[m:], lead_sp[m:]),
-            "right_follower": (fol_gap[2 * m :], fol_sp[2 * m :]),
-        }
-
-    def _leader(
-        self,
-        lanes: np.ndarray,
-        pos: np.ndarray,
-        hi: np.ndarray,
-        order: np.ndarray,
-        s_lanes: np.ndarray,
-        s_key: np.ndarray,
-        all_pos: np.ndarray,
-        all_speed: np.ndarray,
-        length: np.ndarray,
-        key_scale: float,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Leader along the route: ahead on the own lane, else the last vehicle of the next two lanes."""
-        t = self.tables
-        n_sorted = len(s_key)
-        m = len(lanes)
-        if n_sorted == 0 or m == 0:
-            return np.full(m, FAR_GAP), np.zeros(m)
-        valid = lanes >= 0
-        hi_c = np.minimum(hi, n_sorted - 1)
-        same = valid & (hi < n_sorted) & (s_lanes[hi_c] == lanes)
-        li = order[hi_c]
-        gap = np.where(same, all_pos[li] - length[li] - pos, np.inf)
-        speed = np.where(same, all_speed[li], 0.0)
-        exit_code = self._slot_exit_codes
-        ahead = np.where(valid, t.lane_length[np.maximum(lanes, 0)] - pos, 0.0)  # to the end of the own lane
-        lane = lanes
-        todo = valid & ~same
-        for _ in range(2):  # a junction crossing is one or two internal lanes
-            lane = np.where(todo & (lane >= 0), t.next_lane[np.maximum(lane, 0), exit_code], -1)
-            todo &= lane >= 0
-            if not todo.any():
-                break
-            first = np.searchsorted(s_key, lane * key_scale - 1.0, side="left")
-            f_c = np.minimum(first, n_sorted - 1)
-            found = todo & (first < n_sorted) & (s_lanes[f_c] == lane)
-            fi = order[f_c]
-            gap = np.where(found, ahead + all_pos[fi] - length[fi], gap)
-            speed = np.where(found, all_speed[fi], speed)
-            ahead = ahead + np.where(todo, t.lane_length[np.maximum(lane, 0)], 0.0)
-            todo &= ~found & (ahead < FAR_GAP)
-        missing = ~np.isfinite(gap) | (gap >= FAR_GAP)
-        return np.where(missing, FAR_GAP, np.maximum(gap, 0.0)), np.where(missing, 0.0, speed)
-
     def _subscribed_leaders(self, slot_vals: list, slot_rows: np.ndarray) -> list:
         """SUMO's leader of the slot vehicles from their ``VAR_LEADER`` subscription (TraCI)."""
         try:
             return list(map(_GET_LEADER, slot_vals))
         except KeyError:  # a vehicle that got its slot this step has no leader result yet: ask once
             get_leader = self._sumo.vehicle.getLeader
-            ids = self._ids
+            ids = self.vehicles.ids
             return [
                 v.get(VAR_LEADER) or get_leader(ids[r], FAR_GAP) or ("", -1.0)
                 for v, r in zip(slot_vals, slot_rows.tolist())
@@ -1189,10 +716,12 @@ class SlotSimulation:
         if not leader:
             return np.zeros(0), np.zeros(0)
         lead_ids, lead_dist = zip(*leader)
-        lead_row = np.fromiter(map(self._row_of.get, lead_ids, repeat(-1)), dtype=np.int64, count=len(leader))
+        row_of = self.vehicles.row_of
+        lead_row = np.fromiter(map(row_of.get, lead_ids, repeat(-1)), dtype=np.int64, count=len(leader))
         lead_idx = np.where(lead_row >= 0, idx_of_row[np.maximum(lead_row, 0)], -1)
         has = lead_idx >= 0
-        gap = np.minimum(np.where(has, np.asarray(lead_dist) + self._r_min_gap[slot_rows], FAR_GAP), FAR_GAP)
+        min_gap = self.vehicles.min_gap[slot_rows]
+        gap = np.minimum(np.where(has, np.asarray(lead_dist) + min_gap, FAR_GAP), FAR_GAP)
         return gap, np.where(has, speeds[np.maximum(lead_idx, 0)], 0.0)
 
     def _apply_actions(self, actions: np.ndarray) -> None:
@@ -1216,8 +745,8 @@ class SlotSimulation:
             self._pred_idm[occ] = v + self._idm.acceleration(self._obs[occ]) * self.step_length
         native = getattr(self._sumo, "_libsumo", None)  # skip libsumo's Python wrapper
         slow_down = getattr(native, "vehicle_slowDown", None) or self._sumo.vehicle.slowDown
-        rows = self._slot_row[occ][apply]
-        vids = map(self._ids.__getitem__, rows.tolist())
+        rows = self.slots.slot_row[occ][apply]
+        vids = map(self.vehicles.ids.__getitem__, rows.tolist())
         for _ in map(slow_down, vids, target[apply].tolist(), repeat(SLOWDOWN_DURATION)):
             pass
 
@@ -1242,6 +771,36 @@ class SlotSimulation:
             )
         return arr
 
+    def _rewards(self, stay: np.ndarray, left: np.ndarray, last_speed: np.ndarray, last_lane: np.ndarray) -> np.ndarray:
+        """Rewards of the slots whose vehicle stayed (``stay``) and of those whose vehicle left (``left``)."""
+        cfg = self.reward_config
+        state = self.state
+        assert state is not None
+        idx = state.idx_of_row[self.slots.slot_row[stay]]
+        lanes_stay = state.lanes[idx]
+        own_stay = individual_reward(
+            cfg, state.speed[idx], self._emission[idx], state.accel[idx], self._speed_limit(lanes_stay)
+        )
+        # a leaving vehicle: its last speed on its last lane, no more emission or acceleration
+        lanes_left = last_lane[left]
+        zeros = np.zeros(len(left))
+        own_left = individual_reward(cfg, last_speed[left], zeros, zeros, self._speed_limit(lanes_left))
+        own = np.concatenate([own_stay, own_left])
+        if cfg.fleet == "simulation":
+            shared, _ = share_rewards(cfg, own, self._rng)
+            return shared
+        # IntersectionZoo's fleet reward: the mean over the vehicle's lane, humans included
+        everyone = individual_reward(cfg, state.speed, self._emission, state.accel, self._speed_limit(state.lanes))
+        return share_rewards_by_lane(
+            cfg,
+            own,
+            np.concatenate([lanes_stay, lanes_left]),
+            np.concatenate([everyone, own_left]),
+            np.concatenate([state.lanes, lanes_left]),
+            self._rng,
+            n_draws=self.n_slots,
+        )
+
     def step(self, actions: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
         """Apply one acceleration per slot and advance one step.
 
@@ -1252,8 +811,9 @@ class SlotSimulation:
         if self.finished:
             raise ValueError("SlotSimulation.step: the sim episode has ended and auto_restart=False; call reset()")
         prev_obs = self._obs.copy()
-        prev_occ_rows = self._slot_row.copy()
+        prev_occ_rows = self.slots.slot_row.copy()
         last_speed = self._slot_speed.copy()
+        last_lane = self._slot_lane.copy()
         if actions is not None:
             self._apply_actions(self.check_actions(actions))
         self._advance(control=True)
@@ -1267,23 +827,17 @@ class SlotSimulation:
         infos: list[dict[str, Any]] = [{"terminal_observation": empty_obs} if e else {} for e in was_empty.tolist()]
         # vehicles that left the network this step
         left_slots: list[int] = []
+        slot_of_row = self.vehicles.slot
         for row in self._arrived_rows:
-            slot = self._slot_of_row.pop(row, None)
-            if slot is not None:
+            slot = int(slot_of_row[row])
+            if slot >= 0:
                 left_slots.append(slot)
-                self._slot_row[slot] = -1
-        # own rewards of the slot vehicles still present
-        cur = self._current
-        idx_of_row = cur["idx_of_row"]
-        stay = np.flatnonzero((prev_occ_rows >= 0) & (self._slot_row >= 0))
-        idx = idx_of_row[self._slot_row[stay]]
-        own_stay = individual_reward(self.reward_config, cur["speed"][idx], cur["emission"][idx], cur["accel"][idx])
-        # a leaving vehicle: its last speed, no more emission or acceleration
+                self.slots.release(slot)
+                slot_of_row[row] = -1
+        stay = np.flatnonzero((prev_occ_rows >= 0) & (self.slots.slot_row >= 0))
         left = np.array(left_slots, dtype=np.int64)
-        own_left = individual_reward(self.reward_config, last_speed[left], np.zeros(len(left)), np.zeros(len(left)))
         slots = np.concatenate([stay, left])
-        own = np.concatenate([own_stay, own_left])
-        shared, _ = share_rewards(self.reward_config, own, self._rng)
+        shared = self._rewards(stay, left, last_speed, last_lane)
         rewards[slots] = shared
         self._slot_return[slots] += shared
         self._slot_len[slots] += 1
@@ -1292,23 +846,27 @@ class SlotSimulation:
             dones[k] = True
             infos[k]["terminal_observation"] = prev_obs[k]
             infos[k]["episode"] = {"r": float(self._slot_return[k]), "l": int(self._slot_len[k]), "t": wall}
-        # free slots go to waiting AVs (new departures)
-        self._assign_free_slots()
+        # free slots go to the AVs waiting in the control region (new arrivals in it)
+        self._assign_slots()
         self._read_slots()
         # horizon or gridlock: truncate every active slot, restart
-        n_veh = len(cur["speed"])
-        gridlock = n_veh > GRIDLOCK_VEHICLES and float(np.mean(cur["speed"])) < GRIDLOCK_SPEED
+        state = self.state
+        n_veh = len(state) if state is not None else 0
+        gridlock = n_veh > GRIDLOCK_VEHICLES and float(np.mean(state.speed)) < GRIDLOCK_SPEED  # type: ignore[union-attr]
         if self._time >= self.horizon - 1e-9 or gridlock:
-            active = np.flatnonzero(self._slot_row >= 0)
+            active = np.flatnonzero(self.slots.slot_row >= 0)
             for k in active.tolist():
-                if dones[k]:  # a slot that just got a new vehicle: its dummy episode already closed
-                    pass
+                if dones[k]:
+                    # this slot's vehicle left in this very step and a new one took the slot: the leaving
+                    # vehicle's transition is closed above (its own terminal observation); the new vehicle has
+                    # not acted yet, so it has no transition to truncate
+                    continue
                 dones[k] = True
                 infos[k]["terminal_observation"] = self._obs[k].copy()
                 infos[k]["TimeLimit.truncated"] = True
                 if self._slot_len[k] > 0:
                     infos[k]["episode"] = {"r": float(self._slot_return[k]), "l": int(self._slot_len[k]), "t": wall}
-            metrics = self.metrics_recorder.finish(self._time, gridlock=gridlock)
+            metrics = self._finish_metrics(gridlock)
             self.last_metrics = metrics
             infos[0]["sim_episode"] = metrics
             if self.auto_restart:
@@ -1316,6 +874,12 @@ class SlotSimulation:
             else:
                 self.finished = True
         return self._obs.copy(), rewards.astype(np.float32), dones, infos
+
+    def _finish_metrics(self, gridlock: bool, final: bool = True) -> EpisodeMetrics:
+        rec = self.metrics_recorder
+        rec.av_steps_controlled = self.slots.steps_controlled
+        rec.av_steps_uncontrolled = self.slots.steps_uncontrolled
+        return rec.finish(self._time, gridlock=gridlock, final=final)
 
     # -- controller loop (evaluation) --------------------------------------------------------------------
     def observations(self) -> np.ndarray:
@@ -1333,7 +897,7 @@ class SlotSimulation:
 
     def current_metrics(self) -> EpisodeMetrics:
         """Metrics of the running sim episode so far."""
-        return self.metrics_recorder.finish(self._time, gridlock=False, final=False)
+        return self._finish_metrics(gridlock=False, final=False)
 
     def __repr__(self) -> str:
         return f"SlotSimulation(n_slots={self.n_slots}, horizon={self.horizon:g}, seed={self.seed}, sim_index={self.sim_index})"

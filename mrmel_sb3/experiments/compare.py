@@ -3,16 +3,22 @@
 For each method, city/profile and penetration, against the baseline (everyone a human IDM driver) on
 the same scenarios and seeds:
 
-- where the method's throughput on a (scenario, seed) is below the baseline's, its emission counts as
-  the baseline's (0 % emission benefit there);
+- a scenario's episodes (traffic seeds, and independently trained models: the ``model_seed`` column) are
+  averaged first, for the method and for the baseline;
+- then, per scenario, where the method's mean throughput is below the baseline's, its emission counts as
+  the baseline's (0 % emission benefit there: IntersectionZoo's throughput rule);
 - emission benefit ``= (Σ e_IDM − Σ e_method) / Σ e_IDM`` and throughput benefit
   ``= (Σ thr_method − Σ thr_IDM) / Σ thr_IDM``: aggregate ratios of sums over scenarios, not means of
   per-scenario percentages;
-- the headline pools every (scenario, seed) pair; the ± is a 95 % Student-t half-width over the
-  per-seed aggregate benefits (0 when a single seed was run).
+- the ± is a 95 % Student-t half-width over the replicates, a replicate being one (model seed, traffic seed)
+  pair scored alone the same way; with one replicate there is no interval and the table prints ``n/a``.
 
-Columns read from the CSVs: ``method, city, penetration, scenario, seed, co2_per_vehicle,
-throughput`` (extra columns are ignored). Several rows for the same key (episodes) are averaged first.
+Rows are only compared when their settings agree (horizon, warm-up, step length, slots, scenario source:
+the ``settings_hash`` column of :mod:`~mrmel_sb3.experiments.evaluation`); a 100 s baseline against a
+300 s method is refused instead of printed.
+
+Columns read from the CSVs: ``method, city, penetration, scenario, seed, co2_per_vehicle, throughput``
+(``model_seed`` and the settings columns when present; extra columns are ignored).
 """
 
 from __future__ import annotations
@@ -35,7 +41,16 @@ _T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8
 
 @dataclass(frozen=True)
 class Benefit:
-    """One cell pair of the table: emission and throughput benefit in percent, with 95 % half-widths."""
+    """One cell pair of the table: emission and throughput benefit in percent, with 95 % half-widths.
+
+    :param emission: emission benefit (%)
+    :param emission_ci: its 95 % half-width (NaN with one replicate)
+    :param throughput: throughput benefit (%)
+    :param throughput_ci: its 95 % half-width (NaN with one replicate)
+    :param n_scenarios: scenarios compared
+    :param n_seeds: replicates, (model seed, traffic seed) pairs
+    :param n_zeroed: scenarios whose emission counts as the baseline's (throughput rule)
+    """
 
     emission: float
     emission_ci: float
@@ -43,10 +58,11 @@ class Benefit:
     throughput_ci: float
     n_scenarios: int
     n_seeds: int
+    n_zeroed: int = 0
 
 
 Row = dict[str, str]
-Key = tuple[str, int]  # (scenario, seed)
+Key = tuple[str, int, int]  # (scenario, model seed, traffic seed)
 
 
 def read_rows(paths: Iterable[str | Path]) -> list[Row]:
@@ -80,71 +96,109 @@ def read_rows(paths: Iterable[str | Path]) -> list[Row]:
 
 
 def mean_by_key(rows: Sequence[Row]) -> dict[Key, tuple[float, float]]:
-    """(scenario, seed) -> (mean co2 per vehicle, mean throughput) over the rows' episodes.
+    """(scenario, model seed, traffic seed) -> (mean co2 per vehicle, mean throughput) over the rows' episodes.
 
     :param rows: evaluation rows
     """
     acc: dict[Key, list[tuple[float, float]]] = defaultdict(list)
     for row in rows:
-        acc[(row["scenario"], int(row["seed"]))].append((float(row["co2_per_vehicle"]), float(row["throughput"])))
+        key = (row["scenario"], int(row.get("model_seed") or 0), int(row["seed"]))
+        acc[key].append((float(row["co2_per_vehicle"]), float(row["throughput"])))
     return {k: (sum(e for e, _ in v) / len(v), sum(t for _, t in v) / len(v)) for k, v in acc.items()}
 
 
 def _ci95(values: Sequence[float]) -> float:
     n = len(values)
     if n < 2:
-        return 0.0
+        return math.nan
     mean = sum(values) / n
     std = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
     return _T95.get(n - 1, 1.96) * std / math.sqrt(n)
 
 
-def aggregate_benefit(method: dict[Key, tuple[float, float]], baseline: dict[Key, tuple[float, float]]) -> Benefit:
-    """Benefit of one method against the baseline on the (scenario, seed) pairs both have.
+def _nanmean(values: Sequence[float]) -> float:
+    finite = [v for v in values if not math.isnan(v)]
+    return sum(finite) / len(finite) if finite else math.nan
 
-    :param method: (scenario, seed) -> (co2 per vehicle, throughput) of the method
-    :param baseline: the same for the baseline
+
+def aggregate_benefit(method: dict[Key, tuple[float, float]], baseline: dict[Key, tuple[float, float]]) -> Benefit:
+    """Benefit of one method against the baseline (see the module docstring for the protocol).
+
+    :param method: (scenario, model seed, traffic seed) -> (co2 per vehicle, throughput) of the method
+    :param baseline: the same for the baseline (its model seed is ignored: it matches by traffic seed)
     """
-    keys = sorted(set(method) & set(baseline))
-    if not keys:
-        raise ValueError("compare: the method and the baseline share no (scenario, seed) pair; evaluate both alike")
-    missing = sorted(set(method) - set(baseline))
+    base: dict[tuple[str, int], tuple[float, float]] = {}
+    for (scenario, _, seed), value in baseline.items():
+        base.setdefault((scenario, seed), value)
+    if not method:
+        raise ValueError("compare: the method has no rows; evaluate it first")
+    missing = sorted({(sc, seed) for sc, _, seed in method} - set(base))
     if missing:
         # Scoring only the shared pairs would quietly compare different scenario sets.
         raise ValueError(
             f"compare: the baseline has no rows for {len(missing)} (scenario, seed) pairs of the method, e.g. "
             f"{missing[0]}; evaluate the baseline on the same scenarios and seeds (same --config)"
         )
-    # Emission sums skip pairs where the baseline completed no vehicle (nothing to compare against).
-    e_set = {k for k in keys if not math.isnan(baseline[k][0])}
 
-    def method_emission(k: Key) -> float:
-        # Throughput rule: a method that loses throughput on a scenario gets no emission credit there;
-        # NaN (no completed vehicle) with the baseline's throughput means nothing completed either way.
-        e, t = method[k]
-        return baseline[k][0] if t < baseline[k][1] or math.isnan(e) else e
-
-    def benefit(subset: Sequence[Key]) -> tuple[float, float]:
-        e_subset = [k for k in subset if k in e_set]
-        e_base = sum(baseline[k][0] for k in e_subset)
-        e_method = sum(method_emission(k) for k in e_subset)
-        t_base = sum(baseline[k][1] for k in subset)
-        t_method = sum(method[k][1] for k in subset)
+    def score(keys: Sequence[Key]) -> tuple[float, float, int, int]:
+        """(emission %, throughput %, scenarios, zeroed) of the method's rows ``keys``, averaged per scenario."""
+        by_scenario: dict[str, list[Key]] = defaultdict(list)
+        for k in keys:
+            by_scenario[k[0]].append(k)
+        e_base = e_method = t_base = t_method = 0.0
+        zeroed = 0
+        for scenario, ks in by_scenario.items():
+            seeds = sorted({k[2] for k in ks})
+            e_m = _nanmean([method[k][0] for k in ks])
+            t_m = sum(method[k][1] for k in ks) / len(ks)
+            e_b = _nanmean([base[(scenario, s)][0] for s in seeds])
+            t_b = sum(base[(scenario, s)][1] for s in seeds) / len(seeds)
+            t_base += t_b
+            t_method += t_m
+            if math.isnan(e_b):  # the baseline completed no vehicle here: no emission to compare against
+                continue
+            if t_m < t_b or math.isnan(e_m):
+                # the throughput rule: a method that loses throughput on a scenario gets no emission credit
+                zeroed += 1
+                e_m = e_b
+            e_base += e_b
+            e_method += e_m
         emission = 100.0 * (e_base - e_method) / e_base if e_base > 0 else 0.0
         throughput = 100.0 * (t_method - t_base) / t_base if t_base > 0 else 0.0
-        return emission, throughput
+        return emission, throughput, len(by_scenario), zeroed
 
-    emission, throughput = benefit(keys)
-    seeds = sorted({s for _, s in keys})
-    per_seed = [benefit([k for k in keys if k[1] == s]) for s in seeds]
+    keys = sorted(method)
+    emission, throughput, n_scenarios, n_zeroed = score(keys)
+    replicates = sorted({(m, s) for _, m, s in keys})
+    per_rep = [score([k for k in keys if (k[1], k[2]) == r]) for r in replicates]
     return Benefit(
         emission=emission,
-        emission_ci=_ci95([e for e, _ in per_seed]),
+        emission_ci=_ci95([e for e, *_ in per_rep]),
         throughput=throughput,
-        throughput_ci=_ci95([t for _, t in per_seed]),
-        n_scenarios=len({sc for sc, _ in keys}),
-        n_seeds=len(seeds),
+        throughput_ci=_ci95([t for _, t, *_ in per_rep]),
+        n_scenarios=n_scenarios,
+        n_seeds=len(replicates),
+        n_zeroed=n_zeroed,
     )
+
+
+def _check_settings(method: str, rows: Sequence[Row], base_rows: Sequence[Row]) -> None:
+    """Refuse a comparison of rows evaluated with different settings (horizon, slots, scenario source...)."""
+    from mrmel_sb3.experiments.evaluation import SETTINGS_FIELDS
+
+    def settings(rs: Sequence[Row]) -> set[tuple[str, ...]]:
+        return {tuple(str(r.get(f, "")) for f in SETTINGS_FIELDS) for r in rs}
+
+    mine, theirs = settings(rows), settings(base_rows)
+    if len(mine) > 1 or mine != theirs:
+
+        def show(values: set[tuple[str, ...]]) -> str:
+            return "; ".join(", ".join(f"{f}={v}" for f, v in zip(SETTINGS_FIELDS, t)) for t in sorted(values))
+
+        raise ValueError(
+            f"compare: {method!r} rows were evaluated with other settings than the baseline's ({show(mine)} vs "
+            f"{show(theirs)}); evaluate both with the same config"
+        )
 
 
 def compare(rows: Sequence[Row], baseline: str = "idm") -> dict[tuple[str, str, float], Benefit]:
@@ -170,19 +224,32 @@ def compare(rows: Sequence[Row], baseline: str = "idm") -> dict[tuple[str, str, 
     for (method, city, penetration), group in sorted(by_group.items()):
         if city not in base_by_city:
             raise ValueError(f"compare: no baseline rows for city {city!r}; evaluate {baseline!r} there too")
+        _check_settings(method, group, base_by_city[city])
         out[(method, city, penetration)] = aggregate_benefit(mean_by_key(group), mean_by_key(base_by_city[city]))
     return out
 
 
 #: Row order of the paper's Table 1 (other methods follow, alphabetically).
-PAPER_ORDER = ("idm", "glosa", "multitask", "mrtl", "rrl_idm", "rrl_const_acc", "rrl_const_dec", "mrmel", "mrmel_soft")
+PAPER_ORDER = (
+    "idm",
+    "sumo",
+    "glosa",
+    "multitask",
+    "mrtl",
+    "rrl_idm",
+    "rrl_const_acc",
+    "rrl_const_dec",
+    "mrmel",
+    "mrmel_soft",
+)
 
 
 def table(results: dict[tuple[str, str, float], Benefit]) -> tuple[list[str], list[list[str]]]:
     """Table 1 layout: rows = methods (the paper's order), columns = city × penetration × (Emis. ↑, Thr. ↑).
 
     :param results: output of :func:`compare`
-    :return: header and rows of formatted cells (``"6.31 ± 0.40"``, percent)
+    :return: header and rows of formatted cells (``"6.31 ± 0.40"``, percent; ``"6.31 ± n/a"`` with one
+        replicate; ``"0.00 (throughput rule)"`` when the rule zeroed every scenario)
     """
     columns = sorted({(city, pen) for _, city, pen in results})
     rank = {m: i for i, m in enumerate(PAPER_ORDER)}
@@ -195,9 +262,19 @@ def table(results: dict[tuple[str, str, float], Benefit]) -> tuple[list[str], li
         cells = [method]
         for city, pen in columns:
             b = results.get((method, city, pen))
-            cells += ["" , ""] if b is None else [f"{b.emission:.2f} ± {b.emission_ci:.2f}", f"{b.throughput:.2f} ± {b.throughput_ci:.2f}"]  # fmt: skip
+            cells += ["", ""] if b is None else [_emission_cell(b), _cell(b.throughput, b.throughput_ci)]
         body.append(cells)
     return header, body
+
+
+def _cell(value: float, ci: float) -> str:
+    return f"{value:.2f} ± n/a" if math.isnan(ci) else f"{value:.2f} ± {ci:.2f}"
+
+
+def _emission_cell(b: Benefit) -> str:
+    if b.n_scenarios and b.n_zeroed == b.n_scenarios:
+        return f"{b.emission:.2f} (throughput rule)"
+    return _cell(b.emission, b.emission_ci)
 
 
 def write_table(
@@ -216,10 +293,10 @@ def write_table(
     with csv_path.open("w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(["method", "city", "penetration", "emission_benefit_pct", "emission_ci95", "throughput_benefit_pct",
-                         "throughput_ci95", "n_scenarios", "n_seeds"])  # fmt: skip
+                         "throughput_ci95", "n_scenarios", "n_seeds", "n_zeroed"])  # fmt: skip
         for (method, city, pen), b in results.items():
             writer.writerow([method, city, pen, f"{b.emission:.4f}", f"{b.emission_ci:.4f}", f"{b.throughput:.4f}",
-                             f"{b.throughput_ci:.4f}", b.n_scenarios, b.n_seeds])  # fmt: skip
+                             f"{b.throughput_ci:.4f}", b.n_scenarios, b.n_seeds, b.n_zeroed])  # fmt: skip
     header, body = table(results)
     md = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     md += ["| " + " | ".join(row) + " |" for row in body]

@@ -39,19 +39,27 @@ class RewardSection:
     w_stop: float = 15.0
     w_accel: float = 10.0
     p_shared: float = 0.2
+    speed_term: str = "deficit"
+    fleet: str = "lane"
 
     def validate(self, path: str) -> None:
+        from mrmel_sb3.ecodriving.reward import FLEET_MODES, SPEED_TERMS
+
         for name in ("w_emission", "w_stop", "w_accel"):
             _check(getattr(self, name) >= 0, f"{path}.{name}", getattr(self, name), "must be >= 0")
         _check(0.0 <= self.p_shared <= 1.0, f"{path}.p_shared", self.p_shared, "must be in [0, 1]")
+        _check(self.speed_term in SPEED_TERMS, f"{path}.speed_term", self.speed_term, f"allowed: {list(SPEED_TERMS)}")
+        _check(self.fleet in FLEET_MODES, f"{path}.fleet", self.fleet, f"allowed: {list(FLEET_MODES)}")
 
 
 @dataclass(frozen=True)
 class EnvSection:
     """Where scenarios come from and how the eco-driving simulation runs."""
 
-    profile: str | None = "salt-lake-city"
-    dataset: str | None = None
+    profile: str | None = None
+    dataset: str | None = "salt-lake-city"
+    tasks: str = "approach"
+    eval_split: str = "test"
     n_train_scenarios: int = 64
     n_test_scenarios: int = 8
     scenario_seed: int = 0
@@ -65,6 +73,10 @@ class EnvSection:
     def validate(self, path: str) -> None:
         _check((self.profile is None) != (self.dataset is None), f"{path}.profile", self.profile,
                "give exactly one of env.profile and env.dataset")  # fmt: skip
+        _check(self.tasks in ("approach", "intersection"), f"{path}.tasks", self.tasks,
+               "allowed: ['approach', 'intersection']")  # fmt: skip
+        _check(self.eval_split in ("test", "validation"), f"{path}.eval_split", self.eval_split,
+               "allowed: ['test', 'validation']")  # fmt: skip
         _check(self.n_train_scenarios >= 1, f"{path}.n_train_scenarios", self.n_train_scenarios, "must be >= 1")
         _check(self.n_test_scenarios >= 1, f"{path}.n_test_scenarios", self.n_test_scenarios, "must be >= 1")
         _check(len(self.penetration) >= 1, f"{path}.penetration", self.penetration, "must list at least one rate")

@@ -3,7 +3,13 @@
 Every episode is an independent, deterministic :class:`EvalTask` (the scenario context, the seed and
 the controller fully define it), so the local process pool and the Ray backend produce bit-identical
 rows for the same tasks. The baseline (``controller="baseline"``) drives nobody: every vehicle is a
-human SUMO-IDM driver (penetration 0), as IntersectionZoo's protocol prescribes.
+human SUMO-IDM driver (penetration 0), as IntersectionZoo's protocol prescribes. ``controller="sumo"`` is
+the reference of AVs left to SUMO: AVs with IntersectionZoo's AV vehicle type and no control, which
+separates the vehicle's effect from the controller's.
+
+Every row records the settings that make rows comparable — horizon, warm-up, step length, slots per
+simulation, penetration, scenario source and a hash of them (``settings_hash``) — and
+:func:`~mrmel_sb3.experiments.compare.compare` refuses to compare rows whose settings differ.
 """
 
 from __future__ import annotations
@@ -18,11 +24,27 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
-CONTROLLERS = ("baseline", "idm", "glosa", "model")
+CONTROLLERS = ("baseline", "sumo", "idm", "glosa", "model")
+#: Slots per simulation in evaluation when a config does not say (training and evaluation use the same).
+DEFAULT_EVAL_SLOTS = 256
+#: Row columns that must be equal for rows to be compared (see :func:`settings_hash`).
+SETTINGS_FIELDS = ("horizon", "warmup", "step_length", "n_slots", "scenario_source")
 ROW_FIELDS = (
-    "method", "city", "penetration", "scenario", "scenario_index", "seed", "co2_per_vehicle", "throughput",
-    "travel_time", "stops_per_vehicle", "vehicles", "teleports", "collisions", "latitude", "longitude",
+    "method", "city", "penetration", "scenario", "scenario_index", "seed", "model_seed", "co2_per_vehicle",
+    "throughput", "travel_time", "stops_per_vehicle", "vehicles", "teleports", "collisions", "colliding_vehicles",
+    "sentinel_readings", "uncontrolled_av_share", "latitude", "longitude", *SETTINGS_FIELDS, "settings_hash",
 )  # fmt: skip
+
+
+def settings_hash(row: dict[str, Any]) -> str:
+    """Short hash of a row's settings (:data:`SETTINGS_FIELDS`), equal for comparable rows.
+
+    :param row: an evaluation row (or any mapping with those keys)
+    """
+    import hashlib
+
+    text = "|".join(f"{k}={float(row[k]):g}" if k != "scenario_source" else f"{k}={row[k]}" for k in SETTINGS_FIELDS)
+    return hashlib.sha256(text.encode()).hexdigest()[:10]
 
 
 @dataclass(frozen=True)
@@ -37,10 +59,14 @@ class EvalTask:
     :param seed: simulation and demand seed
     :param horizon: episode length (s), warm-up included
     :param warmup: warm-up (s)
-    :param controller: ``baseline``, ``idm``, ``glosa`` or ``model``
+    :param controller: ``baseline``, ``sumo`` (AVs left to SUMO), ``idm``, ``glosa`` or ``model``
     :param model_path: saved model (``.zip``) for ``controller="model"``
     :param experts: expert names the model was trained with, in order
     :param gating: gating the model was trained with
+    :param n_slots: slots per simulation (the training value: AVs beyond it are left to SUMO and counted)
+    :param step_length: SUMO step (s)
+    :param scenario_source: where the scenarios come from (dataset or profile name), written in the row
+    :param model_seed: training seed of the model (rows of independently trained models differ here)
     """
 
     method: str
@@ -55,6 +81,10 @@ class EvalTask:
     model_path: str | None = None
     experts: tuple[str, ...] = ()
     gating: str = "hard"
+    n_slots: int = DEFAULT_EVAL_SLOTS
+    step_length: float = 0.5
+    scenario_source: str = ""
+    model_seed: int = 0
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -76,7 +106,7 @@ def make_controller(task: EvalTask) -> Callable[[Any], Any] | str | None:
 
     :param task: the evaluation task
     """
-    if task.controller == "baseline":
+    if task.controller in ("baseline", "sumo"):
         return None
     if task.controller in ("idm", "glosa"):
         return task.controller
@@ -103,8 +133,10 @@ def run_task(task: EvalTask) -> dict[str, Any]:
         seed=task.seed,
         horizon=task.horizon,
         warmup=task.warmup,
+        step_length=task.step_length,
+        n_slots=task.n_slots,
     )
-    return {
+    row = {
         "method": task.method,
         "city": task.city,
         "penetration": task.penetration if task.controller != "baseline" else 0.0,
@@ -118,9 +150,20 @@ def run_task(task: EvalTask) -> dict[str, Any]:
         "vehicles": metrics.vehicles,
         "teleports": metrics.teleports,
         "collisions": metrics.collisions,
+        "colliding_vehicles": metrics.colliding_vehicles,
+        "sentinel_readings": metrics.sentinel_readings,
+        "uncontrolled_av_share": metrics.uncontrolled_av_share,
         "latitude": "" if context.latitude is None else context.latitude,
         "longitude": "" if context.longitude is None else context.longitude,
+        "model_seed": task.model_seed,
+        "horizon": task.horizon,
+        "warmup": task.warmup,
+        "step_length": task.step_length,
+        "n_slots": task.n_slots,
+        "scenario_source": task.scenario_source or task.city,
     }
+    row["settings_hash"] = settings_hash(row)
+    return row
 
 
 def _init_worker() -> None:
@@ -209,6 +252,10 @@ def make_tasks(
     model_path: str | None = None,
     experts: Sequence[str] = (),
     gating: str = "hard",
+    n_slots: int = DEFAULT_EVAL_SLOTS,
+    step_length: float = 0.5,
+    scenario_source: str = "",
+    model_seed: int = 0,
 ) -> list[EvalTask]:
     """The scenario × penetration × seed product (the baseline runs once per scenario and seed).
 
@@ -223,10 +270,31 @@ def make_tasks(
     :param model_path: model for ``controller="model"``
     :param experts: the model's expert names
     :param gating: the model's gating
+    :param n_slots: slots per simulation (use the training value)
+    :param step_length: SUMO step (s)
+    :param scenario_source: dataset or profile name written in the rows (default: ``city``)
+    :param model_seed: training seed of the model
     """
     pens = [0.0] if controller == "baseline" else list(penetrations)
     return [
-        EvalTask(method, city, i, ctx.to_dict(), p, s, horizon, warmup, controller, model_path, tuple(experts), gating)
+        EvalTask(
+            method,
+            city,
+            i,
+            ctx.to_dict(),
+            p,
+            s,
+            horizon,
+            warmup,
+            controller,
+            model_path,
+            tuple(experts),
+            gating,
+            n_slots,
+            step_length,
+            scenario_source or city,
+            model_seed,
+        )
         for i, ctx in enumerate(scenarios)
         for p in pens
         for s in seeds

@@ -71,23 +71,29 @@ def make_mixer(names: list[str] | tuple[str, ...], gating: str = "hard", layout:
 
 
 def scenario_sets(env: EnvSection) -> tuple[Any, Any, str]:
-    """Train and held-out test scenario sets (disjoint) and the city / profile name.
+    """Training and held-out scenario sets (disjoint) and the city / profile name.
+
+    A dataset (``env.dataset``: ``salt-lake-city`` or an IntersectionZoo city folder) is split by
+    intersection into train / validation / test (:meth:`ScenarioSet.split_by_intersection`, fixed seed);
+    ``n_train_scenarios`` tasks are drawn from the train split and ``n_test_scenarios`` from the split
+    named by ``env.eval_split`` (``test`` for reported numbers, ``validation`` for choosing settings).
+    A synthetic profile samples ``n_train + n_test`` scenarios and holds ``n_test`` out.
 
     :param env: the config's env section
     """
     from mrmel_sb3.ecodriving.scenarios import ScenarioSet
 
-    total = env.n_train_scenarios + env.n_test_scenarios
     if env.dataset is not None:
-        full = ScenarioSet.from_intersectionzoo(env.dataset)
+        full = ScenarioSet.from_intersectionzoo(env.dataset, tasks=env.tasks)
         city = full[0].city or Path(env.dataset).name
-        if len(full) < 2:
-            raise ValueError(f"env.dataset={env.dataset!r} has {len(full)} intersection; need >= 2 to hold some out")
-    else:
-        full = ScenarioSet.from_profile(env.profile, total, seed=env.scenario_seed)
-        city = str(env.profile)
+        splits = full.split_by_intersection()
+        train = splits["train"].subsample(env.n_train_scenarios, seed=env.scenario_seed)
+        held_out = splits[env.eval_split].subsample(env.n_test_scenarios, seed=env.scenario_seed)
+        return train, held_out, city
+    total = env.n_train_scenarios + env.n_test_scenarios
+    full = ScenarioSet.from_profile(env.profile, total, seed=env.scenario_seed)
     train, test = full.train_test_split(test_fraction=env.n_test_scenarios / total, seed=env.scenario_seed)
-    return train[: env.n_train_scenarios], test[: env.n_test_scenarios], city
+    return train[: env.n_train_scenarios], test[: env.n_test_scenarios], str(env.profile)
 
 
 def with_penetrations(scenarios: Any, penetrations: list[float]) -> Any:
@@ -120,7 +126,14 @@ def make_env(cfg: ExperimentConfig, scenarios: Any, seed: int, n_sims: int | Non
         horizon=cfg.env.horizon,
         warmup=cfg.env.warmup,
         seed=seed,
-        reward_config=RewardConfig(w_emission=r.w_emission, w_stop=r.w_stop, w_accel=r.w_accel, p_shared=r.p_shared),
+        reward_config=RewardConfig(
+            w_emission=r.w_emission,
+            w_stop=r.w_stop,
+            w_accel=r.w_accel,
+            p_shared=r.p_shared,
+            speed_term=r.speed_term,
+            fleet=r.fleet,
+        ),
     )
 
 

@@ -85,7 +85,8 @@ class HeldOutEvalCallback(BaseCallback):
         """Run the evaluation now and log it; returns the logged values."""
         cfg = self.cfg
         common = dict(city=self.city, seeds=[0], horizon=cfg.env.horizon, warmup=cfg.env.warmup,
-                      penetrations=cfg.env.penetration)  # fmt: skip
+                      penetrations=cfg.env.penetration, n_slots=cfg.env.slots_per_sim,
+                      scenario_source=_source(cfg.env))  # fmt: skip
         workers = max(1, min(cfg.env.n_sims, len(self.scenarios)))
         if self._baseline is None:
             rows = run_tasks(make_tasks(self.scenarios, method="idm", controller="baseline", **common),
@@ -101,9 +102,11 @@ class HeldOutEvalCallback(BaseCallback):
             b = aggregate_benefit(mean_by_key([r for r in rows if r["penetration"] == pen]), self._baseline)
             logged[f"eval/p{pen:g}/emission_benefit_pct"] = b.emission
             logged[f"eval/p{pen:g}/throughput_benefit_pct"] = b.throughput
-        b = aggregate_benefit(mean_by_key(rows), self._baseline)
-        logged["eval/emission_benefit_pct"] = b.emission
-        logged["eval/throughput_benefit_pct"] = b.throughput
+        # the overall figure is the mean of the per-penetration benefits (each with its own throughput rule),
+        # never a benefit of episodes averaged across penetrations
+        pens = [f"{pen:g}" for pen in cfg.env.penetration]
+        for name in ("emission_benefit_pct", "throughput_benefit_pct"):
+            logged[f"eval/{name}"] = sum(logged[f"eval/p{p}/{name}"] for p in pens) / len(pens)
         for key, value in logged.items():
             self.logger.record(key, value)
         return logged
@@ -119,6 +122,19 @@ class FaultLogCallback(BaseCallback):
         raw = self.model.get_env().unwrapped  # type: ignore[union-attr]
         self.logger.record("env/faults", len(getattr(raw, "fault_log", ())))
         self.logger.record("env/excluded_scenarios", len(getattr(raw, "excluded_scenarios", ())))
+        # every AV in the control region should be driven by the policy: a reached slot cap shows here
+        done = getattr(raw, "episode_metrics", [])[-20:]
+        controlled = sum(m.av_steps_controlled for m in done)
+        uncontrolled = sum(m.av_steps_uncontrolled for m in done)
+        if controlled + uncontrolled:
+            self.logger.record("env/uncontrolled_av_share", uncontrolled / (controlled + uncontrolled))
+
+
+def _source(env_cfg: Any) -> str:
+    """Scenario source written in evaluation rows: dataset (and task kind) or synthetic profile."""
+    if env_cfg.dataset is not None:
+        return f"{env_cfg.dataset}:{env_cfg.tasks}:{env_cfg.eval_split}"
+    return f"profile:{env_cfg.profile}:seed{env_cfg.scenario_seed}"
 
 
 def _write_config(cfg: ExperimentConfig, path: Path) -> None:
@@ -310,7 +326,7 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
     horizon = args.horizon if args.horizon is not None else env_cfg.horizon
     tasks = make_tasks(scenarios, method=method, city=city, controller=controller, penetrations=pens, seeds=seeds,
                        horizon=horizon, warmup=env_cfg.warmup, model_path=model_path, experts=experts,
-                       gating=gating)  # fmt: skip
+                       gating=gating, n_slots=env_cfg.slots_per_sim, scenario_source=_source(env_cfg))  # fmt: skip
     rows = run_tasks(tasks, backend=args.backend, workers=args.workers, ray_address=args.ray_address)
     return write_rows(rows, args.out)
 
@@ -391,7 +407,7 @@ def _evaluate_method(cfg: ExperimentConfig, run_dir: Path | None, out_csv: Path,
     """Evaluate one method on its config's held-out scenarios (the baseline for ``idm``)."""
     _, test_set, city = factory.scenario_sets(cfg.env)
     common = dict(city=city, penetrations=cfg.evaluate.penetration, seeds=cfg.evaluate.seeds, horizon=cfg.env.horizon,
-                  warmup=cfg.env.warmup)  # fmt: skip
+                  warmup=cfg.env.warmup, n_slots=cfg.env.slots_per_sim, scenario_source=_source(cfg.env))  # fmt: skip
     if cfg.trains:
         assert run_dir is not None
         tasks = make_tasks(test_set, method=cfg.method, controller="model", model_path=str(RunPaths(run_dir).model),

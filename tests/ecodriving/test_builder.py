@@ -286,7 +286,10 @@ def test_vtypes(tiny_built_scenario):
     for key, nominal in (("accel", 0.74), ("decel", 1.67), ("tau", 0.3), ("min_gap", 2.2)):
         mean = sum(getattr(h, key) for h in humans) / len(humans)
         assert mean == pytest.approx(nominal, rel=0.15)
-    assert {v.accel for v in vtypes.values() if v.is_av} == {0.74}
+    # IntersectionZoo's AV vType: it can accelerate and brake beyond a human (accel 2.6, decel 4.5, tau 1.0)
+    avs = [v for v in vtypes.values() if v.is_av]
+    assert {(v.accel, v.decel, v.tau, v.min_gap) for v in avs} == {(2.6, 4.5, 1.0, 2.0)}
+    assert all(declared[k].get("speedFactor") == "1" for k, v in vtypes.items() if v.is_av)
     assert make_vtypes(tiny_built_scenario.context) == vtypes
 
 

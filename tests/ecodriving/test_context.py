@@ -40,7 +40,7 @@ def _assert_one_line(error: pytest.ExceptionInfo, *words: str) -> None:
 @pytest.mark.parametrize(
     ("field", "value", "allowed"),
     [
-        ("name", "E", "A, B, C, D"),
+        ("name", "Z", "A, B, C, D, E, F, G, H"),
         ("lanes", 0, "1..6"),
         ("lanes", 2.5, "1..6"),
         ("length", 5.0, "[20.0, 1000.0]"),
