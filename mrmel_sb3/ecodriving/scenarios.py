@@ -29,7 +29,7 @@ from typing import Any, overload
 import numpy as np
 
 from mrmel_sb3.ecodriving.context import (
-    APPROACH_NAMES,
+    GENERATED_APPROACH_NAMES,
     LENGTH_RANGE,
     ApproachContext,
     ScenarioContext,
@@ -120,9 +120,9 @@ class ScenarioProfile:
         :param demand_scale: multiply the demand after the cap
         :return: the context
         """
-        names = list(APPROACH_NAMES)
+        names = list(GENERATED_APPROACH_NAMES)
         if rng.random() < self.three_leg_share:
-            names.remove(APPROACH_NAMES[int(rng.integers(4))])
+            names.remove(GENERATED_APPROACH_NAMES[int(rng.integers(4))])
         speeds, speed_w = zip(*self.speed_weights)
         speed_p = np.asarray(speed_w) / sum(speed_w)
         lane_p = np.asarray(self.lane_weights) / sum(self.lane_weights)

@@ -10,8 +10,9 @@ Episode (one "sim episode" = one scenario run):
 
 - a scenario context is drawn (seeded RNG of the simulation), built into SUMO files
   (:func:`~mrmel_sb3.ecodriving.builder.build_scenario`, seed drawn per episode) and started with
-  ``--step-length 0.5 --time-to-teleport -1 --collision.check-junctions --collision.action none
-  --seed <episode seed>`` (IntersectionZoo's options);
+  ``--step-length 0.5 --time-to-teleport -1 --collision.check-junctions --collision.action warn
+  --seed <episode seed>`` (IntersectionZoo's options, with ``warn`` for its ``none``: the same dynamics, but
+  SUMO registers the collisions so that they are counted);
 - warm-up (default 25 s = 50 steps): SUMO drives everyone; vehicles that departed during the warm-up
   are excluded from the metrics;
 - then every step: each AV in a slot gets ``setSpeed``-like control, a *near-instant slow-down*
@@ -138,9 +139,11 @@ class SlotSimulation:
     :param sumo_leader: take the own-lane leader from SUMO (``VAR_LEADER`` subscription, slower) instead of
         the numpy search along the route
     :param auto_restart: start the next sim episode as soon as one ends (``False``: stop, see :attr:`finished`)
-    :param collision_action: SUMO's ``--collision.action``: ``"none"`` (IntersectionZoo's: vehicles go on,
-        the collision is counted), ``"warn"``, ``"teleport"`` (SUMO's default; libsumo then returns sentinel
-        values for the teleported vehicles, which are caught and counted) or ``"remove"``
+    :param collision_action: SUMO's ``--collision.action``. ``"warn"`` (the default) takes no action on the
+        vehicles, like IntersectionZoo's ``"none"``, but SUMO still detects and registers the collisions, so
+        they are counted (with ``"none"`` SUMO skips the detection and every count reads 0, measured);
+        ``"teleport"`` (SUMO's default: libsumo then returns sentinel values for the teleported vehicles,
+        which are caught and counted) or ``"remove"``
     """
 
     #: read libsumo state with per-vehicle getters (``False``: subscriptions, as through TraCI; same values)
@@ -165,7 +168,7 @@ class SlotSimulation:
         sumo_args: Sequence[str] = (),
         auto_restart: bool = True,
         sumo_leader: bool = False,
-        collision_action: str = "none",
+        collision_action: str = "warn",
     ) -> None:
         if not isinstance(n_slots, int | np.integer) or n_slots < 1:
             raise ValueError(f"SlotSimulation: n_slots={n_slots!r} is invalid; must be an integer >= 1")

@@ -270,6 +270,8 @@ class EcoDrivingVecEnv(VecEnv):
         :class:`~mrmel_sb3.ecodriving.faults.ScenarioFailure` is raised
     :param step_timeout: a worker that does not answer a step or an episode start within this many
         seconds is killed and restarted like a dead one (``None``: wait forever)
+    :param collision_action: SUMO's ``--collision.action`` (see
+        :class:`~mrmel_sb3.ecodriving.simulation.SlotSimulation`; default ``"warn"``)
     """
 
     def __init__(
@@ -292,6 +294,7 @@ class EcoDrivingVecEnv(VecEnv):
         gui: bool = False,
         max_scenario_failures: int = 3,
         step_timeout: float | None = None,
+        collision_action: str = "warn",
     ) -> None:
         if not isinstance(n_sims, int | np.integer) or n_sims < 1:
             raise ValueError(f"EcoDrivingVecEnv: n_sims={n_sims!r} is invalid; must be an integer >= 1")
@@ -352,6 +355,7 @@ class EcoDrivingVecEnv(VecEnv):
             "cache_dir": cache_dir,
             "lane_change_guard": lane_change_guard,
             "penetration": penetration,
+            "collision_action": collision_action,
         }
         # validate arguments here, where the error is readable (the workers would raise it later)
         SlotSimulation(**{**common, "sim_index": 0})

@@ -39,9 +39,19 @@ def main(out: str) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
         (d / "n.nod.xml").write_text('<nodes><node id="a" x="0" y="0"/><node id="b" x="5000" y="0"/></nodes>')
-        (d / "e.edg.xml").write_text(f'<edges><edge id="ab" from="a" to="b" numLanes="1" speed="{SPEED_LIMIT}"/></edges>')
+        (d / "e.edg.xml").write_text(
+            f'<edges><edge id="ab" from="a" to="b" numLanes="1" speed="{SPEED_LIMIT}"/></edges>'
+        )
         subprocess.run(
-            [sumo_binary("netconvert"), "-n", str(d / "n.nod.xml"), "-e", str(d / "e.edg.xml"), "-o", str(d / "net.xml")],
+            [
+                sumo_binary("netconvert"),
+                "-n",
+                str(d / "n.nod.xml"),
+                "-e",
+                str(d / "e.edg.xml"),
+                "-o",
+                str(d / "net.xml"),
+            ],
             check=True,
             capture_output=True,
         )

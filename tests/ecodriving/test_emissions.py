@@ -70,11 +70,10 @@ def test_electric_vehicles_emit_nothing_in_simulation(tiny_context, scenario_cac
         seen_electric = seen_fuel = False
         for _ in range(40):
             sim.step(None)
-            cur = sim._current
-            electric = sim._r_electric[cur["rows"]]
-            assert (cur["emission"][electric] == 0.0).all()
+            electric = sim.vehicles.electric[sim.state.rows]
+            assert (sim._emission[electric] == 0.0).all()
             seen_electric |= bool(electric.any())
-            seen_fuel |= bool((cur["emission"][~electric] > 0).any())
+            seen_fuel |= bool((sim._emission[~electric] > 0).any())
         assert seen_electric and seen_fuel
     finally:
         sim.close()

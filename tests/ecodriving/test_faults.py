@@ -21,7 +21,10 @@ from mrmel_sb3.ecodriving.scenarios import ScenarioSet
 from mrmel_sb3.ecodriving.vec_env import EcoDrivingVecEnv
 
 CITY = Path(__file__).resolve().parents[1] / "fixtures" / "intersectionzoo" / "testville"
-FAST = {"horizon": 30.0, "warmup": 5.0}  # 50 control steps per sim episode
+FAST = {
+    "horizon": 60.0,
+    "warmup": 20.0,
+}  # 80 control steps per sim episode; AVs reach the control region in the warm-up
 
 
 def _steps(env: EcoDrivingVecEnv, n: int) -> list:
@@ -75,7 +78,7 @@ def test_killed_worker_restarts_on_the_next_scenario(good, tiny_context_factory,
         # a new process on the next scenario: the slots come back, training goes on
         assert _active(env, new_obs, 1).any()
         assert env.get_attr("_episode", indices=[4])[0] == 2  # sampler restored, one more episode drawn
-        results = _steps(env, 60)  # past the horizon of both simulations
+        results = _steps(env, 100)  # past the horizon of both simulations
         assert all(np.isfinite(r[1]).all() for r in results)
         assert len(env.episode_metrics) >= 2 and len(env.fault_log) == 1
     finally:
@@ -138,7 +141,7 @@ def test_network_that_sumo_rejects_is_excluded(good, tmp_path, scenario_cache):
     # TraCIException; at times SUMO even segfaults and takes the worker with it: both are handled)
     city = tmp_path / "crashville"
     shutil.copytree(CITY, city)
-    crash = ScenarioSet.from_intersectionzoo(city, penetration=1.0)[0]
+    crash = ScenarioSet.from_intersectionzoo(city, penetration=1.0, tasks="intersection")[0]
     net = Path(crash.net_file)
     net.write_text(re.sub(r'shape="[^"]*"', 'shape="garbage"', net.read_text()))
     env = EcoDrivingVecEnv([crash, good], n_sims=1, slots_per_sim=4, seed=0, cache_dir=scenario_cache, **FAST)

@@ -21,7 +21,7 @@ CITY = Path(__file__).resolve().parents[1] / "fixtures" / "intersectionzoo" / "t
 
 @pytest.fixture(scope="module")
 def testville() -> ScenarioSet:
-    return ScenarioSet.from_intersectionzoo(CITY, penetration=0.3)
+    return ScenarioSet.from_intersectionzoo(CITY, penetration=0.3, tasks="intersection")
 
 
 @pytest.fixture
@@ -97,10 +97,10 @@ def test_demand_cap_and_peak_factor(testville):
 
 
 def test_single_intersection_folder_and_missing_summary(copy_of):
-    one = ScenarioSet.from_intersectionzoo(CITY / "1")
+    one = ScenarioSet.from_intersectionzoo(CITY / "1", tasks="intersection")
     assert len(one) == 1 and one[0].name == "testville/1" and one[0].latitude == 40.77  # parent's summary.csv
     folder = copy_of("1")
-    alone = load_intersectionzoo(folder)
+    alone = load_intersectionzoo(folder, tasks="intersection")
     assert alone[0].latitude is None and alone[0].longitude is None and alone[0].name == "city/1"
 
 
@@ -180,20 +180,20 @@ def test_malformed_summary_and_empty_folders(copy_of, tmp_path):
 def test_unsupported_intersections_raise_or_are_skipped(copy_of):
     good = copy_of("1")
     odd = copy_of("0")
-    # a fifth leg name: D becomes E
+    # a leg name beyond A..H: D becomes Q
     net = odd / "net.net.xml"
-    net.write_text(net.read_text().replace("D2TL", "E2TL").replace("TL2D", "TL2E"))
-    (odd / "inflows.txt").write_text("1\n2\n3\n4\n5\n")
-    with pytest.raises(UnsupportedIntersection, match="legs \\['E'\\]"):
-        load_intersectionzoo(good.parent)
+    net.write_text(net.read_text().replace("D2TL", "Q2TL").replace("TL2D", "TL2Q"))
+    (odd / "inflows.txt").write_text("1\n2\n3\n4\n")
+    with pytest.raises(UnsupportedIntersection, match="legs \\['Q'\\]"):
+        load_intersectionzoo(good.parent, tasks="intersection", skip_unsupported=False)
     with pytest.warns(UserWarning, match="skipped 1 unsupported"):
-        contexts = load_intersectionzoo(good.parent, skip_unsupported=True)
+        contexts = load_intersectionzoo(good.parent, tasks="intersection")
     assert [c.intersection_id for c in contexts] == ["1"]
 
 
 def test_import_options_and_roundtrip(tmp_path):
     scenarios = ScenarioSet.from_intersectionzoo(
-        CITY, penetration=1.0, temperature=30.0, humidity=70.0, electric_share=0.2
+        CITY, penetration=1.0, temperature=30.0, humidity=70.0, electric_share=0.2, tasks="intersection"
     )
     assert {(c.penetration, c.temperature, c.humidity, c.electric_share) for c in scenarios} == {(1.0, 30.0, 70.0, 0.2)}
     loaded = ScenarioSet.load(scenarios.save(tmp_path / "testville.json"))

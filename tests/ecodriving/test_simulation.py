@@ -167,7 +167,7 @@ def test_runs_on_intersectionzoo_networks(scenario_cache):
     scenarios = ScenarioSet.from_intersectionzoo(FIXTURES, penetration=1.0)
     assert len(scenarios) >= 2
     for ctx in scenarios:
-        sim = SlotSimulation([ctx], n_slots=32, horizon=70.0, seed=0, cache_dir=scenario_cache)
+        sim = SlotSimulation([ctx], n_slots=32, horizon=120.0, seed=0, cache_dir=scenario_cache)
         lay = sim.layout
         try:
             history = run_sim(sim, 1000, IDMExpert(lay))
@@ -205,8 +205,8 @@ def test_numpy_leader_agrees_with_sumo(full_av, scenario_cache):
     captured = {}
     neighbours = sim._neighbours
 
-    def spy(idx, lanes, pos):
-        out = neighbours(idx, lanes, pos)
+    def spy(idx, exit_codes):
+        out = neighbours(idx, exit_codes)
         captured["numpy"] = out["leader"][0]
         return out
 

@@ -179,7 +179,7 @@ def test_slot_handover_on_the_horizon_step_does_not_bootstrap_from_the_next_vehi
     np.testing.assert_array_equal(infos[0]["terminal_observation"], obs[0])  # its own last observation
 
 
-@pytest.mark.parametrize("action", ["none", "teleport"])
+@pytest.mark.parametrize("action", ["warn", "teleport", "none"])
 def test_a_real_collision_reaches_no_observation_reward_or_metric(slc_tasks, action):
     """Drive AVs at full speed into a red light queue without SUMO's safe speed: collisions happen."""
     task = _by_name(slc_tasks)["salt-lake-city/0/A"].replace(penetration=1.0)
@@ -197,8 +197,11 @@ def test_a_real_collision_reaches_no_observation_reward_or_metric(slc_tasks, act
         metrics = sim.current_metrics()
     finally:
         sim.close()
-    assert metrics.collisions > 0
-    assert metrics.colliding_vehicles >= metrics.collisions
+    if action == "none":  # SUMO skips collision detection altogether: why "warn" is the default
+        assert metrics.collisions == 0
+    else:
+        assert metrics.collisions > 0
+        assert metrics.colliding_vehicles >= metrics.collisions
     for value in (metrics.co2_per_vehicle, metrics.travel_time):
         assert np.isnan(value) or 0 <= value < 1e5
 
