@@ -2,7 +2,7 @@
 
 Both methods use the same PPO hyperparameters (rl-zoo's tuned Pendulum setting, without gSDE since
 ``MRMELPolicy`` refuses it, so plain PPO gets none either) and the same ``net_arch``. MRMEL mixes the
-experts of ``examples/pendulum_experts.py``. Every ``--eval-every`` steps each run is evaluated
+experts of ``mrmel_sb3.experts_pendulum``. Every ``--eval-every`` steps each run is evaluated
 deterministically on a separate env; the script prints both learning curves (mean ± std over seeds),
 the steps each method needs to reach ``--threshold`` and their ratio, and writes a CSV, a markdown
 report and a PNG to ``--out``.
@@ -64,7 +64,7 @@ def run_one(
     :return: ``{"method", "seed", "timesteps": [...], "mean": [...], "std": [...], "expert_share": {...}, "seconds"}``
     """
     import torch as th
-    from pendulum_experts import make_pendulum_experts
+    from mrmel_sb3.experts_pendulum import make_pendulum_experts
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
@@ -383,7 +383,7 @@ def write_outputs(
 
 def expert_references(n_episodes: int = 100) -> dict[str, tuple[float, float]]:
     """Standalone returns (mean, std) of each pool expert and of the hand-made switch."""
-    from pendulum_experts import SwitchingController, make_pendulum_experts, rollout_controller
+    from mrmel_sb3.experts_pendulum import SwitchingController, make_pendulum_experts, rollout_controller
 
     refs = {}
     for controller in [*make_pendulum_experts(), SwitchingController()]:

@@ -1,6 +1,6 @@
 """MRMEL on gymnasium's ``Pendulum-v1``: learn to pick and correct hand-written experts.
 
-The pool (see ``pendulum_experts.py``): an energy-pumping swing-up, a PD balance controller that only
+The pool (see :mod:`mrmel_sb3.experts_pendulum`): an energy-pumping swing-up, a PD balance controller that only
 works near the top, ``ZeroExpert`` and a deliberately bad constant full torque. None solves the task
 alone; the agent chooses one expert per step and adds a residual torque.
 
@@ -17,7 +17,7 @@ import argparse
 from typing import Any
 
 import torch as th
-from pendulum_experts import make_pendulum_experts
+from mrmel_sb3.experts_pendulum import make_pendulum_experts
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy

@@ -15,6 +15,13 @@ Soft gating (the paper names it, did not build it)
 
 The entropy weights ``w_res`` and ``w_exp`` multiply SB3's ``ent_coef``: the effective coefficient of the
 residual entropy is ``ent_coef · w_res`` and that of the expert choice ``ent_coef · w_exp``.
+
+KL divergence (for TRPO)
+    ``MRMELDistribution.distribution`` is a :class:`MRMELTorchDistribution`, a torch distribution with a
+    KL registered through ``torch.distributions.kl.register_kl``, so SB3's ``kl_divergence(p, q)`` (which
+    sb3-contrib's TRPO calls) works unchanged. Hard gating: residual and choice are independent, so
+    ``KL = Σ_d KL(N_p ‖ N_q) + KL(Cat_p ‖ Cat_q)``. Soft gating: the action is the Gaussian head alone
+    (the weights are a function of the state), so ``KL = Σ_d KL(N_p ‖ N_q)`` with the gated means.
 """
 
 from __future__ import annotations
@@ -25,6 +32,9 @@ import torch as th
 from stable_baselines3.common.distributions import Distribution
 from torch import nn
 from torch.distributions import Categorical, Normal
+from torch.distributions import Distribution as TorchDistribution
+from torch.distributions.kl import kl_divergence as torch_kl_divergence
+from torch.distributions.kl import register_kl
 
 from mrmel_sb3.spaces import GATINGS, Gating
 
@@ -45,6 +55,56 @@ def masked_logits(logits: th.Tensor, mask: th.Tensor | None) -> th.Tensor:
     return logits.masked_fill(~mask, th.finfo(logits.dtype).min)
 
 
+class MRMELTorchDistribution(TorchDistribution):
+    """The MRMEL action distribution as a torch distribution (what SB3 reads as ``.distribution``).
+
+    :param gaussian: the residual (hard) or final-action (soft) Gaussian, batch shape ``(n, d)``
+    :param categorical: the expert choice (hard) or gate (soft), batch shape ``(n,)`` over K
+    :param gating: ``"hard"`` or ``"soft"``
+    """
+
+    arg_constraints: dict = {}  # noqa: RUF012  # parameters are validated by the two parts
+
+    def __init__(self, gaussian: Normal, categorical: Categorical, gating: Gating) -> None:
+        self.gaussian = gaussian
+        self.categorical = categorical
+        self.gating = gating
+        self.residual_dim = int(gaussian.mean.shape[-1])
+        n_experts = int(categorical.logits.shape[-1])
+        super().__init__(
+            batch_shape=categorical.batch_shape,
+            event_shape=th.Size([self.residual_dim + n_experts]),
+            validate_args=False,
+        )
+
+    def log_prob(self, value: th.Tensor) -> th.Tensor:
+        log_prob = self.gaussian.log_prob(value[..., : self.residual_dim]).sum(dim=-1)
+        if self.gating == "hard":
+            log_prob = log_prob + self.categorical.log_prob(value[..., self.residual_dim :].argmax(dim=-1))
+        return log_prob
+
+    def entropy(self) -> th.Tensor:
+        """Unweighted entropy of the action (hard: Gaussian + choice; soft: Gaussian, the gate being deterministic)."""
+        entropy = self.gaussian.entropy().sum(dim=-1)
+        if self.gating == "hard":
+            entropy = entropy + self.categorical.entropy()
+        return entropy
+
+
+@register_kl(MRMELTorchDistribution, MRMELTorchDistribution)
+def _kl_mrmel(p: MRMELTorchDistribution, q: MRMELTorchDistribution) -> th.Tensor:
+    """``KL(p ‖ q)`` per row, shape ``(n,)``: closed-form Gaussian KL plus the choice's KL (hard gating)."""
+    if p.gating != q.gating or p.residual_dim != q.residual_dim:
+        raise ValueError(
+            f"MRMEL KL: distributions of gating {p.gating!r}/{q.gating!r} and residual_dim "
+            f"{p.residual_dim}/{q.residual_dim} differ; both must come from the same policy"
+        )
+    kl = torch_kl_divergence(p.gaussian, q.gaussian).sum(dim=-1)
+    if p.gating == "hard":
+        kl = kl + torch_kl_divergence(p.categorical, q.categorical)
+    return kl
+
+
 class MRMELDistribution(Distribution):
     """Distribution over flat MRMEL actions.
 
@@ -54,6 +114,10 @@ class MRMELDistribution(Distribution):
     :param residual_entropy_weight: weight of the Gaussian entropy in :meth:`entropy`
     :param expert_entropy_weight: weight of the expert-choice (or gate) entropy in :meth:`entropy`
     """
+
+    #: both parts as one torch distribution, set by :meth:`proba_distribution`; SB3's ``kl_divergence``
+    #: (TRPO's trust region) reads it
+    distribution: MRMELTorchDistribution
 
     def __init__(
         self,
@@ -116,6 +180,7 @@ class MRMELDistribution(Distribution):
             mean = mean + th.einsum("nk,nkd->nd", self.categorical.probs, nominal_actions)
         self.mean = mean
         self.gaussian = Normal(mean, th.ones_like(mean) * log_std.exp(), validate_args=False)
+        self.distribution = MRMELTorchDistribution(self.gaussian, self.categorical, self.gating)
         return self
 
     def _expert_part(self, index: th.Tensor) -> th.Tensor:

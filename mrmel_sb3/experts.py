@@ -23,21 +23,29 @@ ObsBatch = np.ndarray | dict[str, np.ndarray]
 class Expert(Protocol):
     """Protocol of a nominal controller.
 
-    Required: ``name`` and ``act``. Optional (looked up with ``getattr``):
+    Required: ``name`` and ``act``. ``act`` is typed ``obs: Any`` so that an expert written for its task's
+    observation (``def act(self, obs: np.ndarray) -> np.ndarray``) satisfies the protocol under mypy.
+    Optional (looked up with ``getattr``):
 
     - ``check_observation_space(space)``: raise ``ValueError`` when the observation space cannot serve
       this expert (called once by :class:`~mrmel_sb3.MRMELVecEnv`);
     - ``available(obs) -> np.ndarray`` of bools, shape ``(n_envs,)``: where the expert may be chosen
-      (feeds the expert mask, see ``MRMELVecEnv(append_expert_mask=True)``);
-    - ``reset(n_envs)``: called when the wrapper is reset (for experts with internal state).
+      (feeds the expert mask; only used with ``MRMELVecEnv(append_expert_mask=True)``, which the wrapper
+      warns about when it is off);
+    - ``reset(n_envs)``: called when the wrapper is reset (all envs), for experts with internal state;
+    - ``reset_envs(indices)``: called with the indices of the envs that finished an episode at a step
+      (SB3 VecEnvs reset those automatically), before the expert sees their first observation.
     """
 
-    name: str
+    @property
+    def name(self) -> str:
+        """Name used in logs, expert shares and saved action spaces (unique within a pool)."""
+        ...
 
-    def act(self, obs: ObsBatch) -> np.ndarray:
+    def act(self, obs: Any) -> np.ndarray:
         """Return the nominal actions, shape ``(n_envs, action_dim)`` (or ``(n_envs,)`` when the dim is 1).
 
-        :param obs: raw observation batch of the wrapped VecEnv
+        :param obs: raw observation batch of the wrapped VecEnv (an array, or a dict of arrays)
         """
         ...
 

@@ -9,6 +9,7 @@ drive a simulator that is not a VecEnv (evaluation, deployment).
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -18,6 +19,7 @@ from gymnasium import spaces
 
 from mrmel_sb3.experts import Expert, batch_size
 from mrmel_sb3.policies import MASK_KEY, NOMINAL_KEY
+from mrmel_sb3.registry import ExpertSpec, make_experts
 from mrmel_sb3.spaces import GATINGS, Gating, MRMELActionSpace, _fmt
 
 OBS_KEY = "observation"
@@ -44,7 +46,9 @@ class MixedAction:
 class ExpertMixer:
     """Experts + bounds + gating: observation augmentation and action mixing.
 
-    :param experts: the pool of experts, K >= 1, unique names
+    :param experts: the pool of experts, K >= 1, unique names; each an expert object or a spec that
+        :mod:`mrmel_sb3.registry` builds (``"zero"``, ``{"name": "const_acc", "value": 0.2}``,
+        ``"package.module:Class"``)
     :param inner_action_space: the task's action space (a 1-d Box with finite bounds)
     :param inner_observation_space: the task's observation space (checked by each expert)
     :param residual_bounds: ``None`` (±half the inner range), a float ``b`` (±b) or ``(low, high)``
@@ -56,7 +60,7 @@ class ExpertMixer:
 
     def __init__(
         self,
-        experts: Sequence[Expert],
+        experts: Sequence[ExpertSpec],
         inner_action_space: spaces.Space,
         inner_observation_space: spaces.Space,
         residual_bounds: float | tuple[Any, Any] | None = None,
@@ -73,27 +77,34 @@ class ExpertMixer:
             raise ValueError(
                 f"MRMELVecEnv: inner action space {inner_action_space} has infinite bounds; finite bounds are needed to clip"
             )
-        experts = list(experts)
-        if not experts:
+        try:
+            built = make_experts(experts, action_dim=int(inner_action_space.shape[0]))
+        except ValueError as err:
+            raise ValueError(f"MRMELVecEnv: {err}") from None
+        if not built:
             raise ValueError("MRMELVecEnv: experts=[] is empty; give at least one expert (e.g. ZeroExpert())")
-        names = [getattr(e, "name", None) for e in experts]
-        for expert, name in zip(experts, names):
-            if not isinstance(name, str) or not callable(getattr(expert, "act", None)):
-                raise ValueError(
-                    f"MRMELVecEnv: expert {expert!r} is invalid; an expert needs a str `name` and `act(obs)`"
-                )
+        names = [e.name for e in built]
         duplicates = sorted({n for n in names if names.count(n) > 1})
         if duplicates:
             raise ValueError(f"MRMELVecEnv: expert names {duplicates} appear twice; names must be unique")
         if gating not in GATINGS:
             raise ValueError(f"MRMELVecEnv: gating={gating!r} is invalid; allowed: {GATINGS}")
-        for expert in experts:
+        for expert in built:
             check = getattr(expert, "check_observation_space", None)
             if check is not None:
                 check(inner_observation_space)
+        ignored = [e.name for e in built if callable(getattr(e, "available", None))]
+        if ignored and not append_expert_mask:
+            # Without the mask the policy cannot see availability: an unavailable expert can be chosen.
+            warnings.warn(
+                f"MRMELVecEnv: experts {ignored} define available() but append_expert_mask=False, so their "
+                "availability is ignored; pass append_expert_mask=True to mask unavailable experts",
+                UserWarning,
+                stacklevel=3,
+            )
 
-        self.experts = experts
-        self.expert_names: tuple[str, ...] = tuple(names)  # type: ignore[arg-type]
+        self.experts: list[Expert] = built
+        self.expert_names: tuple[str, ...] = tuple(names)
         self.n_experts = len(experts)
         self.action_dim = int(inner_action_space.shape[0])
         self.inner_low = inner_action_space.low.astype(np.float32)
@@ -110,6 +121,7 @@ class ExpertMixer:
         )
         self.action_space = MRMELActionSpace(head_low, head_high, self.n_experts, self.expert_names, gating)
         self.observation_space = self._observation_space(inner_observation_space)
+        self._warned_expert_part = False
 
     @property
     def augments(self) -> bool:
@@ -214,6 +226,31 @@ class ExpertMixer:
         return out
 
     # Actions ----------------------------------------------------------------------------------------
+    def _check_expert_part(self, tail: np.ndarray) -> None:
+        """Warn once when the expert part is not what an MRMEL policy emits (one-hot, or gate weights).
+
+        The wrapper cannot see the policy, but it sees every action: a plain Gaussian policy
+        (``PPO("MlpPolicy")``, ``SAC``) over this Box emits a continuous expert part, trained as if it
+        mattered while only its argmax does. An MRMEL policy's one-hot is exact, so this never fires for it.
+        """
+        if self.gating == "hard":
+            valid = np.all((tail == 0.0) | (tail == 1.0), axis=1) & (tail.sum(axis=1) == 1.0)
+            expected = "a one-hot"
+        else:
+            valid = np.all(tail >= 0.0, axis=1) & (np.abs(tail.sum(axis=1) - 1.0) < 1e-3)
+            expected = "gate weights summing to 1"
+        if valid.all():
+            return
+        self._warned_expert_part = True
+        row = tail[int(np.flatnonzero(~valid)[0])]
+        warnings.warn(
+            f"MRMELVecEnv: the expert part of an action is {_fmt(row)}, not {expected}: the policy is probably "
+            "not mrmel_sb3.MRMELPolicy. A plain Gaussian policy (PPO('MlpPolicy'), SAC, ...) trains the expert "
+            "part as a continuous action while only its argmax is used; use MRMELPolicy (or MRMELLstmPolicy)",
+            UserWarning,
+            stacklevel=2,
+        )
+
     def combine(self, actions: np.ndarray | dict[str, np.ndarray], nominal: np.ndarray) -> MixedAction:
         """Turn the policy's actions into the applied actions.
 
@@ -239,6 +276,8 @@ class ExpertMixer:
             )
         head = actions[:, self.action_space.residual_slice]
         tail = actions[:, self.action_space.expert_slice]
+        if not self._warned_expert_part:
+            self._check_expert_part(tail)
         rows = np.arange(n)
         if self.gating == "hard":
             expert = tail.argmax(axis=1)

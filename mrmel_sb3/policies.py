@@ -1,10 +1,12 @@
 """``MRMELPolicy``: an SB3 actor-critic whose actor outputs a Gaussian residual and a choice of expert.
 
-Use it with plain ``stable_baselines3.PPO`` or ``A2C`` on an env wrapped by
+Use it with plain ``stable_baselines3.PPO`` or ``A2C`` (or sb3-contrib's ``TRPO``; for ``RecurrentPPO``
+see :class:`mrmel_sb3.recurrent.MRMELLstmPolicy`) on an env wrapped by
 :class:`~mrmel_sb3.MRMELVecEnv`; the policy reads the residual dimension d, the number of experts K and
 the gating mode from the :class:`~mrmel_sb3.spaces.MRMELActionSpace` it is given, so no
 ``policy_kwargs`` are needed. Feature extractor, ``net_arch``, activation, orthogonal init, optimiser
-and save/load are SB3's.
+and save/load are SB3's. MRMEL is on-policy: off-policy algorithms (SAC, TD3, DDPG, DQN) are refused
+with a one-line error.
 
 Paper defaults (not SB3's, which this policy keeps unless told): actor and critic MLPs of 4 hidden
 layers × 256 (:data:`PAPER_POLICY_KWARGS`) and a learning rate of 1e-4 (:data:`PAPER_PPO_KWARGS`).
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import ActorCriticPolicy
@@ -33,8 +36,183 @@ PAPER_POLICY_KWARGS: dict[str, Any] = {"net_arch": {"pi": [256, 256, 256, 256], 
 #: The paper's PPO learning rate.
 PAPER_PPO_KWARGS: dict[str, Any] = {"learning_rate": 1e-4}
 
+#: Networks off-policy algorithms take from their policy (SAC, TD3, DDPG, DQN, QR-DQN, TQC aliases).
+_OFF_POLICY_ATTRIBUTES = frozenset(
+    {"actor", "actor_target", "critic", "critic_target", "q_net", "q_net_target", "quantile_net", "quantile_net_target"}
+)
 
-class MRMELPolicy(ActorCriticPolicy):
+
+def _off_policy_error(who: str, what: str) -> AttributeError:
+    return AttributeError(
+        f"{who} {what}: MRMEL is on-policy; use PPO, A2C or sb3-contrib's TRPO / RecurrentPPO "
+        "(MRMELLstmPolicy), not an off-policy algorithm (SAC, TD3, DDPG, DQN)"
+    )
+
+
+class MRMELActorCriticBase(ActorCriticPolicy):
+    """What :class:`MRMELPolicy` and :class:`~mrmel_sb3.recurrent.MRMELLstmPolicy` share: the MRMEL head,
+    masks and nominal actions read from the observation, constructor checks, the on-policy guard and the
+    entropy statistics. Not used directly; it defines no ``forward``, so the recurrent variant keeps
+    sb3-contrib's signatures.
+    """
+
+    residual_dim: int
+    n_experts: int
+    action_dist: MRMELDistribution  # type: ignore[assignment]
+
+    # Construction helpers ---------------------------------------------------------------------------
+    def _setup_mrmel(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        use_sde: bool,
+        squash_output: bool,
+        features_extractor_class: type[BaseFeaturesExtractor] | None,
+        residual_entropy_weight: float,
+        expert_entropy_weight: float,
+        expert_mask_key: str | None,
+        nominal_key: str,
+    ) -> tuple[type[BaseFeaturesExtractor], MRMELDistribution]:
+        """Check the arguments and read d, K and the gating from the action space (before SB3's ``__init__``).
+
+        :return: the features extractor class to use and the MRMEL distribution
+        """
+        who = type(self).__name__
+        if not isinstance(action_space, MRMELActionSpace):
+            raise ValueError(
+                f"{who}: action space {action_space} is not an MRMELActionSpace; "
+                "wrap your VecEnv with mrmel_sb3.MRMELVecEnv(venv, experts)"
+            )
+        if use_sde:
+            raise ValueError(f"{who}: use_sde=True is not supported; gSDE would corrupt the expert choice")
+        if squash_output:
+            raise ValueError(f"{who}: squash_output=True is not supported; tanh would corrupt the expert one-hot")
+        if features_extractor_class is None:
+            is_dict = isinstance(observation_space, spaces.Dict)
+            features_extractor_class = CombinedExtractor if is_dict else FlattenExtractor
+        self.residual_dim = action_space.residual_dim
+        self.n_experts = action_space.n_experts
+        self.gating = action_space.gating
+        self.residual_entropy_weight = residual_entropy_weight
+        self.expert_entropy_weight = expert_entropy_weight
+        self.nominal_key = nominal_key
+        self.expert_mask_key = self._resolve_mask_key(observation_space, expert_mask_key)
+        if self.gating == "soft":
+            self._check_nominal_space(observation_space)
+        # Built first so bad weights fail before any network is made.
+        mrmel_dist = MRMELDistribution(
+            self.residual_dim, self.n_experts, self.gating, residual_entropy_weight, expert_entropy_weight
+        )
+        self._entropy_sums = np.zeros(2)  # residual, expert: summed minibatch means since the last read
+        self._entropy_batches = 0
+        return features_extractor_class, mrmel_dist
+
+    def _resolve_mask_key(self, observation_space: spaces.Space, key: str | None) -> str | None:
+        if key is None:
+            return None
+        if key == "auto":
+            return (
+                MASK_KEY
+                if isinstance(observation_space, spaces.Dict) and MASK_KEY in observation_space.spaces
+                else None
+            )
+        who = type(self).__name__
+        if not isinstance(observation_space, spaces.Dict) or key not in observation_space.spaces:
+            raise ValueError(
+                f"{who}: expert_mask_key={key!r} is not a key of the observation space {observation_space}; "
+                "use MRMELVecEnv(..., append_expert_mask=True) or pass expert_mask_key=None"
+            )
+        shape = observation_space.spaces[key].shape
+        if shape != (self.n_experts,):
+            raise ValueError(
+                f"{who}: observation[{key!r}] has shape {shape}; an expert mask needs shape ({self.n_experts},)"
+            )
+        return key
+
+    def _check_nominal_space(self, observation_space: spaces.Space) -> None:
+        who = type(self).__name__
+        expected = (self.n_experts * self.residual_dim,)
+        if not isinstance(observation_space, spaces.Dict) or self.nominal_key not in observation_space.spaces:
+            raise ValueError(
+                f"{who}: soft gating needs the nominal actions in observation[{self.nominal_key!r}]; "
+                "use MRMELVecEnv(..., gating='soft') which appends them"
+            )
+        shape = observation_space.spaces[self.nominal_key].shape
+        if shape != expected:
+            raise ValueError(
+                f"{who}: observation[{self.nominal_key!r}] has shape {shape}; soft gating needs {expected} (K×d)"
+            )
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        # SB3 builds the MLPs, a (d + K)-wide linear head (our [mean | logits], orthogonally initialised
+        # with gain 0.01, so the expert choice starts uniform) and a log-std for all d + K outputs.
+        super()._build(lr_schedule)
+        # Only the residual has a std: keep d entries and rebuild the optimiser over the new parameter.
+        self.log_std = nn.Parameter(self.log_std.data[: self.residual_dim].clone(), requires_grad=True)
+        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        for key in ("use_sde", "squash_output", "full_std", "use_expln"):
+            data.pop(key, None)
+        data.update(
+            residual_entropy_weight=self.residual_entropy_weight,
+            expert_entropy_weight=self.expert_entropy_weight,
+            expert_mask_key=self.expert_mask_key,
+            nominal_key=self.nominal_key,
+        )
+        return data
+
+    def __getattr__(self, name: str) -> th.Tensor | nn.Module:
+        # Off-policy algorithms read their networks from the policy right after building it: say why
+        # there are none instead of a bare AttributeError.
+        if name in _OFF_POLICY_ATTRIBUTES:
+            raise _off_policy_error(type(self).__name__, f"has no {name!r}")
+        return super().__getattr__(name)
+
+    # Distribution -----------------------------------------------------------------------------------
+    def _obs_extras(self, obs: PyTorchObs) -> tuple[th.Tensor | None, th.Tensor | None]:
+        """Nominal actions ``(n, K, d)`` (soft gating) and expert mask ``(n, K)`` read from the observation."""
+        nominal = mask = None
+        if isinstance(obs, dict):
+            if self.gating == "soft":
+                nominal = obs[self.nominal_key].float().reshape(-1, self.n_experts, self.residual_dim)
+            if self.expert_mask_key is not None:
+                mask = obs[self.expert_mask_key]
+        return nominal, mask
+
+    def _get_mrmel_distribution(self, latent_pi: th.Tensor, obs: PyTorchObs) -> MRMELDistribution:
+        nominal, mask = self._obs_extras(obs)
+        return self.action_dist.proba_distribution(self.action_net(latent_pi), self.log_std, nominal, mask)
+
+    # Entropy statistics ------------------------------------------------------------------------------
+    def _record_entropies(self, distribution: MRMELDistribution) -> None:
+        """Accumulate the unweighted residual and expert entropies of a training minibatch."""
+        with th.no_grad():
+            self._entropy_sums += (
+                float(distribution.residual_entropy().mean()),
+                float(distribution.expert_entropy().mean()),
+            )
+        self._entropy_batches += 1
+
+    def pop_entropy_stats(self) -> dict[str, float]:
+        """Mean residual and expert entropies over the minibatches evaluated since the last call.
+
+        Filled by ``evaluate_actions`` (the loss of PPO, A2C, RecurrentPPO), so after an update it holds
+        that update's values; :class:`~mrmel_sb3.ExpertUsageCallback` logs them as
+        ``mrmel/residual_entropy`` and ``mrmel/expert_entropy``.
+
+        :return: ``{"residual_entropy", "expert_entropy"}``, or ``{}`` when nothing was evaluated
+        """
+        if self._entropy_batches == 0:
+            return {}
+        residual, expert = self._entropy_sums / self._entropy_batches
+        self._entropy_sums[:] = 0.0
+        self._entropy_batches = 0
+        return {"residual_entropy": float(residual), "expert_entropy": float(expert)}
+
+
+class MRMELPolicy(MRMELActorCriticBase):
     """Actor-critic policy for MRMEL (hard gating, the paper) or its soft-gating variant.
 
     All arguments of :class:`stable_baselines3.common.policies.ActorCriticPolicy` are accepted, except
@@ -53,7 +231,7 @@ class MRMELPolicy(ActorCriticPolicy):
     :param expert_mask_key: Dict-observation key holding K availability bits (1 = may be chosen); masked
         experts get zero probability. ``"auto"`` uses ``"expert_mask"`` when present; ``None`` disables.
     :param nominal_key: Dict-observation key holding the K×d nominal actions (needed for soft gating)
-    :param kwargs: the remaining arguments of ``ActorCriticPolicy``
+    :param n_critics: refused; off-policy algorithms (DDPG) pass it, and MRMEL is on-policy
     """
 
     def __init__(
@@ -79,31 +257,20 @@ class MRMELPolicy(ActorCriticPolicy):
         expert_entropy_weight: float = 1.0,
         expert_mask_key: str | None = "auto",
         nominal_key: str = NOMINAL_KEY,
+        n_critics: int | None = None,
     ) -> None:
-        if not isinstance(action_space, MRMELActionSpace):
-            raise ValueError(
-                f"MRMELPolicy: action space {action_space} is not an MRMELActionSpace; "
-                "wrap your VecEnv with mrmel_sb3.MRMELVecEnv(venv, experts)"
-            )
-        if use_sde:
-            raise ValueError("MRMELPolicy: use_sde=True is not supported; gSDE would corrupt the expert choice")
-        if squash_output:
-            raise ValueError("MRMELPolicy: squash_output=True is not supported; tanh would corrupt the expert one-hot")
-        is_dict = isinstance(observation_space, spaces.Dict)
-        if features_extractor_class is None:
-            features_extractor_class = CombinedExtractor if is_dict else FlattenExtractor
-        self.residual_dim = action_space.residual_dim
-        self.n_experts = action_space.n_experts
-        self.gating = action_space.gating
-        self.residual_entropy_weight = residual_entropy_weight
-        self.expert_entropy_weight = expert_entropy_weight
-        self.nominal_key = nominal_key
-        self.expert_mask_key = self._resolve_mask_key(observation_space, expert_mask_key)
-        if self.gating == "soft":
-            self._check_nominal_space(observation_space)
-        # Built first so bad weights fail before any network is made.
-        mrmel_dist = MRMELDistribution(
-            self.residual_dim, self.n_experts, self.gating, residual_entropy_weight, expert_entropy_weight
+        if n_critics is not None:  # DDPG passes it: refuse with the on-policy message, not a TypeError
+            raise _off_policy_error(type(self).__name__, "does not take 'n_critics'")
+        features_extractor_class, mrmel_dist = self._setup_mrmel(
+            observation_space,
+            action_space,
+            use_sde,
+            squash_output,
+            features_extractor_class,
+            residual_entropy_weight,
+            expert_entropy_weight,
+            expert_mask_key,
+            nominal_key,
         )
         super().__init__(
             observation_space,
@@ -126,76 +293,6 @@ class MRMELPolicy(ActorCriticPolicy):
         )
         self.action_dist = mrmel_dist
 
-    # Construction helpers ---------------------------------------------------------------------------
-    def _resolve_mask_key(self, observation_space: spaces.Space, key: str | None) -> str | None:
-        if key is None:
-            return None
-        if key == "auto":
-            return (
-                MASK_KEY
-                if isinstance(observation_space, spaces.Dict) and MASK_KEY in observation_space.spaces
-                else None
-            )
-        if not isinstance(observation_space, spaces.Dict) or key not in observation_space.spaces:
-            raise ValueError(
-                f"MRMELPolicy: expert_mask_key={key!r} is not a key of the observation space {observation_space}; "
-                "use MRMELVecEnv(..., append_expert_mask=True) or pass expert_mask_key=None"
-            )
-        shape = observation_space.spaces[key].shape
-        if shape != (self.n_experts,):
-            raise ValueError(
-                f"MRMELPolicy: observation[{key!r}] has shape {shape}; an expert mask needs shape ({self.n_experts},)"
-            )
-        return key
-
-    def _check_nominal_space(self, observation_space: spaces.Space) -> None:
-        expected = (self.n_experts * self.residual_dim,)
-        if not isinstance(observation_space, spaces.Dict) or self.nominal_key not in observation_space.spaces:
-            raise ValueError(
-                f"MRMELPolicy: soft gating needs the nominal actions in observation[{self.nominal_key!r}]; "
-                "use MRMELVecEnv(..., gating='soft') which appends them"
-            )
-        shape = observation_space.spaces[self.nominal_key].shape
-        if shape != expected:
-            raise ValueError(
-                f"MRMELPolicy: observation[{self.nominal_key!r}] has shape {shape}; soft gating needs {expected} (K×d)"
-            )
-
-    def _build(self, lr_schedule: Schedule) -> None:
-        # SB3 builds the MLPs, a (d + K)-wide linear head (our [mean | logits], orthogonally initialised
-        # with gain 0.01, so the expert choice starts uniform) and a log-std for all d + K outputs.
-        super()._build(lr_schedule)
-        # Only the residual has a std: keep d entries and rebuild the optimiser over the new parameter.
-        self.log_std = nn.Parameter(self.log_std.data[: self.residual_dim].clone(), requires_grad=True)
-        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
-
-    def _get_constructor_parameters(self) -> dict[str, Any]:
-        data = super()._get_constructor_parameters()
-        for key in ("use_sde", "squash_output", "full_std", "use_expln"):
-            data.pop(key, None)
-        data.update(
-            residual_entropy_weight=self.residual_entropy_weight,
-            expert_entropy_weight=self.expert_entropy_weight,
-            expert_mask_key=self.expert_mask_key,
-            nominal_key=self.nominal_key,
-        )
-        return data
-
-    # Distribution -----------------------------------------------------------------------------------
-    def _obs_extras(self, obs: PyTorchObs) -> tuple[th.Tensor | None, th.Tensor | None]:
-        """Nominal actions ``(n, K, d)`` (soft gating) and expert mask ``(n, K)`` read from the observation."""
-        nominal = mask = None
-        if isinstance(obs, dict):
-            if self.gating == "soft":
-                nominal = obs[self.nominal_key].float().reshape(-1, self.n_experts, self.residual_dim)
-            if self.expert_mask_key is not None:
-                mask = obs[self.expert_mask_key]
-        return nominal, mask
-
-    def _get_mrmel_distribution(self, latent_pi: th.Tensor, obs: PyTorchObs) -> MRMELDistribution:
-        nominal, mask = self._obs_extras(obs)
-        return self.action_dist.proba_distribution(self.action_net(latent_pi), self.log_std, nominal, mask)  # type: ignore[attr-defined]
-
     def _latents(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
         features = self.extract_features(obs)
         if self.share_features_extractor:
@@ -213,6 +310,7 @@ class MRMELPolicy(ActorCriticPolicy):
     def evaluate_actions(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         latent_pi, latent_vf = self._latents(obs)
         distribution = self._get_mrmel_distribution(latent_pi, obs)
+        self._record_entropies(distribution)
         return self.value_net(latent_vf), distribution.log_prob(actions), distribution.entropy()
 
     def get_distribution(self, obs: PyTorchObs) -> MRMELDistribution:  # type: ignore[override]

@@ -26,6 +26,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepR
 
 from mrmel_sb3.experts import Expert
 from mrmel_sb3.mixer import OBS_KEY, ExpertMixer
+from mrmel_sb3.registry import ExpertSpec
 from mrmel_sb3.spaces import Gating
 
 __all__ = ["OBS_KEY", "ExpertUsageStats", "MRMELVecEnv", "find_mrmel_wrapper"]
@@ -80,7 +81,10 @@ class MRMELVecEnv(VecEnvWrapper):
     """Expert-mixing VecEnv wrapper: the agent's action is ``[residual | one-hot expert]``.
 
     :param venv: the inner VecEnv; its action space must be a 1-d ``Box`` with finite bounds
-    :param experts: the pool of experts (each with ``name`` and vectorised ``act(obs)``), K >= 1
+    :param experts: the pool of experts, K >= 1: expert objects (``name`` and vectorised ``act(obs)``)
+        or specs built by :mod:`mrmel_sb3.registry` — ``"zero"``, ``"const_acc"``, ``"const_dec"``,
+        ``"glosa"``, ``"idm"``, ``"package.module:Class"``, or ``{"name": ..., **kwargs}`` — so that
+        rl-zoo3's ``vec_env_wrapper`` can name a pool in YAML
     :param residual_bounds: bounds of the residual. ``None``: ±(high − low)/2 of the inner action
         space, i.e. half its range either way; a float ``b``: ±b; or a pair ``(low, high)`` of scalars or
         d-vectors
@@ -97,7 +101,7 @@ class MRMELVecEnv(VecEnvWrapper):
     def __init__(
         self,
         venv: VecEnv,
-        experts: Sequence[Expert],
+        experts: Sequence[ExpertSpec],
         residual_bounds: float | tuple[Any, Any] | None = None,
         gating: Gating = "hard",
         append_nominal_actions: bool = False,
@@ -193,6 +197,7 @@ class MRMELVecEnv(VecEnvWrapper):
 
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
+        finished = np.flatnonzero(dones)
         for i, info in enumerate(infos):
             info["mrmel_expert"] = int(self.last_expert[i])
             terminal = info.get("terminal_observation")
@@ -201,6 +206,13 @@ class MRMELVecEnv(VecEnvWrapper):
                 batch = {k: v[None] for k, v in terminal.items()} if isinstance(terminal, dict) else terminal[None]
                 augmented = self.mixer.augment(batch, *self.mixer.evaluate(batch))
                 info["terminal_observation"] = {k: v[0] for k, v in augmented.items()}
+        if len(finished):
+            # The inner VecEnv auto-reset these envs: stateful experts start their episode afresh
+            # before they see its first observation (in _observe below).
+            for expert in self.mixer.experts:
+                reset_envs = getattr(expert, "reset_envs", None)
+                if reset_envs is not None:
+                    reset_envs(finished)
         return self._observe(obs), rewards, dones, infos
 
     # Introspection ----------------------------------------------------------------------------------

@@ -17,7 +17,10 @@ from typing import Any
 
 import yaml
 
-EXPERT_NAMES = ("glosa", "idm", "const_acc", "const_dec", "zero")
+from mrmel_sb3.registry import BUILTIN_EXPERTS
+
+#: Expert names a config may list: the registry's built-ins (see :mod:`mrmel_sb3.registry`).
+EXPERT_NAMES = BUILTIN_EXPERTS
 CONTROLLERS = ("idm", "glosa")
 ACTIVATIONS = ("tanh", "relu", "elu", "leaky_relu")
 

@@ -14,8 +14,9 @@ import torch as th
 from gymnasium import spaces
 
 from mrmel_sb3.experiments.config import EnvSection, ExperimentConfig
-from mrmel_sb3.experts import ConstantExpert, ZeroExpert
 from mrmel_sb3.mixer import ExpertMixer
+from mrmel_sb3.registry import BUILTIN_EXPERTS
+from mrmel_sb3.registry import make_experts as registry_make_experts
 
 ACTIVATIONS: dict[str, type[th.nn.Module]] = {
     "tanh": th.nn.Tanh,
@@ -26,28 +27,15 @@ ACTIVATIONS: dict[str, type[th.nn.Module]] = {
 
 
 def make_experts(names: list[str] | tuple[str, ...], layout: Any = None) -> list[Any]:
-    """Experts by config name, in the given order.
+    """Experts by config name, in the given order (built by :mod:`mrmel_sb3.registry`).
 
     :param names: among ``glosa``, ``idm``, ``const_acc``, ``const_dec``, ``zero``
     :param layout: the eco-driving observation layout (default layout when ``None``)
     """
-    from mrmel_sb3.ecodriving.experts import GLOSAExpert, IDMExpert
-    from mrmel_sb3.ecodriving.observation import ObservationLayout
-
-    layout = layout if layout is not None else ObservationLayout()
-    makers = {
-        "glosa": lambda: GLOSAExpert(layout),
-        "idm": lambda: IDMExpert(layout),
-        "const_acc": ConstantExpert.acceleration,
-        "const_dec": ConstantExpert.deceleration,
-        "zero": ZeroExpert,
-    }
-    experts = []
     for name in names:
-        if name not in makers:
-            raise ValueError(f"expert {name!r} is unknown; allowed: {sorted(makers)}")
-        experts.append(makers[name]())
-    return experts
+        if name not in BUILTIN_EXPERTS:
+            raise ValueError(f"expert {name!r} is unknown; allowed: {sorted(BUILTIN_EXPERTS)}")
+    return registry_make_experts(list(names), action_dim=1, layout=layout)
 
 
 def action_space() -> spaces.Box:
