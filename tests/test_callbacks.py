@@ -134,3 +134,25 @@ def test_callback_without_wrapper_is_refused() -> None:
     with pytest.raises(ValueError, match="no MRMELVecEnv in its wrapper stack") as err:
         model.learn(8, callback=ExpertUsageCallback())
     assert "\n" not in str(err.value)
+
+
+def test_residual_and_expert_entropies_are_logged_apart(tmp_path: Any) -> None:
+    env = make_env()
+    model = PPO(
+        MRMELPolicy, env, n_steps=8, batch_size=16, n_epochs=1, seed=0, device="cpu", ent_coef=0.01,
+        policy_kwargs={"net_arch": [8], "residual_entropy_weight": 2.0, "expert_entropy_weight": 0.5},
+        tensorboard_log=str(tmp_path),
+    )  # fmt: skip
+    model.learn(16 * 4, callback=ExpertUsageCallback())
+    scalars = read_scalars(str(tmp_path))
+    residual = dict(scalars["mrmel/residual_entropy"])
+    expert = dict(scalars["mrmel/expert_entropy"])
+    loss = dict(scalars["train/entropy_loss"])
+    # Logged from the second rollout on, in the same dump as the update they measure.
+    assert sorted(residual) == sorted(expert) == sorted(loss) == [32, 48, 64]
+    # First update: the Gaussian entropy at log_std = 0 in closed form; a near-uniform choice of 3.
+    assert residual[32] == pytest.approx(0.5 * np.log(2 * np.pi * np.e), rel=1e-6)
+    assert 0.99 * np.log(3) < expert[32] <= np.log(3) + 1e-6
+    # One minibatch per update: SB3's entropy loss is minus the weighted sum of the two.
+    for step in loss:
+        assert loss[step] == pytest.approx(-(2.0 * residual[step] + 0.5 * expert[step]), rel=1e-5)

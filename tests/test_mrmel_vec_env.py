@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from functools import partial
 from typing import Any
 
@@ -314,3 +315,53 @@ def test_expert_reset_hook_and_step_before_reset(point_vec_1d: DummyVecEnv) -> N
 def test_find_mrmel_wrapper_none_for_plain_env() -> None:
     assert find_mrmel_wrapper(DummyVecEnv([lambda: PointMassEnv()])) is None
     assert find_mrmel_wrapper(None) is None
+
+
+class EpisodeClockExpert(ZeroExpert):
+    """Zero expert counting steps per env; ``reset_envs`` restarts the count of finished envs."""
+
+    def __init__(self) -> None:
+        super().__init__(1, "clock")
+        self.t = np.zeros(0, dtype=int)
+        self.seen: list[list[int]] = []
+        self.reset_calls: list[list[int]] = []
+        self.full_resets: list[int] = []
+
+    def reset(self, n_envs: int) -> None:
+        self.full_resets.append(n_envs)
+        self.t = np.zeros(n_envs, dtype=int)
+
+    def reset_envs(self, indices: np.ndarray) -> None:
+        self.reset_calls.append(indices.tolist())
+        self.t[indices] = 0
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        self.seen.append(self.t.tolist())
+        self.t = self.t + 1
+        return super().act(obs)
+
+
+def test_reset_envs_hook_on_auto_reset() -> None:
+    venv = DummyVecEnv([lambda: PointMassEnv(max_steps=3), lambda: PointMassEnv(max_steps=5)])
+    clock = EpisodeClockExpert()
+    env = MRMELVecEnv(venv, [clock])
+    env.reset()
+    for _ in range(10):
+        _, _, dones, _ = env.step(np.array([[0.0, 1.0]] * 2, dtype=np.float32))
+    assert clock.full_resets == [2]
+    # Env 0 ends at steps 3, 6, 9; env 1 at step 5 and 10; both at once never.
+    assert clock.reset_calls == [[0], [1], [0], [0], [1]]
+    # The first observation of every episode is seen with a restarted clock.
+    assert [row[0] for row in clock.seen] == [0, 1, 2, 0, 1, 2, 0, 1, 2, 0, 1]
+    assert [row[1] for row in clock.seen] == [0, 1, 2, 3, 4, 0, 1, 2, 3, 4, 0]
+
+
+def test_available_without_mask_warns(point_vec_1d: DummyVecEnv) -> None:
+    from helpers_envs import ThresholdAvailableExpert
+
+    gated = ThresholdAvailableExpert("gated", 0.5)
+    with pytest.warns(UserWarning, match=r"experts \['gated'\] define available\(\) but append_expert_mask=False"):
+        MRMELVecEnv(point_vec_1d, [gated, ZeroExpert()])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        MRMELVecEnv(point_vec_1d, [gated, ZeroExpert()], append_expert_mask=True)
