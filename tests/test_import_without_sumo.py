@@ -58,6 +58,10 @@ SCRIPT = textwrap.dedent(
     model = PPO(MRMELPolicy, env, n_steps=8, batch_size=16, n_epochs=1, device="cpu", policy_kwargs={"net_arch": [8]})
     model.learn(16, callback=ExpertUsageCallback())
     assert model.num_timesteps == 16
+    # Experts by name: the generic built-ins need no eco-driving module.
+    named = MRMELVecEnv(DummyVecEnv([Line]), ["zero", {"name": "const_acc", "value": 0.2}, "const_dec"])
+    assert named.expert_names == ("zero", "const_acc", "const_dec")
+    assert not [n for n in sys.modules if n.startswith("mrmel_sb3.ecodriving")]
     loaded = sorted(n for n in sys.modules if n.split(".")[0] in BLOCKED)
     assert not loaded, loaded
     print("OK", mrmel_sb3.__version__, sorted(n for n in sys.modules if n.startswith("mrmel_sb3")))
