@@ -64,7 +64,6 @@ def run_one(
     :return: ``{"method", "seed", "timesteps": [...], "mean": [...], "std": [...], "expert_share": {...}, "seconds"}``
     """
     import torch as th
-    from mrmel_sb3.experts_pendulum import make_pendulum_experts
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
@@ -72,6 +71,7 @@ def run_one(
     from stable_baselines3.common.vec_env import VecEnv
 
     from mrmel_sb3 import MRMELPolicy, MRMELVecEnv
+    from mrmel_sb3.experts_pendulum import make_pendulum_experts
 
     # One thread per process: the nets are tiny and two runs share the two cores.
     th.set_num_threads(1)

@@ -17,12 +17,12 @@ import argparse
 from typing import Any
 
 import torch as th
-from mrmel_sb3.experts_pendulum import make_pendulum_experts
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from mrmel_sb3 import ExpertUsageCallback, MRMELPolicy, MRMELVecEnv
+from mrmel_sb3.experts_pendulum import make_pendulum_experts
 
 #: rl-zoo's tuned PPO Pendulum-v1 hyperparameters, without gSDE (MRMELPolicy refuses it).
 PPO_KWARGS: dict[str, Any] = {

@@ -1,7 +1,8 @@
 """mrmel-sb3: Multi-Residual Mixture of Experts Learning for Stable-Baselines3.
 
 The core plugin (this package's top level) needs only SB3 and numpy; the SUMO eco-driving task lives
-in :mod:`mrmel_sb3.ecodriving` and needs the ``sumo`` extra.
+in :mod:`mrmel_sb3.ecodriving` and needs the ``sumo`` extra; ``MRMELLstmPolicy`` (for sb3-contrib's
+``RecurrentPPO``) needs sb3-contrib (the ``contrib`` extra).
 
 Names are imported lazily (PEP 562): ``import mrmel_sb3.ecodriving`` in a SUMO worker process does not
 pull in torch and SB3 (about 2 s and 250 MB per process).
@@ -29,6 +30,8 @@ _EXPORTS: dict[str, str] = {
     "PAPER_POLICY_KWARGS": "mrmel_sb3.policies",
     "PAPER_PPO_KWARGS": "mrmel_sb3.policies",
     "MRMELPolicy": "mrmel_sb3.policies",
+    "MRMELLstmPolicy": "mrmel_sb3.recurrent",
+    "make_experts": "mrmel_sb3.registry",
     "MRMELActionSpace": "mrmel_sb3.spaces",
     "MRMELVecEnv": "mrmel_sb3.vec_env",
     "find_mrmel_wrapper": "mrmel_sb3.vec_env",
@@ -53,7 +56,10 @@ __all__ = [
     "ZeroExpert",
     "__version__",
     "find_mrmel_wrapper",
+    "make_experts",
 ]
+# Also resolvable, but not in __all__: it needs sb3-contrib, and ``from mrmel_sb3 import *`` must not.
+_OPTIONAL = ("MRMELLstmPolicy",)
 
 
 def __getattr__(name: str) -> Any:
@@ -66,7 +72,7 @@ def __getattr__(name: str) -> Any:
 
 
 def __dir__() -> list[str]:
-    return __all__
+    return [*__all__, *_OPTIONAL]
 
 
 if TYPE_CHECKING:
@@ -76,5 +82,7 @@ if TYPE_CHECKING:
     from mrmel_sb3.experts import ConstantExpert, Expert, FunctionExpert, ZeroExpert
     from mrmel_sb3.mixer import ExpertMixer, MixedAction, MRMELController
     from mrmel_sb3.policies import PAPER_POLICY_KWARGS, PAPER_PPO_KWARGS, MRMELPolicy
+    from mrmel_sb3.recurrent import MRMELLstmPolicy as MRMELLstmPolicy
+    from mrmel_sb3.registry import make_experts
     from mrmel_sb3.spaces import MRMELActionSpace
     from mrmel_sb3.vec_env import MRMELVecEnv, find_mrmel_wrapper

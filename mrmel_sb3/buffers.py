@@ -33,6 +33,7 @@ class _ActiveSamplesMixin:
     active_key: str | None
     buffer_size: int
     n_envs: int
+    generator_ready: bool
     observations: Any
 
     def _setup_active(self, observation_space: spaces.Space, active_index: int, active_key: str | None) -> None:
@@ -76,7 +77,7 @@ class _ActiveSamplesMixin:
     def _active_batches(self, batch_size: int | None) -> Generator[Any, None, None]:
         # SB3's get(), restricted to the active samples.
         assert self.full, "the rollout buffer must be full before sampling"  # type: ignore[attr-defined]
-        if not self.generator_ready:  # type: ignore[has-type]
+        if not self.generator_ready:
             if isinstance(self.observations, dict):
                 for key, obs in self.observations.items():
                     self.observations[key] = self.swap_and_flatten(obs)  # type: ignore[attr-defined]
@@ -114,7 +115,7 @@ class ActiveAgentRolloutBuffer(_ActiveSamplesMixin, RolloutBuffer):
         if cls is ActiveAgentRolloutBuffer and isinstance(observation_space, spaces.Dict):
             # Python skips __init__ when __new__ returns another class's instance: initialise it here.
             buffer = ActiveAgentDictRolloutBuffer.__new__(ActiveAgentDictRolloutBuffer)
-            buffer.__init__(*args, **kwargs)
+            ActiveAgentDictRolloutBuffer.__init__(buffer, *args, **kwargs)
             return buffer
         return super().__new__(cls)
 
@@ -133,7 +134,7 @@ class ActiveAgentRolloutBuffer(_ActiveSamplesMixin, RolloutBuffer):
         self._setup_active(observation_space, active_index, active_key)
         super().__init__(buffer_size, observation_space, action_space, device, gae_lambda, gamma, n_envs)
 
-    def get(self, batch_size: int | None = None) -> Generator[RolloutBufferSamples, None, None]:  # type: ignore[override]
+    def get(self, batch_size: int | None = None) -> Generator[RolloutBufferSamples, None, None]:
         yield from self._active_batches(batch_size)
 
 

@@ -63,7 +63,7 @@ class MRMELTorchDistribution(TorchDistribution):
     :param gating: ``"hard"`` or ``"soft"``
     """
 
-    arg_constraints: dict = {}  # noqa: RUF012  # parameters are validated by the two parts
+    arg_constraints: dict = {}  # parameters are validated by the two parts
 
     def __init__(self, gaussian: Normal, categorical: Categorical, gating: Gating) -> None:
         self.gaussian = gaussian
@@ -155,7 +155,7 @@ class MRMELDistribution(Distribution):
         log_std = nn.Parameter(th.ones(self.residual_dim) * log_std_init, requires_grad=True)
         return action_net, log_std
 
-    def proba_distribution(  # type: ignore[override]
+    def proba_distribution(
         self,
         head_output: th.Tensor,
         log_std: th.Tensor,
@@ -223,7 +223,7 @@ class MRMELDistribution(Distribution):
         assert self.mean is not None
         return th.cat([self.mean, self._tail(sample=False)], dim=-1)
 
-    def actions_from_params(  # type: ignore[override]
+    def actions_from_params(
         self,
         head_output: th.Tensor,
         log_std: th.Tensor,
@@ -234,7 +234,7 @@ class MRMELDistribution(Distribution):
         self.proba_distribution(head_output, log_std, nominal_actions, expert_mask)
         return self.get_actions(deterministic=deterministic)
 
-    def log_prob_from_params(  # type: ignore[override]
+    def log_prob_from_params(
         self,
         head_output: th.Tensor,
         log_std: th.Tensor,

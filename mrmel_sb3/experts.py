@@ -149,7 +149,7 @@ class FunctionExpert:
         self.fn = fn
         self._observation_check = observation_check
         if available_fn is not None:
-            self.available = available_fn  # type: ignore[method-assign]
+            self.available = available_fn
 
     def act(self, obs: ObsBatch) -> np.ndarray:
         return np.asarray(self.fn(obs), dtype=np.float32)

@@ -58,7 +58,7 @@ class MRMELActorCriticBase(ActorCriticPolicy):
 
     residual_dim: int
     n_experts: int
-    action_dist: MRMELDistribution  # type: ignore[assignment]
+    action_dist: MRMELDistribution
 
     # Construction helpers ---------------------------------------------------------------------------
     def _setup_mrmel(
@@ -300,7 +300,7 @@ class MRMELPolicy(MRMELActorCriticBase):
         pi_features, vf_features = features
         return self.mlp_extractor.forward_actor(pi_features), self.mlp_extractor.forward_critic(vf_features)
 
-    def forward(self, obs: PyTorchObs, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor, th.Tensor]:  # type: ignore[override]
+    def forward(self, obs: PyTorchObs, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         latent_pi, latent_vf = self._latents(obs)
         distribution = self._get_mrmel_distribution(latent_pi, obs)
         actions = distribution.get_actions(deterministic=deterministic)
@@ -313,7 +313,7 @@ class MRMELPolicy(MRMELActorCriticBase):
         self._record_entropies(distribution)
         return self.value_net(latent_vf), distribution.log_prob(actions), distribution.entropy()
 
-    def get_distribution(self, obs: PyTorchObs) -> MRMELDistribution:  # type: ignore[override]
+    def get_distribution(self, obs: PyTorchObs) -> MRMELDistribution:
         features = super(ActorCriticPolicy, self).extract_features(obs, self.pi_features_extractor)
         return self._get_mrmel_distribution(self.mlp_extractor.forward_actor(features), obs)
 

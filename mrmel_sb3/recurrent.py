@@ -15,7 +15,7 @@ options (``lstm_hidden_size``, ``n_lstm_layers``, ``shared_lstm``, ``enable_crit
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import torch as th
 from gymnasium import spaces
@@ -28,7 +28,9 @@ try:
     from sb3_contrib.common.recurrent.policies import RecurrentActorCriticPolicy
     from sb3_contrib.common.recurrent.type_aliases import RNNStates
 except ImportError as err:  # pragma: no cover - exercised without sb3-contrib only
-    raise ImportError(f"mrmel_sb3.recurrent needs sb3-contrib ({err}); install it with `pip install sb3-contrib`") from err
+    raise ImportError(
+        f"mrmel_sb3.recurrent needs sb3-contrib ({err}); install it with `pip install sb3-contrib`"
+    ) from err
 
 from mrmel_sb3.distributions import MRMELDistribution
 from mrmel_sb3.policies import NOMINAL_KEY, MRMELActorCriticBase
@@ -136,18 +138,25 @@ class MRMELLstmPolicy(MRMELActorCriticBase, RecurrentActorCriticPolicy):
         )
         return data
 
+    def _lstm(
+        self, features: th.Tensor, states: tuple[th.Tensor, ...], episode_starts: th.Tensor, lstm: nn.LSTM
+    ) -> tuple[th.Tensor, tuple[th.Tensor, th.Tensor]]:
+        # sb3-contrib annotates the returned states as one tensor; they are the (hidden, cell) pair.
+        output, new_states = self._process_sequence(features, (states[0], states[1]), episode_starts, lstm)
+        return output, cast(tuple[th.Tensor, th.Tensor], new_states)
+
     def _recurrent_latents(
         self, obs: PyTorchObs, lstm_states: RNNStates, episode_starts: th.Tensor
     ) -> tuple[th.Tensor, th.Tensor, RNNStates]:
         """Actor and critic latents after the LSTMs and MLPs, and the new LSTM states (sb3-contrib's forward)."""
         features = self.extract_features(obs)
-        if self.share_features_extractor:
-            pi_features = vf_features = features
-        else:
+        if isinstance(features, tuple):  # separate actor and critic features extractors
             pi_features, vf_features = features
-        latent_pi, states_pi = self._process_sequence(pi_features, lstm_states.pi, episode_starts, self.lstm_actor)
+        else:
+            pi_features = vf_features = features
+        latent_pi, states_pi = self._lstm(pi_features, lstm_states.pi, episode_starts, self.lstm_actor)
         if self.lstm_critic is not None:
-            latent_vf, states_vf = self._process_sequence(vf_features, lstm_states.vf, episode_starts, self.lstm_critic)
+            latent_vf, states_vf = self._lstm(vf_features, lstm_states.vf, episode_starts, self.lstm_critic)
         elif self.shared_lstm:
             # Re-use the actor's LSTM features without backpropagating the critic loss through them.
             latent_vf = latent_pi.detach()
@@ -188,6 +197,6 @@ class MRMELLstmPolicy(MRMELActorCriticBase, RecurrentActorCriticPolicy):
         episode_starts: th.Tensor,
     ) -> tuple[MRMELDistribution, tuple[th.Tensor, ...]]:
         features = super(ActorCriticPolicy, self).extract_features(obs, self.pi_features_extractor)
-        latent_pi, new_states = self._process_sequence(features, lstm_states, episode_starts, self.lstm_actor)
+        latent_pi, new_states = self._lstm(features, lstm_states, episode_starts, self.lstm_actor)
         latent_pi = self.mlp_extractor.forward_actor(latent_pi)
         return self._get_mrmel_distribution(latent_pi, obs), new_states

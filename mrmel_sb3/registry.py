@@ -188,7 +188,9 @@ def make_expert(spec: ExpertSpec, action_dim: int = 1, layout: Any = None) -> Ex
         raise ValueError(f"expert {name!r} is not callable (it is {factory!r}); name a class or a factory function")
     expert = _call(repr(name), factory, kwargs)
     if not isinstance(getattr(expert, "name", None), str) or not callable(getattr(expert, "act", None)):
-        raise ValueError(f"expert {name!r} built {expert!r}, which is not an expert (needs a str `name` and `act(obs)`)")
+        raise ValueError(
+            f"expert {name!r} built {expert!r}, which is not an expert (needs a str `name` and `act(obs)`)"
+        )
     return expert
 
 

@@ -64,9 +64,9 @@ def test_hard_kl_is_gaussian_kl_plus_categorical_kl(masked: bool) -> None:
     logits_p, logits_q = head_p[:, d:], head_q[:, d:]
     if masked:  # a masked expert has probability 0 under both: it adds nothing
         logits_p, logits_q = logits_p[:, :2], logits_q[:, :2]
-    expected = gaussian_kl(
-        head_p[:, :d], np.exp(log_std_p), head_q[:, :d], np.exp(log_std_q)
-    ) + categorical_kl(softmax(logits_p), softmax(logits_q))
+    expected = gaussian_kl(head_p[:, :d], np.exp(log_std_p), head_q[:, :d], np.exp(log_std_q)) + categorical_kl(
+        softmax(logits_p), softmax(logits_q)
+    )
     np.testing.assert_allclose(kl, expected, rtol=1e-6)
     np.testing.assert_allclose(kl_divergence(p, p).numpy(), 0.0, atol=1e-9)
 
@@ -174,7 +174,7 @@ def test_off_policy_algorithms_are_refused_in_one_line(algo: type) -> None:
 
 def test_dqn_refuses_the_mrmel_action_space() -> None:
     # DQN checks the action space before building any policy; SB3's own one-line message names it.
-    with pytest.raises(AssertionError, match="only supports .*Discrete.* but MRMELActionSpace"):
+    with pytest.raises(AssertionError, match=r"only supports .*Discrete.* but MRMELActionSpace"):
         DQN(MRMELPolicy, point_env(), device="cpu")
 
 

@@ -347,7 +347,7 @@ def test_reset_envs_hook_on_auto_reset() -> None:
     env = MRMELVecEnv(venv, [clock])
     env.reset()
     for _ in range(10):
-        _, _, dones, _ = env.step(np.array([[0.0, 1.0]] * 2, dtype=np.float32))
+        env.step(np.array([[0.0, 1.0]] * 2, dtype=np.float32))
     assert clock.full_resets == [2]
     # Env 0 ends at steps 3, 6, 9; env 1 at step 5 and 10; both at once never.
     assert clock.reset_calls == [[0], [1], [0], [0], [1]]

@@ -43,7 +43,9 @@ def test_builtins_follow_the_action_dimension() -> None:
     np.testing.assert_allclose(acc.act(obs_batch(1, 2)), [[0.3, 0.3]])
 
 
-@pytest.mark.parametrize("path", ["mrmel_sb3.experts_pendulum:BalanceExpert", "mrmel_sb3.experts_pendulum.BalanceExpert"])
+@pytest.mark.parametrize(
+    "path", ["mrmel_sb3.experts_pendulum:BalanceExpert", "mrmel_sb3.experts_pendulum.BalanceExpert"]
+)
 def test_import_paths(path: str) -> None:
     assert isinstance(make_expert(path), BalanceExpert)
 
@@ -72,7 +74,10 @@ def test_eco_driving_experts_by_name_take_the_layout() -> None:
 @pytest.mark.parametrize(
     ("spec", "match"),
     [
-        ("pid", r"expert 'pid' is unknown; allowed: \['glosa', 'idm', 'const_acc', 'const_dec', 'zero'\] or an import path"),
+        (
+            "pid",
+            r"expert 'pid' is unknown; allowed: \['glosa', 'idm', 'const_acc', 'const_dec', 'zero'\] or an import path",
+        ),
         ({"value": 0.2}, r"a mapping needs a string 'name' key"),
         ({"name": "const_acc", "valu": 0.2}, r"expert 'const_acc': keyword arguments \['valu'\] are invalid"),
         ({"name": "const_acc", "value": -1.0}, r"value=-1.0 is invalid; must be > 0"),

@@ -48,7 +48,8 @@ def save_checkpoint(model: Any, folder: Path, keep: int = 3) -> Path:
     if hasattr(env, "save"):  # VecNormalize statistics
         env.save(str(tmp / "vecnormalize.pkl"))
     raw = env.unwrapped if env is not None else None
-    state = raw.get_state() if hasattr(raw, "get_state") else None
+    get_state = getattr(raw, "get_state", None)
+    state = get_state() if get_state is not None else None
     with (tmp / "env_state.pkl").open("wb") as fh:
         pickle.dump(state, fh)
     (tmp / "meta.json").write_text(json.dumps({"num_timesteps": step}))

@@ -20,7 +20,7 @@ from __future__ import annotations
 import csv
 import math
 from collections import defaultdict
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -79,7 +79,7 @@ def read_rows(paths: Iterable[str | Path]) -> list[Row]:
     return rows
 
 
-def mean_by_key(rows: Sequence[Row]) -> dict[Key, tuple[float, float]]:
+def mean_by_key(rows: Sequence[Mapping[str, str]]) -> dict[Key, tuple[float, float]]:
     """(scenario, seed) -> (mean co2 per vehicle, mean throughput) over the rows' episodes.
 
     :param rows: evaluation rows

@@ -72,6 +72,7 @@ def scenario_sets(env: EnvSection) -> tuple[Any, Any, str]:
         if len(full) < 2:
             raise ValueError(f"env.dataset={env.dataset!r} has {len(full)} intersection; need >= 2 to hold some out")
     else:
+        assert env.profile is not None  # validated: either a dataset or a profile
         full = ScenarioSet.from_profile(env.profile, total, seed=env.scenario_seed)
         city = str(env.profile)
     train, test = full.train_test_split(test_fraction=env.n_test_scenarios / total, seed=env.scenario_seed)

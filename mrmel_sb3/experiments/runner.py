@@ -84,8 +84,8 @@ class HeldOutEvalCallback(BaseCallback):
     def evaluate(self) -> dict[str, float]:
         """Run the evaluation now and log it; returns the logged values."""
         cfg = self.cfg
-        common = dict(city=self.city, seeds=[0], horizon=cfg.env.horizon, warmup=cfg.env.warmup,
-                      penetrations=cfg.env.penetration)  # fmt: skip
+        common: dict[str, Any] = dict(city=self.city, seeds=[0], horizon=cfg.env.horizon, warmup=cfg.env.warmup,
+                                      penetrations=cfg.env.penetration)  # fmt: skip
         workers = max(1, min(cfg.env.n_sims, len(self.scenarios)))
         if self._baseline is None:
             rows = run_tasks(make_tasks(self.scenarios, method="idm", controller="baseline", **common),
@@ -282,7 +282,8 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
     """
     if args.what in ("idm", "glosa"):
         cfg = load_config(args.config) if args.config else None
-        model_path, experts, gating = None, (), "hard"
+        experts: tuple[str, ...] = ()
+        model_path, gating = None, "hard"
         # The table's IDM row is the baseline: everyone a human SUMO-IDM driver (penetration 0).
         controller = "baseline" if args.what == "idm" else "glosa"
         method = args.method or args.what
@@ -390,8 +391,8 @@ def default_configs_dir() -> Path:
 def _evaluate_method(cfg: ExperimentConfig, run_dir: Path | None, out_csv: Path, workers: int) -> Path:
     """Evaluate one method on its config's held-out scenarios (the baseline for ``idm``)."""
     _, test_set, city = factory.scenario_sets(cfg.env)
-    common = dict(city=city, penetrations=cfg.evaluate.penetration, seeds=cfg.evaluate.seeds, horizon=cfg.env.horizon,
-                  warmup=cfg.env.warmup)  # fmt: skip
+    common: dict[str, Any] = dict(city=city, penetrations=cfg.evaluate.penetration, seeds=cfg.evaluate.seeds,
+                                  horizon=cfg.env.horizon, warmup=cfg.env.warmup)  # fmt: skip
     if cfg.trains:
         assert run_dir is not None
         tasks = make_tasks(test_set, method=cfg.method, controller="model", model_path=str(RunPaths(run_dir).model),
