@@ -84,7 +84,7 @@ class HeldOutEvalCallback(BaseCallback):
     def evaluate(self) -> dict[str, float]:
         """Run the evaluation now and log it; returns the logged values."""
         cfg = self.cfg
-        common = dict(city=self.city, seeds=[0], horizon=cfg.env.horizon, warmup=cfg.env.warmup,
+        common: dict[str, Any] = dict(city=self.city, seeds=[0], horizon=cfg.env.horizon, warmup=cfg.env.warmup,
                       penetrations=cfg.env.penetration, n_slots=cfg.env.slots_per_sim,
                       scenario_source=_source(cfg.env))  # fmt: skip
         workers = max(1, min(cfg.env.n_sims, len(self.scenarios)))
@@ -298,7 +298,8 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
     """
     if args.what in ("idm", "glosa"):
         cfg = load_config(args.config) if args.config else None
-        model_path, experts, gating = None, (), "hard"
+        experts: tuple[str, ...] = ()
+        model_path, gating = None, "hard"
         # The table's IDM row is the baseline: everyone a human SUMO-IDM driver (penetration 0).
         controller = "baseline" if args.what == "idm" else "glosa"
         method = args.method or args.what
@@ -406,7 +407,7 @@ def default_configs_dir() -> Path:
 def _evaluate_method(cfg: ExperimentConfig, run_dir: Path | None, out_csv: Path, workers: int) -> Path:
     """Evaluate one method on its config's held-out scenarios (the baseline for ``idm``)."""
     _, test_set, city = factory.scenario_sets(cfg.env)
-    common = dict(city=city, penetrations=cfg.evaluate.penetration, seeds=cfg.evaluate.seeds, horizon=cfg.env.horizon,
+    common: dict[str, Any] = dict(city=city, penetrations=cfg.evaluate.penetration, seeds=cfg.evaluate.seeds, horizon=cfg.env.horizon,
                   warmup=cfg.env.warmup, n_slots=cfg.env.slots_per_sim, scenario_source=_source(cfg.env))  # fmt: skip
     if cfg.trains:
         assert run_dir is not None
