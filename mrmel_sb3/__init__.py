@@ -30,6 +30,7 @@ _EXPORTS: dict[str, str] = {
     "PAPER_POLICY_KWARGS": "mrmel_sb3.policies",
     "PAPER_PPO_KWARGS": "mrmel_sb3.policies",
     "MRMELPolicy": "mrmel_sb3.policies",
+    "ActiveVecNormalize": "mrmel_sb3.normalize",
     "MRMELLstmPolicy": "mrmel_sb3.recurrent",
     "make_experts": "mrmel_sb3.registry",
     "MRMELActionSpace": "mrmel_sb3.spaces",
@@ -42,6 +43,7 @@ __all__ = [
     "PAPER_PPO_KWARGS",
     "ActiveAgentDictRolloutBuffer",
     "ActiveAgentRolloutBuffer",
+    "ActiveVecNormalize",
     "ConstantExpert",
     "Expert",
     "ExpertMixer",
@@ -81,6 +83,7 @@ if TYPE_CHECKING:
     from mrmel_sb3.distributions import MRMELDistribution
     from mrmel_sb3.experts import ConstantExpert, Expert, FunctionExpert, ZeroExpert
     from mrmel_sb3.mixer import ExpertMixer, MixedAction, MRMELController
+    from mrmel_sb3.normalize import ActiveVecNormalize
     from mrmel_sb3.policies import PAPER_POLICY_KWARGS, PAPER_PPO_KWARGS, MRMELPolicy
     from mrmel_sb3.recurrent import MRMELLstmPolicy as MRMELLstmPolicy
     from mrmel_sb3.registry import make_experts

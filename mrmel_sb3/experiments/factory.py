@@ -127,22 +127,22 @@ def make_env(cfg: ExperimentConfig, scenarios: Any, seed: int, n_sims: int | Non
 
 
 def wrap_env(cfg: ExperimentConfig, raw: Any) -> Any:
-    """MRMEL mixing and reward normalisation over the raw env: ``VecNormalize(MRMELVecEnv(raw))``.
+    """MRMEL mixing and reward normalisation over the raw env: ``ActiveVecNormalize(MRMELVecEnv(raw))``.
 
-    The env normalises its own observations (scales in the layout), so only rewards are normalised;
-    the active flag then stays 0/1 for the active-agent buffer.
+    The env normalises its own observations (scales in the layout), so only rewards are normalised, with
+    return statistics from the active slots only (empty slots would drag the scale with their share).
 
     :param cfg: experiment config
     :param raw: the raw env from :func:`make_env`
     """
-    from stable_baselines3.common.vec_env import VecNormalize
-
+    from mrmel_sb3.normalize import ActiveVecNormalize
     from mrmel_sb3.vec_env import MRMELVecEnv
 
     layout = raw.layout
     mixed = MRMELVecEnv(raw, make_experts(cfg.experts, layout), gating=cfg.gating,  # type: ignore[arg-type]
                         active_key=layout.index("active"))  # fmt: skip
-    return VecNormalize(mixed, norm_obs=False, norm_reward=cfg.ppo.normalize_reward, gamma=cfg.ppo.gamma)
+    return ActiveVecNormalize(mixed, active_index=layout.index("active"), norm_obs=False,
+                              norm_reward=cfg.ppo.normalize_reward, gamma=cfg.ppo.gamma)  # fmt: skip
 
 
 def make_model(cfg: ExperimentConfig, env: Any, tensorboard_log: str | None, seed: int) -> Any:
