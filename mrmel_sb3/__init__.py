@@ -18,6 +18,7 @@ from mrmel_sb3.version import __version__
 _EXPORTS: dict[str, str] = {
     "ActiveAgentDictRolloutBuffer": "mrmel_sb3.buffers",
     "ActiveAgentRolloutBuffer": "mrmel_sb3.buffers",
+    "ActiveDecisionBudget": "mrmel_sb3.callbacks",
     "ExpertUsageCallback": "mrmel_sb3.callbacks",
     "MRMELDistribution": "mrmel_sb3.distributions",
     "ConstantExpert": "mrmel_sb3.experts",
@@ -43,6 +44,7 @@ __all__ = [
     "PAPER_PPO_KWARGS",
     "ActiveAgentDictRolloutBuffer",
     "ActiveAgentRolloutBuffer",
+    "ActiveDecisionBudget",
     "ActiveVecNormalize",
     "ConstantExpert",
     "Expert",
@@ -79,7 +81,7 @@ def __dir__() -> list[str]:
 
 if TYPE_CHECKING:
     from mrmel_sb3.buffers import ActiveAgentDictRolloutBuffer, ActiveAgentRolloutBuffer
-    from mrmel_sb3.callbacks import ExpertUsageCallback
+    from mrmel_sb3.callbacks import ActiveDecisionBudget, ExpertUsageCallback
     from mrmel_sb3.distributions import MRMELDistribution
     from mrmel_sb3.experts import ConstantExpert, Expert, FunctionExpert, ZeroExpert
     from mrmel_sb3.mixer import ExpertMixer, MixedAction, MRMELController

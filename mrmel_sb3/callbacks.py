@@ -68,3 +68,85 @@ class ExpertUsageCallback(BaseCallback):
             for key, value in policy.pop_entropy_stats().items():
                 self.logger.record(f"{self.prefix}/{key}", value)
         self.wrapper.reset_expert_usage()
+
+
+class ActiveDecisionBudget(BaseCallback):
+    """Count *agent decisions* (active slot-steps) and stop training when a budget of them is spent.
+
+    In a many-agent slot env SB3's ``num_timesteps`` counts every slot of every step, empty ones included,
+    so a budget in timesteps depends on how many slots happen to be empty. This callback counts the
+    decisions actually taken: the slots whose observation (the one the action was taken on) has the
+    ``active`` flag set. The running total lives on the model as ``model.av_decisions`` (saved and loaded
+    with it, so a resumed run continues the count) and is logged as ``time/av_decisions``.
+
+    Training stops at the first step of the first rollout that starts after the budget is reached, so
+    every collected rollout is trained on (use ``model.learn(total_timesteps=<large>, callback=...)``).
+
+    :param budget: decisions to train on (``None``: count only, never stop)
+    :param active_index: column of the ``active`` flag in a flat observation
+    :param active_key: key of the flag in a Dict observation (instead of ``active_index``)
+    :param progress_bar: show a tqdm bar in decisions
+    :param verbose: verbosity level
+    """
+
+    def __init__(
+        self,
+        budget: int | None,
+        active_index: int | None = None,
+        active_key: str | None = None,
+        progress_bar: bool = False,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose)
+        if budget is not None and (not isinstance(budget, int) or budget < 1):
+            raise ValueError(f"ActiveDecisionBudget: budget={budget!r} is invalid; must be None or an integer >= 1")
+        if (active_index is None) == (active_key is None):
+            raise ValueError("ActiveDecisionBudget: give exactly one of active_index and active_key")
+        self.budget = budget
+        self.active_index = active_index
+        self.active_key = active_key
+        self.progress_bar = progress_bar
+        self._bar = None
+        self._fresh_rollout = False
+
+    @property
+    def decisions(self) -> int:
+        """Decisions counted so far (over every run of this model)."""
+        return int(getattr(self.model, "av_decisions", 0))
+
+    def _on_training_start(self) -> None:
+        if not hasattr(self.model, "av_decisions"):
+            self.model.av_decisions = 0  # type: ignore[attr-defined]
+        if self.progress_bar:
+            from tqdm.auto import tqdm
+
+            self._bar = tqdm(
+                total=self.budget, initial=self.decisions, desc="AV decisions", unit="dec", unit_scale=True
+            )
+
+    def _on_rollout_start(self) -> None:
+        self._fresh_rollout = True
+
+    def _active_count(self) -> int:
+        obs = self.model._last_obs  # the observation the actions of this step were taken on
+        flags = obs[self.active_key] if self.active_key is not None else obs[:, self.active_index]  # type: ignore[index, call-overload]
+        return int((flags > 0.5).sum())
+
+    def _on_step(self) -> bool:
+        if self._fresh_rollout:
+            self._fresh_rollout = False
+            if self.budget is not None and self.decisions >= self.budget:
+                return False
+        n = self._active_count()
+        self.model.av_decisions = self.decisions + n  # type: ignore[attr-defined]
+        if self._bar is not None:
+            self._bar.update(n)
+        return True
+
+    def _on_rollout_end(self) -> None:
+        self.logger.record("time/av_decisions", self.decisions)
+
+    def _on_training_end(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None

@@ -1,0 +1,87 @@
+"""ActiveDecisionBudget: budgets in agent decisions (active slot-steps), not in slot-steps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from helpers_envs import ActiveFlagEnv
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from mrmel_sb3 import (
+    ActiveAgentRolloutBuffer,
+    ActiveDecisionBudget,
+    ConstantExpert,
+    MRMELPolicy,
+    MRMELVecEnv,
+    ZeroExpert,
+)
+
+
+def _model() -> PPO:
+    venv = DummyVecEnv([lambda i=i: ActiveFlagEnv(episode_length=4, offset=i) for i in range(3)])
+    venv.seed(0)
+    env = MRMELVecEnv(venv, [ConstantExpert(0.5, name="half"), ZeroExpert()], active_key=2)
+    return PPO(MRMELPolicy, env, n_steps=12, batch_size=6, n_epochs=1, seed=0, device="cpu",
+               policy_kwargs={"net_arch": [8]}, rollout_buffer_class=ActiveAgentRolloutBuffer,
+               rollout_buffer_kwargs={"active_index": 2})  # fmt: skip
+
+
+class CountActive(BaseCallback):
+    """Independent count of the active flags of the observations actions were taken on."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.active = 0
+        self.rollouts = 0
+
+    def _on_step(self) -> bool:
+        self.active += int((self.model._last_obs[:, 2] > 0.5).sum())
+        return True
+
+    def _on_rollout_end(self) -> None:
+        self.rollouts += 1
+
+
+def test_counts_active_decisions_and_stops_at_a_rollout_boundary():
+    model = _model()
+    budget = ActiveDecisionBudget(50, active_index=2)
+    count = CountActive()
+    model.learn(10**9, callback=[count, budget])
+    # every third episode of each slot is an empty dummy: fewer decisions than slot-steps
+    # the step that stopped training is not trained on and not counted (at most one step of 3 slots)
+    assert 0 <= count.active - model.av_decisions <= 3
+    assert model.av_decisions < model.num_timesteps
+    assert model.av_decisions >= 50
+    # it stopped at the first rollout after the budget: the last full rollout crossed it
+    per_rollout = 12 * 3
+    assert model.num_timesteps % per_rollout == 3  # one step of the rollout that was not trained on
+    assert model.av_decisions - 50 < per_rollout
+
+
+def test_count_survives_save_and_load(tmp_path):
+    model = _model()
+    model.learn(10**9, callback=ActiveDecisionBudget(30, active_index=2))
+    spent = model.av_decisions
+    model.save(tmp_path / "m.zip")
+    loaded = PPO.load(tmp_path / "m.zip", env=model.get_env(), device="cpu")
+    assert loaded.av_decisions == spent
+    loaded.learn(10**9, callback=ActiveDecisionBudget(spent + 30, active_index=2), reset_num_timesteps=False)
+    assert loaded.av_decisions >= spent + 30
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"budget": 0, "active_index": 2}, "budget=0 is invalid"),
+    ({"budget": 10}, "exactly one of active_index and active_key"),
+    ({"budget": 10, "active_index": 2, "active_key": "x"}, "exactly one of"),
+])  # fmt: skip
+def test_bad_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ActiveDecisionBudget(**kwargs)
+
+
+def test_dummy_env_sanity():
+    env = ActiveFlagEnv()
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (3,) and np.isfinite(obs).all()
