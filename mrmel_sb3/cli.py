@@ -49,6 +49,9 @@ def _parser() -> argparse.ArgumentParser:
     q = kinds.add_parser("usage", help="expert usage over training (Figure 4) from TensorBoard logs")
     q.add_argument("logdir", help="TensorBoard folder of a run")
     q.add_argument("--out", default="results/expert_usage.png")
+    q = kinds.add_parser("curves", help="held-out benefit against AV decisions for training runs (learning curves)")
+    q.add_argument("runs", nargs="+", help="training run folders (each with the eval_curve.csv training writes)")
+    q.add_argument("--out", default="results/learning_curves.png", help="PNG to write (default: %(default)s)")
     q = kinds.add_parser("time-space", help="time-space diagram of one scenario (Figure 3)")
     q.add_argument("what", help="a run folder / model .zip, or idm / glosa")
     q.add_argument("--config", default=None)
@@ -111,6 +114,11 @@ def _dispatch(args: argparse.Namespace) -> int:
         from mrmel_sb3.experiments.plots import plot_expert_usage
 
         print(f"wrote {plot_expert_usage(args.logdir, args.out)}")
+        return 0
+    if args.command == "plot" and args.kind == "curves":
+        from mrmel_sb3.experiments.plots import plot_learning_curves
+
+        print(f"wrote {plot_learning_curves(args.runs, args.out)}")
         return 0
     if args.command == "plot" and args.kind == "benefits":
         from mrmel_sb3.experiments.compare import read_rows

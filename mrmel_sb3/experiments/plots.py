@@ -5,7 +5,9 @@
 - :func:`plot_time_space`: time–space diagram of one scenario's approach (Figure 3): humans solid,
   AVs dashed, the signal state drawn at the stop line;
 - :func:`plot_benefit_distribution`: per-scenario emission benefit, as a map by latitude/longitude when
-  the scenarios have them (Figure 2), otherwise a histogram.
+  the scenarios have them (Figure 2), otherwise a histogram;
+- :func:`plot_learning_curves`: held-out emission and throughput benefit against AV decisions for every
+  run of a reproduction (from each run's ``eval_curve.csv``), one panel per penetration.
 """
 
 from __future__ import annotations
@@ -174,3 +176,79 @@ def _save(fig: Any, out_file: str | Path) -> Path:
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return out
+
+
+def read_curves(run_dirs: Sequence[str | Path]) -> list[dict[str, Any]]:
+    """Rows of the runs' ``eval_curve.csv`` (held-out evaluation during training), with the run folder.
+
+    :param run_dirs: training run folders (those without the file are skipped)
+    :raises ValueError: when no run has one
+    """
+    import csv
+
+    rows: list[dict[str, Any]] = []
+    for run in run_dirs:
+        path = Path(run) / "eval_curve.csv"
+        if not path.is_file():
+            continue
+        with path.open(newline="") as fh:
+            for row in csv.DictReader(fh):
+                rows.append({**row, "run": Path(run).name})
+    if not rows:
+        raise ValueError(
+            f"plot curves: none of {[str(r) for r in run_dirs]} has an eval_curve.csv; train with train.eval_freq > 0"
+        )
+    return rows
+
+
+def plot_learning_curves(run_dirs: Sequence[str | Path], out_file: str | Path, title: str | None = None) -> Path:
+    """Held-out emission and throughput benefit (%) against AV decisions, per method and penetration.
+
+    Runs of the same method (e.g. several training seeds) are drawn in the same colour.
+
+    :param run_dirs: training run folders
+    :param out_file: PNG path
+    :param title: optional figure title
+    """
+    rows = read_curves(run_dirs)
+    pens = sorted({float(r["penetration"]) for r in rows})
+    methods = sorted({r["method"] for r in rows})
+    colours = {m: plt.get_cmap("tab10")(i % 10) for i, m in enumerate(methods)}
+    from matplotlib.ticker import EngFormatter
+
+    markers = "osD^v<>P*X"
+    fig, axes = plt.subplots(2, len(pens), figsize=(5.5 * len(pens), 7), squeeze=False, sharex=True)
+    for j, pen in enumerate(pens):
+        groups = _group_runs([r for r in rows if float(r["penetration"]) == pen])
+        seen: dict[str, int] = defaultdict(int)
+        for (run, method), group in groups.items():
+            marker = markers[seen[method] % len(markers)]  # runs of one method: one colour, own markers
+            seen[method] += 1
+            x = np.array([float(r["av_decisions"]) for r in group])
+            order = np.argsort(x)
+            for i, key in enumerate(("emission_benefit_pct", "throughput_benefit_pct")):
+                y = np.array([float(r[key]) for r in group])[order]
+                axes[i][j].plot(x[order], y, marker=marker, ms=4, color=colours[method], label=f"{method} ({run})")
+        axes[0][j].set_title(f"{pen * 100:g} % AVs")
+        axes[0][j].set_ylabel("emission benefit (%)")
+        axes[1][j].set_ylabel("throughput benefit (%)")
+        axes[1][j].set_xlabel("AV decisions")
+        axes[1][j].xaxis.set_major_formatter(EngFormatter())
+        for i in range(2):
+            axes[i][j].axhline(0.0, color="black", lw=0.8, ls=":")
+            axes[i][j].grid(alpha=0.3)
+    axes[0][-1].legend(fontsize=7, loc="best")
+    fig.suptitle(title or "held-out benefit over training (against all-human driving)")
+    fig.tight_layout()
+    out = Path(out_file)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
+def _group_runs(rows: Sequence[Mapping[str, Any]]) -> dict[tuple[str, str], list[Mapping[str, Any]]]:
+    groups: dict[tuple[str, str], list[Mapping[str, Any]]] = defaultdict(list)
+    for r in rows:
+        groups[(str(r["run"]), str(r["method"]))].append(r)
+    return dict(groups)

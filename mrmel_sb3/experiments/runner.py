@@ -21,6 +21,8 @@ from mrmel_sb3.experiments.config import ExperimentConfig, from_dict, load_confi
 from mrmel_sb3.experiments.evaluation import make_tasks, run_tasks, write_rows
 
 CONFIG_FILE = "config.yaml"
+#: Held-out evaluation during training, one row per evaluation and penetration (``plot curves``).
+CURVE_FILE = "eval_curve.csv"
 MODEL_FILE = "model.zip"
 TB_NAME = "tb"
 
@@ -109,7 +111,25 @@ class HeldOutEvalCallback(BaseCallback):
             logged[f"eval/{name}"] = sum(logged[f"eval/p{p}/{name}"] for p in pens) / len(pens)
         for key, value in logged.items():
             self.logger.record(key, value)
+        self._append_curve(cfg, rows)
         return logged
+
+    def _append_curve(self, cfg: ExperimentConfig, rows: list[dict[str, Any]]) -> None:
+        """One row per penetration in ``eval_curve.csv``: the learning curve ``plot curves`` draws."""
+        import csv
+
+        path = self.run.root / CURVE_FILE
+        new = not path.is_file()
+        decisions = int(getattr(self.model, "av_decisions", self.num_timesteps))
+        with path.open("a", newline="") as fh:
+            writer = csv.writer(fh)
+            if new:
+                writer.writerow(["method", "av_decisions", "timesteps", "penetration", "emission_benefit_pct",
+                                 "throughput_benefit_pct", "n_scenarios"])  # fmt: skip
+            for pen in cfg.env.penetration:
+                b = aggregate_benefit(mean_by_key([r for r in rows if r["penetration"] == pen]), self._baseline or {})
+                writer.writerow([cfg.method, decisions, self.num_timesteps, pen, f"{b.emission:.4f}",
+                                 f"{b.throughput:.4f}", b.n_scenarios])  # fmt: skip
 
 
 class FaultLogCallback(BaseCallback):

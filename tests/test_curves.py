@@ -1,0 +1,43 @@
+"""``plot curves``: learning curves from the runs' held-out evaluation CSVs."""
+
+from __future__ import annotations
+
+import csv
+
+import matplotlib.image as mpimg
+import pytest
+
+from mrmel_sb3.cli import main
+from mrmel_sb3.experiments.plots import read_curves
+
+HEADER = ["method", "av_decisions", "timesteps", "penetration", "emission_benefit_pct", "throughput_benefit_pct",
+          "n_scenarios"]  # fmt: skip
+
+
+def _run(folder, method: str, slope: float) -> None:
+    folder.mkdir(parents=True)
+    with (folder / "eval_curve.csv").open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(HEADER)
+        for k in range(1, 5):
+            for pen in (0.3, 1.0):
+                writer.writerow([method, k * 1000, k * 3000, pen, slope * k * pen, -1 + 0.3 * k, 4])
+
+
+def test_curves_are_drawn_for_every_run_and_penetration(tmp_path, capsys):
+    _run(tmp_path / "a", "mrmel", 2.0)
+    _run(tmp_path / "b", "mrtl", 1.0)
+    (tmp_path / "no_eval").mkdir()  # a run without periodic evaluation is skipped
+    rows = read_curves([tmp_path / "a", tmp_path / "b", tmp_path / "no_eval"])
+    assert len(rows) == 16 and {r["run"] for r in rows} == {"a", "b"}
+    out = tmp_path / "curves.png"
+    assert main(["plot", "curves", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 0
+    image = mpimg.imread(out)
+    assert image.shape[0] > 500 and image.shape[1] > 1000
+    assert image[..., :3].std() > 0.05  # not blank
+
+
+def test_no_curve_is_a_clear_error(tmp_path):
+    (tmp_path / "run").mkdir()
+    with pytest.raises(ValueError, match="none of .* has an eval_curve.csv; train with train.eval_freq > 0"):
+        read_curves([tmp_path / "run"])
