@@ -39,5 +39,5 @@ def test_curves_are_drawn_for_every_run_and_penetration(tmp_path, capsys):
 
 def test_no_curve_is_a_clear_error(tmp_path):
     (tmp_path / "run").mkdir()
-    with pytest.raises(ValueError, match="none of .* has an eval_curve.csv; train with train.eval_freq > 0"):
+    with pytest.raises(ValueError, match=r"none of .* has an eval_curve\.csv; train with train\.eval_freq > 0"):
         read_curves([tmp_path / "run"])
