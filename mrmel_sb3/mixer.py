@@ -175,13 +175,24 @@ class ExpertMixer:
         return spaces.Dict([(OBS_KEY, inner), *extra])
 
     # Experts and observations -----------------------------------------------------------------------
-    def evaluate(self, obs: Any) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate(self, obs: Any, active: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """All experts on a raw observation batch.
 
         :param obs: raw observation batch (array or dict of arrays)
+        :param active: boolean mask of the rows the experts are asked about (``None``: all); the other rows
+            get nominal 0 and every expert available. Many-agent envs with mostly empty slots pass their
+            active slots here: the experts then cost what the vehicles cost, not what the slots do
         :return: nominal actions ``(n, K, d)`` and availability ``(n, K)`` (all True without masks)
         """
         n = batch_size(obs)
+        if active is not None and not active.all():
+            rows = np.flatnonzero(active)
+            nominal = np.zeros((n, self.n_experts, self.action_dim), dtype=np.float32)
+            available = np.ones((n, self.n_experts), dtype=bool)
+            if len(rows):
+                sub = {k: v[rows] for k, v in obs.items()} if isinstance(obs, dict) else np.asarray(obs)[rows]
+                nominal[rows], available[rows] = self.evaluate(sub)
+            return nominal, available
         nominal = np.empty((n, self.n_experts, self.action_dim), dtype=np.float32)
         available = np.ones((n, self.n_experts), dtype=bool)
         for k, expert in enumerate(self.experts):

@@ -96,6 +96,9 @@ class MRMELVecEnv(VecEnvWrapper):
     :param active_key: where the observation marks an env (slot) as active, for statistics only: an index
         into a flat Box observation, or ``(key, index)`` for a Dict one; ``None`` counts every env
     :param check_finite: check every nominal action for NaN/inf (cheap; names the expert)
+    :param experts_on_active_only: with ``active_key``, ask the experts about the active envs only (the
+        others get nominal 0): in a slot env with mostly empty slots the experts then cost what the agents
+        cost. Leave ``False`` for experts that keep per-env state indexed by the batch row
     """
 
     def __init__(
@@ -108,7 +111,9 @@ class MRMELVecEnv(VecEnvWrapper):
         append_expert_mask: bool = False,
         active_key: int | tuple[str, int] | None = None,
         check_finite: bool = True,
+        experts_on_active_only: bool = False,
     ) -> None:
+        self.experts_on_active_only = bool(experts_on_active_only)
         self.mixer = ExpertMixer(
             experts,
             venv.action_space,
@@ -165,7 +170,9 @@ class MRMELVecEnv(VecEnvWrapper):
     # Observations -----------------------------------------------------------------------------------
     def _observe(self, obs: Any) -> Any:
         self._raw_obs = obs
-        self._nominal, available = self.mixer.evaluate(obs)
+        # experts only see the active slots when asked to (stateless experts: the same answers, less work)
+        active = self._active() if self.experts_on_active_only and self.active_key is not None else None
+        self._nominal, available = self.mixer.evaluate(obs, active)
         return self.mixer.augment(obs, self._nominal, available)
 
     def _active(self) -> np.ndarray:

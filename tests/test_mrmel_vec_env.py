@@ -365,3 +365,37 @@ def test_available_without_mask_warns(point_vec_1d: DummyVecEnv) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         MRMELVecEnv(point_vec_1d, [gated, ZeroExpert()], append_expert_mask=True)
+
+
+def test_experts_on_active_only_give_the_same_actions_for_active_envs():
+    """Experts asked about the active slots only: same nominal actions there, zeros elsewhere, fewer rows."""
+    from helpers_envs import ActiveFlagEnv
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from mrmel_sb3 import FunctionExpert
+
+    seen: list[int] = []
+
+    def position(obs):
+        seen.append(len(obs))
+        return obs[:, :1] * 0.5
+
+    def make(active_only: bool) -> MRMELVecEnv:
+        venv = DummyVecEnv([lambda i=i: ActiveFlagEnv(episode_length=4, offset=i) for i in range(6)])
+        venv.seed(0)
+        return MRMELVecEnv(venv, [FunctionExpert("pos", position)], active_key=2, experts_on_active_only=active_only)
+
+    full, lean = make(False), make(True)
+    full.reset()
+    lean.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        seen.clear()
+        active = lean._active()
+        np.testing.assert_array_equal(lean.nominal_actions[active], full.nominal_actions[active])
+        assert (lean.nominal_actions[~active] == 0).all()
+        actions = rng.uniform(-1, 1, (6, 2)).astype(np.float32)
+        actions[:, 1] = 1.0  # one-hot of the single expert
+        full.step(actions)
+        lean.step(actions)
+        assert seen[0] == 6 and seen[1] == int(lean._active().sum())

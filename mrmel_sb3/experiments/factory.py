@@ -140,7 +140,7 @@ def wrap_env(cfg: ExperimentConfig, raw: Any) -> Any:
 
     layout = raw.layout
     mixed = MRMELVecEnv(raw, make_experts(cfg.experts, layout), gating=cfg.gating,  # type: ignore[arg-type]
-                        active_key=layout.index("active"))  # fmt: skip
+                        active_key=layout.index("active"), experts_on_active_only=True)  # fmt: skip
     return ActiveVecNormalize(mixed, active_index=layout.index("active"), norm_obs=False,
                               norm_reward=cfg.ppo.normalize_reward, gamma=cfg.ppo.gamma)  # fmt: skip
 
