@@ -70,7 +70,8 @@ def _parser() -> argparse.ArgumentParser:
     q.add_argument("--out", default="results/benefits.png")
 
     p = sub.add_parser("reproduce", help="train and evaluate every method, then write results/ (table, figures)")
-    p.add_argument("--budget", type=int, default=None, help="training timesteps per method")
+    p.add_argument("--budget", type=int, default=None,
+                   help="training budget per method in AV decisions (active slot-steps; default: the reproduction's)")  # fmt: skip
     p.add_argument("--methods", nargs="+", default=None, help="subset of methods (default: all of configs/)")
     p.add_argument("--configs", default=None, help="folder of the YAML configs (default: the packaged ones)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
@@ -78,7 +79,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", default="runs")
 
     p = sub.add_parser("quickstart", help="a short MRMEL training and evaluation on the built-in default")
-    p.add_argument("--timesteps", type=int, default=None)
+    p.add_argument("--budget", "--timesteps", dest="timesteps", type=int, default=None,
+                   help="training budget in AV decisions (default: the quick-start config's)")  # fmt: skip
     p.add_argument("--out", default="runs/quickstart")
     return parser
 

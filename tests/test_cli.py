@@ -46,7 +46,7 @@ TINY = [
     "ppo.batch_size=64",
     "ppo.n_epochs=2",
     "policy.net_arch=[16,16]",
-    f"train.total_timesteps={BUDGET}",
+    f"train.av_decisions={BUDGET}",
     f"train.checkpoint_freq={BUDGET // 2}",
     f"train.eval_freq={BUDGET}",
 ]
@@ -139,7 +139,7 @@ def test_resume_extends_the_run_and_continues_its_log(
     copy = tmp_path / "run"
     shutil.copytree(run, copy)
     total = 2 * BUDGET
-    assert cli("train", CONFIG, "--out", copy, *sets([*TINY, f"train.total_timesteps={total}"]),
+    assert cli("train", CONFIG, "--out", copy, *sets([*TINY, f"train.av_decisions={total}"]),
                "--resume", "--no-progress") == 0  # fmt: skip
     # PPO collects whole rollouts: the budget rounds up to a multiple of n_steps × n_envs.
     expected = -(-total // ROLLOUT) * ROLLOUT

@@ -66,7 +66,7 @@ START_TIMEOUT = 60.0  # s until the first checkpoint must exist
 
 def _command(out: Path, resume: bool, budget: int) -> list[str]:
     cmd = [sys.executable, "-m", "mrmel_sb3.cli", "train", str(CONFIG), "--out", str(out), "--no-progress"]
-    for item in [*TINY, f"train.total_timesteps={budget}"]:
+    for item in [*TINY, f"train.av_decisions={budget}"]:
         cmd += ["--set", item]
     return [*cmd, "--resume"] if resume else cmd
 

@@ -42,10 +42,10 @@ ppo:
   max_grad_norm: 0.5
   normalize_reward: true       # VecNormalize(norm_obs=False, norm_reward=True): the env normalises observations
 train:
-  total_timesteps: 200000      # slot-steps (AV decisions)
+  av_decisions: 200000        # training budget in AV decisions (active slot-steps)
   seed: 0
-  checkpoint_freq: 20000
-  eval_freq: 50000             # 0 disables periodic evaluation on held-out scenarios
+  checkpoint_freq: 20000        # AV decisions
+  eval_freq: 50000             # AV decisions between held-out evaluations (eval_curve.csv); 0 disables
   eval_episodes: 1
   output_dir: runs
 evaluate:

@@ -52,7 +52,9 @@ def save_checkpoint(model: Any, folder: Path, keep: int = 3) -> Path:
     state = get_state() if get_state is not None else None
     with (tmp / "env_state.pkl").open("wb") as fh:
         pickle.dump(state, fh)
-    (tmp / "meta.json").write_text(json.dumps({"num_timesteps": step}))
+    (tmp / "meta.json").write_text(
+        json.dumps({"num_timesteps": step, "av_decisions": getattr(model, "av_decisions", None)})
+    )
     shutil.rmtree(target, ignore_errors=True)
     tmp.rename(target)
     _atomic_text(folder / LATEST, target.name)
@@ -89,22 +91,32 @@ def load_env_state(checkpoint: Path) -> Any:
 
 
 class CheckpointEveryCallback(BaseCallback):
-    """Save a checkpoint at the first rollout boundary after every ``freq`` timesteps (and at the end).
+    """Save a checkpoint at the first rollout boundary after every ``freq`` steps (and at the end).
 
     :param folder: the run's ``checkpoints`` folder
-    :param freq: interval in environment timesteps
+    :param freq: interval, in ``unit``
     :param keep: checkpoints kept
+    :param unit: ``"timesteps"`` (SB3's count: every env of every step) or ``"av_decisions"``
+        (``model.av_decisions`` of :class:`~mrmel_sb3.callbacks.ActiveDecisionBudget`: active slot-steps)
     """
 
-    def __init__(self, folder: Path, freq: int, keep: int = 3) -> None:
+    def __init__(self, folder: Path, freq: int, keep: int = 3, unit: str = "timesteps") -> None:
         super().__init__()
+        if unit not in ("timesteps", "av_decisions"):
+            raise ValueError(f"CheckpointEveryCallback: unit={unit!r} is invalid; allowed 'timesteps', 'av_decisions'")
         self.folder = Path(folder)
         self.freq = int(freq)
         self.keep = keep
+        self.unit = unit
         self._next = 0
 
+    def _count(self) -> int:
+        if self.unit == "av_decisions":
+            return int(getattr(self.model, "av_decisions", 0))
+        return int(self.num_timesteps)
+
     def _on_training_start(self) -> None:
-        self._next = (self.num_timesteps // self.freq + 1) * self.freq
+        self._next = (self._count() // self.freq + 1) * self.freq
 
     def _on_step(self) -> bool:
         return True
@@ -112,9 +124,9 @@ class CheckpointEveryCallback(BaseCallback):
     def _on_rollout_start(self) -> None:
         # Here the previous rollout has been trained on: the saved step count is what the model learnt
         # from (a checkpoint in the middle of a rollout would count steps that a resume never trains on).
-        if self.num_timesteps >= self._next:
+        if self._count() >= self._next:
             save_checkpoint(self.model, self.folder, self.keep)
-            self._next = (self.num_timesteps // self.freq + 1) * self.freq
+            self._next = (self._count() // self.freq + 1) * self.freq
 
     def _on_training_end(self) -> None:
         save_checkpoint(self.model, self.folder, self.keep)

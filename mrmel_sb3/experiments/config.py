@@ -21,7 +21,7 @@ from mrmel_sb3.registry import BUILTIN_EXPERTS
 
 #: Expert names a config may list: the registry's built-ins (see :mod:`mrmel_sb3.registry`).
 EXPERT_NAMES = BUILTIN_EXPERTS
-CONTROLLERS = ("idm", "glosa")
+CONTROLLERS = ("idm", "glosa", "sumo")
 ACTIVATIONS = ("tanh", "relu", "elu", "leaky_relu")
 
 
@@ -138,9 +138,13 @@ class PPOSection:
 
 @dataclass(frozen=True)
 class TrainSection:
-    """Budget, seed, checkpoints and periodic evaluation."""
+    """Budget, seed, checkpoints and periodic evaluation, all counted in AV decisions.
 
-    total_timesteps: int = 200_000
+    An AV decision is one active slot-step: one AV choosing an action. SB3's timesteps count every slot of
+    every step, empty slots included, so a budget in timesteps would depend on how many slots are empty.
+    """
+
+    av_decisions: int = 200_000
     seed: int = 0
     checkpoint_freq: int = 20_000
     eval_freq: int = 50_000
@@ -148,7 +152,7 @@ class TrainSection:
     output_dir: str = "runs"
 
     def validate(self, path: str) -> None:
-        _check(self.total_timesteps >= 1, f"{path}.total_timesteps", self.total_timesteps, "must be >= 1")
+        _check(self.av_decisions >= 1, f"{path}.av_decisions", self.av_decisions, "must be >= 1")
         _check(self.checkpoint_freq >= 1, f"{path}.checkpoint_freq", self.checkpoint_freq, "must be >= 1")
         _check(self.eval_freq >= 0, f"{path}.eval_freq", self.eval_freq, "must be >= 0 (0 disables)")
         _check(self.eval_episodes >= 1, f"{path}.eval_episodes", self.eval_episodes, "must be >= 1")
@@ -266,6 +270,10 @@ def _build(cls: Any, data: Mapping[str, Any], path: str) -> Any:
     hints = typing.get_type_hints(cls)
     names = [f.name for f in dataclasses.fields(cls)]
     unknown = [k for k in data if k not in names]
+    if "total_timesteps" in unknown and "av_decisions" in names:
+        raise ConfigError(
+            f"{path}.total_timesteps was renamed {path}.av_decisions: budgets count AV decisions (active slot-steps)"
+        )
     if unknown:
         where = f"{path}.{unknown[0]}" if path else str(unknown[0])
         raise ConfigError(f"{where} is an unknown key; allowed here: {names}")

@@ -13,7 +13,7 @@ from typing import Any
 import yaml
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
-from mrmel_sb3.callbacks import ExpertUsageCallback
+from mrmel_sb3.callbacks import ActiveDecisionBudget, ExpertUsageCallback
 from mrmel_sb3.experiments import factory
 from mrmel_sb3.experiments.checkpoints import CheckpointEveryCallback, latest_checkpoint, load_env_state
 from mrmel_sb3.experiments.compare import aggregate_benefit, mean_by_key
@@ -55,7 +55,7 @@ class RunPaths:
 
 # Training ------------------------------------------------------------------------------------------
 class HeldOutEvalCallback(BaseCallback):
-    """Every ``freq`` steps, evaluate the current policy on held-out scenarios and log the benefits.
+    """Every ``freq`` AV decisions, evaluate the current policy on held-out scenarios and log the benefits.
 
     Logged (TensorBoard): ``eval/emission_benefit_pct``, ``eval/throughput_benefit_pct`` (against the
     all-human baseline on the same scenarios and seed, IntersectionZoo's rule) and per penetration
@@ -65,7 +65,7 @@ class HeldOutEvalCallback(BaseCallback):
     :param scenarios: held-out scenarios
     :param city: city / profile name
     :param run: run paths (the current policy is saved there to be loaded by the workers)
-    :param freq: interval in timesteps
+    :param freq: interval in AV decisions (``model.av_decisions``; SB3 timesteps when the model has none)
     """
 
     def __init__(self, cfg: ExperimentConfig, scenarios: Any, city: str, run: RunPaths, freq: int) -> None:
@@ -75,13 +75,20 @@ class HeldOutEvalCallback(BaseCallback):
         self._baseline: dict[Any, tuple[float, float]] | None = None
 
     def _on_training_start(self) -> None:
-        self._next = (self.num_timesteps // self.freq + 1) * self.freq
+        self._next = (self._count() // self.freq + 1) * self.freq
+
+    def _count(self) -> int:
+        return int(getattr(self.model, "av_decisions", self.num_timesteps))
 
     def _on_step(self) -> bool:
-        if self.num_timesteps >= self._next:
-            self._next = (self.num_timesteps // self.freq + 1) * self.freq
-            self.evaluate()
         return True
+
+    def _on_rollout_start(self) -> None:
+        # between rollouts: the policy evaluated is the one just trained
+        if self._count() >= self._next:
+            self._next = (self._count() // self.freq + 1) * self.freq
+            print(f"evaluating on {len(self.scenarios)} held-out tasks at {self._count()} AV decisions ...", flush=True)
+            self.evaluate()
 
     def evaluate(self) -> dict[str, float]:
         """Run the evaluation now and log it; returns the logged values."""
@@ -185,9 +192,9 @@ def train(cfg: ExperimentConfig, run_dir: str | Path, resume: bool = False, prog
             raise ValueError(f"--resume: {str(run.root)!r} has no {CONFIG_FILE}; nothing to resume")
         saved = from_dict(yaml.safe_load(run.config.read_text()))
         # Only the budget may change on resume (to extend a run); anything else would mix two experiments.
-        if replace(saved, train=replace(saved.train, total_timesteps=cfg.train.total_timesteps)) != cfg:
+        if replace(saved, train=replace(saved.train, av_decisions=cfg.train.av_decisions)) != cfg:
             raise ValueError(
-                f"--resume: the config differs from the run's {str(run.config)!r} beyond train.total_timesteps; "
+                f"--resume: the config differs from the run's {str(run.config)!r} beyond train.av_decisions; "
                 "resume with that config"
             )
         checkpoint = latest_checkpoint(run.checkpoints)
@@ -207,26 +214,37 @@ def train(cfg: ExperimentConfig, run_dir: str | Path, resume: bool = False, prog
             mixed = factory.wrap_env(cfg, raw).venv
             env = VecNormalize.load(str(checkpoint / "vecnormalize.pkl"), mixed) if (checkpoint / "vecnormalize.pkl").is_file() else factory.wrap_env(cfg, raw)  # fmt: skip
             model = PPO.load(checkpoint / "model.zip", env=env, device="cpu", tensorboard_log=str(run.tensorboard))
-            print(f"resuming {cfg.method} from {checkpoint.name} at {model.num_timesteps} timesteps")
+            print(f"resuming {cfg.method} from {checkpoint.name} at {getattr(model, 'av_decisions', 0)} AV decisions")
         else:
             env = factory.wrap_env(cfg, raw)
             model = factory.make_model(cfg, env, str(run.tensorboard), seed=cfg.train.seed)
+        # budgets, checkpoints and evaluations count AV decisions (active slot-steps), not slot-steps
+        budget = ActiveDecisionBudget(cfg.train.av_decisions, active_index=raw.layout.index("active"),
+                                      progress_bar=progress_bar)  # fmt: skip
         callbacks: list[BaseCallback] = [
+            budget,
             ExpertUsageCallback(),
             FaultLogCallback(),
-            CheckpointEveryCallback(run.checkpoints, cfg.train.checkpoint_freq),
+            CheckpointEveryCallback(run.checkpoints, cfg.train.checkpoint_freq, unit="av_decisions"),
         ]
         if cfg.train.eval_freq > 0:
             callbacks.append(HeldOutEvalCallback(cfg, test_set, city, run, cfg.train.eval_freq))
-        remaining = cfg.train.total_timesteps - model.num_timesteps
-        if remaining > 0:
-            model.learn(remaining, callback=CallbackList(callbacks), progress_bar=progress_bar,
+        spent = int(getattr(model, "av_decisions", 0))
+        rollout = cfg.ppo.n_steps * raw.num_envs
+        print(f"{cfg.method}: run {run.root}; {raw.n_sims} simulation(s) x {raw.slots_per_sim} slots, rollout "
+              f"{cfg.ppo.n_steps} steps x {raw.num_envs} slots = {rollout} slot-steps; budget "
+              f"{cfg.train.av_decisions} AV decisions ({spent} done)", flush=True)  # fmt: skip
+        if spent < cfg.train.av_decisions:
+            # the budget callback ends training at a rollout boundary; SB3's own count is only an upper bound
+            model.learn(10**12, callback=CallbackList(callbacks), progress_bar=False,
                         reset_num_timesteps=checkpoint is None, tb_log_name=cfg.method)  # fmt: skip
         model.save(run.model)
         env.save(str(run.root / "vecnormalize.pkl"))
     finally:
         raw.close()
-    (run.root / "done.json").write_text(json.dumps({"num_timesteps": int(model.num_timesteps), "time": time.time()}))
+    done = {"num_timesteps": int(model.num_timesteps), "av_decisions": int(getattr(model, "av_decisions", 0)),
+            "time": time.time()}  # fmt: skip
+    (run.root / "done.json").write_text(json.dumps(done))
     return run.model
 
 
@@ -402,11 +420,9 @@ def _env_with_source(env_cfg: Any, profile: str | None, dataset: str | None) -> 
 
 #: Overrides of every method's config for the one-command reproduction (about 60 minutes on 2 cores).
 REPRODUCE_SETTINGS: tuple[str, ...] = (
-    "env.horizon=400",
     "env.n_train_scenarios=32",
     "env.n_test_scenarios=8",
     "env.n_sims=2",
-    "env.slots_per_sim=32",
     "ppo.n_steps=32",
     "ppo.batch_size=512",
     "train.eval_freq=0",
@@ -416,7 +432,7 @@ REPRODUCE_SETTINGS: tuple[str, ...] = (
 )
 REPRODUCE_BUDGET = 300_000
 #: Table order (the paper's).
-METHOD_ORDER = ("glosa", "multitask", "mrtl", "rrl_idm", "rrl_const_acc", "rrl_const_dec", "mrmel", "mrmel_soft")
+METHOD_ORDER = ("sumo", "glosa", "multitask", "mrtl", "rrl_idm", "rrl_const_acc", "rrl_const_dec", "mrmel", "mrmel_soft")
 
 
 def default_configs_dir() -> Path:
@@ -453,11 +469,11 @@ def reproduce(args: argparse.Namespace) -> None:
     configs_dir = Path(args.configs) if args.configs else default_configs_dir()
     budget = args.budget if args.budget is not None else REPRODUCE_BUDGET
     if budget < 1:
-        raise ValueError(f"--budget={budget} is invalid; must be >= 1 timestep")
+        raise ValueError(f"--budget={budget} is invalid; must be >= 1 AV decision")
     methods = list(args.methods) if args.methods else ["idm", *METHOD_ORDER]
     if "idm" not in methods:
         methods.insert(0, "idm")  # the baseline every benefit is relative to
-    overrides = [*REPRODUCE_SETTINGS, f"train.total_timesteps={budget}", *args.overrides]
+    overrides = [*REPRODUCE_SETTINGS, f"train.av_decisions={budget}", *args.overrides]
     configs = {}
     for method in methods:
         path = configs_dir / f"{method}.yaml"
@@ -468,15 +484,14 @@ def reproduce(args: argparse.Namespace) -> None:
         configs[method] = load_config(path, overrides)
     out, runs = Path(args.out), Path(args.runs)
     started = time.time()
-    print(f"reproduce: {len(methods)} methods, budget {budget} timesteps each, settings: {' '.join(overrides)}")
+    print(f"reproduce: {len(methods)} methods, budget {budget} AV decisions each, settings: {' '.join(overrides)}")
     for method, cfg in configs.items():
         if cfg.trains:
             run_dir = runs / method
-            done = run_dir / "done.json"
-            if done.is_file() and json.loads(done.read_text())["num_timesteps"] >= budget:
+            if _trained(run_dir, budget):
                 print(f"[{method}] trained already ({run_dir})")
             else:
-                print(f"[{method}] training ({budget} timesteps)")
+                print(f"[{method}] training ({budget} AV decisions)")
                 train(cfg, run_dir, resume=latest_checkpoint(RunPaths(run_dir).checkpoints) is not None)
     workers = max(cfg.env.n_sims for cfg in configs.values())
     csvs = []
@@ -508,8 +523,8 @@ def reproduce(args: argparse.Namespace) -> None:
     summary = [
         f"# Reproduction ({stamp})",
         "",
-        f"Budget: {budget} training timesteps per method; held-out scenarios: {configs['idm'].env.n_test_scenarios} "
-        f"of profile {configs['idm'].env.profile}; seeds {seeds}; horizon {configs['idm'].env.horizon:g} s; "
+        f"Budget: {budget} AV decisions of training per method; held-out tasks: {configs['idm'].env.n_test_scenarios} "
+        f"from {_source(configs['idm'].env)}; seeds {seeds}; horizon {configs['idm'].env.horizon:g} s; "
         f"wall time {minutes:.1f} min (this invocation).",
         "",
         f"Settings: `{' '.join(overrides)}`",
@@ -526,21 +541,26 @@ def reproduce(args: argparse.Namespace) -> None:
     print(f"wrote {out / 'README.md'}, {md_path} and {len(figures)} figures in {minutes:.1f} min")
 
 
+def _trained(run_dir: Path, budget: int) -> bool:
+    """Whether a run folder holds a finished training of at least ``budget`` AV decisions."""
+    done = run_dir / "done.json"
+    return done.is_file() and int(json.loads(done.read_text()).get("av_decisions") or 0) >= budget
+
+
 def quickstart(timesteps: int | None, out: Path) -> None:
     """``mrmel-sb3 quickstart``: a few minutes of MRMEL training and a readable evaluation.
 
-    :param timesteps: training budget (default: the quick-start config's)
+    :param timesteps: training budget in AV decisions (default: the quick-start config's)
     :param out: run folder
     """
     from mrmel_sb3.experiments.compare import compare, read_rows, table
 
-    overrides = [f"train.total_timesteps={timesteps}"] if timesteps is not None else []
+    overrides = [f"train.av_decisions={timesteps}"] if timesteps is not None else []
     cfg = load_config(default_configs_dir() / "quickstart.yaml", overrides)
     print(f"quickstart: MRMEL (pool of five: {', '.join(cfg.experts)}) on {cfg.env.n_train_scenarios} "
-          f"{cfg.env.profile} scenarios, {cfg.train.total_timesteps} timesteps; config {default_configs_dir() / 'quickstart.yaml'}")  # fmt: skip
+          f"{_source(cfg.env)} tasks, {cfg.train.av_decisions} AV decisions; config {default_configs_dir() / 'quickstart.yaml'}")  # fmt: skip
     run_dir = out / "run"
-    done = run_dir / "done.json"
-    if not (done.is_file() and json.loads(done.read_text())["num_timesteps"] >= cfg.train.total_timesteps):
+    if not _trained(run_dir, cfg.train.av_decisions):
         train(cfg, run_dir, resume=latest_checkpoint(RunPaths(run_dir).checkpoints) is not None)
     print(f"evaluating on {cfg.env.n_test_scenarios} held-out scenarios against the all-human baseline ...")
     base = load_config(default_configs_dir() / "idm.yaml", [f"env.{k}={v}" for k, v in (
