@@ -53,7 +53,7 @@ def _parser() -> argparse.ArgumentParser:
     q.add_argument("runs", nargs="+", help="training run folders (each with the eval_curve.csv training writes)")
     q.add_argument("--out", default="results/learning_curves.png", help="PNG to write (default: %(default)s)")
     q = kinds.add_parser("time-space", help="time-space diagram of one scenario (Figure 3)")
-    q.add_argument("what", help="a run folder / model .zip, or idm / glosa")
+    q.add_argument("what", help="a run folder / model .zip, or idm / glosa / sumo")
     q.add_argument("--config", default=None)
     q.add_argument("--profile", default=None)
     q.add_argument("--dataset", default=None)

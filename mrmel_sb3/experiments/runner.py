@@ -275,7 +275,7 @@ def _model_and_config(what: str, config: str | None) -> tuple[Path, ExperimentCo
         model, cfg_path = path, Path(config) if config else path.parent / CONFIG_FILE
     else:
         raise ValueError(
-            f"{what!r} is neither a run folder, a model .zip, nor a controller; allowed controllers: idm, glosa"
+            f"{what!r} is neither a run folder, a model .zip, nor a controller; allowed controllers: idm, glosa, sumo"
         )
     if not model.is_file():
         raise ValueError(f"{str(model)!r} does not exist; train first (mrmel-sb3 train CONFIG)")
@@ -379,10 +379,10 @@ def time_space_cli(args: argparse.Namespace) -> Path:
     from mrmel_sb3.experiments.plots import plot_time_space
     from mrmel_sb3.experiments.timespace import record_time_space
 
-    if args.what in ("idm", "glosa"):
+    if args.what in ("idm", "glosa", "sumo"):
         cfg = load_config(args.config) if args.config else ExperimentConfig(method=args.what, controller=args.what)
-        task_kwargs: dict[str, Any] = {"controller": "baseline" if args.what == "idm" else "glosa"}
-        label = "all human (IDM)" if args.what == "idm" else "GLOSA"
+        task_kwargs: dict[str, Any] = {"controller": "baseline" if args.what == "idm" else args.what}
+        label = {"idm": "all human (IDM)", "glosa": "GLOSA", "sumo": "AVs left to SUMO"}[args.what]
     else:
         model, cfg = _model_and_config(args.what, args.config)
         task_kwargs = {
