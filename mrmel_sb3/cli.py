@@ -24,7 +24,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
     p = sub.add_parser("evaluate", help="evaluate a trained model or a built-in controller on a scenario set")
-    p.add_argument("what", help="a run folder / model .zip, or a built-in controller: idm (baseline), glosa")
+    p.add_argument("what", help="a run folder / model .zip, or a built-in controller: idm (baseline), glosa, sumo (AVs left to SUMO)")
     p.add_argument("--config", default=None, help="config of the trained model (default: the run folder's config.yaml)")
     p.add_argument("--profile", default=None, help="built-in scenario profile (default: the config's)")
     p.add_argument("--dataset", default=None, help="IntersectionZoo city or intersection folder instead of a profile")
