@@ -130,6 +130,15 @@ class MetricsRecorder:
     :param step_length: step (s)
     """
 
+    # per-row arrays, created (and grown) by ``_grow``
+    depart: np.ndarray
+    arrive: np.ndarray
+    warm: np.ndarray
+    co2_approach: np.ndarray
+    co2_total: np.ndarray
+    stops: np.ndarray
+    stopped: np.ndarray
+
     def __init__(self, scenario: str, seed: int, horizon: float, warmup: float, step_length: float) -> None:
         self.scenario = scenario
         self.seed = int(seed)

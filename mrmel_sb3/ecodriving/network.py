@@ -194,9 +194,9 @@ def build_tables(sumo: Any, tl_id: str, context: Any) -> NetTables:
             if final[i]:  # into the junction: depends on the exit
                 m_out = _EXIT_EDGE.match(edge_of[j])
                 if m_out:
-                    ex = exit_code(m_out.group(1))
-                    if next_lane[i, ex] < 0:
-                        next_lane[i, ex] = step
+                    ec = exit_code(m_out.group(1))
+                    if next_lane[i, ec] < 0:
+                        next_lane[i, ec] = step
                 continue
             cost = 0.0 if edge_class[i] == 1 else (down[j] if math.isfinite(down[j]) else np.inf)
             if best < 0 or cost < best_cost:

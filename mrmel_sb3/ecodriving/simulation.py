@@ -69,7 +69,7 @@ from mrmel_sb3.ecodriving.emissions import EmissionInputs, EmissionModel, SumoEm
 from mrmel_sb3.ecodriving.experts import MAX_ACCEL, MIN_ACCEL, IDMExpert, _clip
 from mrmel_sb3.ecodriving.metrics import EpisodeMetrics, MetricsRecorder
 from mrmel_sb3.ecodriving.neighbours import find_neighbours
-from mrmel_sb3.ecodriving.network import build_tables
+from mrmel_sb3.ecodriving.network import NetTables, build_tables
 from mrmel_sb3.ecodriving.observation import DESTINATIONS, FAR_GAP, NEIGHBOURS, ObservationLayout
 from mrmel_sb3.ecodriving.reward import RewardConfig, individual_reward, share_rewards, share_rewards_by_lane
 from mrmel_sb3.ecodriving.slots import SlotAllocator
@@ -148,6 +148,8 @@ class SlotSimulation:
 
     #: read libsumo state with per-vehicle getters (``False``: subscriptions, as through TraCI; same values)
     _use_getters = True
+    # static features per (route, vehicle kind) of the current tables, set lazily by _static_features
+    _static_cache: tuple[NetTables, dict[tuple, np.ndarray]]
 
     def __init__(
         self,
@@ -238,6 +240,7 @@ class SlotSimulation:
         The key of a scenario is its index in ``scenarios`` when they are a sequence, else its name.
         """
         item = self._fixed_scenario
+        key: Any  # ("fixed", name), an index into a sequence, or a name (see _key_of)
         if item is not None:
             key = ("fixed", getattr(getattr(item, "context", item), "name", "?"))
         else:
@@ -568,6 +571,7 @@ class SlotSimulation:
         rows = state.rows
         model = self.emission_model
         if type(model) is SumoEmissionModel:  # fast path of the default model (same result)
+            assert state.sumo_co2 is not None  # SumoEmissionModel.uses_sumo_co2: read every step
             emission = state.sumo_co2 * (self.step_length / 1000.0)
             emission[veh.electric[rows]] = 0.0
             return emission

@@ -126,7 +126,8 @@ class _Host:
             if cmd == "inject":
                 from mrmel_sb3.ecodriving.faults import inject_fault
 
-                return ("ok", inject_fault(sim, data))
+                inject_fault(sim, data)
+                return ("ok", None)
             return ("ok", _handle(sim, cmd, data))
         except Exception as error:  # report to the main process, keep serving
             return ("error", (type(error).__name__, str(error), traceback.format_exc()))
@@ -140,7 +141,12 @@ class _Host:
         # horizon or gridlock: start the next episode here (a step's results survive a failing start)
         _, rewards, dones, infos, _ = reply[1]
         self.emit(("starting", _peek_scenario(sim, after_episode=True)))
-        start = self._guarded(lambda: (sim._start_episode() or sim._obs.copy(),))
+
+        def start_next() -> tuple[np.ndarray]:
+            sim._start_episode()
+            return (sim._obs.copy(),)
+
+        start = self._guarded(start_next)
         if start[0] == "fault":
             start[1]["step"] = (rewards, dones, infos)
             return start
@@ -456,6 +462,7 @@ class EcoDrivingVecEnv(VecEnv):
             self._alive[k] = False
 
     def _receive(self, k: int) -> Any:
+        payload: Any  # the command's result, or the error / fault report
         status, payload = self._recv(k) if self._sent[k] else ("dead", "worker process is gone")
         if status == "dead":
             self._alive[k] = False
@@ -528,6 +535,7 @@ class EcoDrivingVecEnv(VecEnv):
 
     def _reply(self, k: int) -> tuple[str, Any]:
         """Reply to ``step``/``reset``/``restart``, after the ``starting`` notices naming the scenario loading."""
+        payload: Any
         while True:
             status, payload = self._recv(k, self.step_timeout) if self._sent[k] else ("dead", "worker process is gone")
             if status != "starting":

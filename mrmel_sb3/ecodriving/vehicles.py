@@ -108,6 +108,21 @@ class VehicleTable:
     :param use_getters: read libsumo state with per-vehicle getters (``False``: subscriptions; same values)
     """
 
+    # the per-row columns of ``_COLUMNS``, created (and grown) by ``_grow``
+    is_av: np.ndarray
+    electric: np.ndarray
+    length: np.ndarray
+    min_gap: np.ndarray
+    age: np.ndarray
+    vclass: np.ndarray
+    fuel: np.ndarray
+    emclass: np.ndarray
+    prev_speed: np.ndarray
+    exit_code: np.ndarray
+    default_link: np.ndarray
+    slot: np.ndarray
+    ever_uncontrolled: np.ndarray
+
     def __init__(
         self,
         sumo: Any,
