@@ -16,6 +16,7 @@ stored observation with a 0.5 threshold.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Generator
 from typing import Any
 
@@ -67,11 +68,18 @@ class _ActiveSamplesMixin:
         mask = self._flat_active_mask()
         self.active_fraction = float(mask.mean()) if len(mask) else float("nan")
         if not mask.any():
-            # SB3's train() needs at least one minibatch; an update from dummy samples would be wrong.
-            raise ValueError(
-                f"ActiveAgentRolloutBuffer: no active sample in this rollout of {len(mask)} samples "
-                f"(flag at index {self.active_index}); increase n_steps or the number of agents per env"
+            # No agent acted in this rollout (e.g. every simulation empty for its whole length). SB3's train()
+            # needs at least one minibatch, so yield one neutral sample: zero advantage and its return equal to
+            # its value give zero policy and value losses (only an entropy bonus, ent_coef > 0, acts on it).
+            warnings.warn(
+                f"ActiveAgentRolloutBuffer: no active sample in this rollout of {len(mask)} samples (flag at "
+                f"index {self.active_index}); the update is neutral (longer rollouts or more slots avoid this)",
+                RuntimeWarning,
+                stacklevel=3,
             )
+            self.advantages[0] = 0.0  # type: ignore[attr-defined]
+            self.returns[0] = self.values[0]  # type: ignore[attr-defined]
+            return np.zeros(1, dtype=np.int64)
         return np.random.permutation(np.flatnonzero(mask))
 
     def _active_batches(self, batch_size: int | None) -> Generator[Any, None, None]:

@@ -164,12 +164,14 @@ class EmptySlotEnv(gym.Env):
         return np.zeros(2, np.float32), 0.0, True, False, {}
 
 
-def test_rollout_without_active_samples_does_not_crash() -> None:
+def test_rollout_without_active_samples_is_a_neutral_update() -> None:
     env = MRMELVecEnv(DummyVecEnv([EmptySlotEnv, EmptySlotEnv]), [ZeroExpert()])
     model = PPO(
         MRMELPolicy, env, n_steps=4, batch_size=8, device="cpu", policy_kwargs={"net_arch": [8]},
-        rollout_buffer_class=ActiveAgentRolloutBuffer,
+        rollout_buffer_class=ActiveAgentRolloutBuffer, ent_coef=0.0, seed=0,
     )  # fmt: skip
-    with pytest.raises(ValueError, match="no active sample in this rollout") as err:
-        model.learn(16)
-    assert "\n" not in str(err.value)
+    before = {k: v.clone() for k, v in model.policy.state_dict().items()}
+    with pytest.warns(RuntimeWarning, match="no active sample in this rollout .* the update is neutral"):
+        model.learn(8)  # one rollout: a fresh optimiser has no momentum, so nothing may move
+    after = model.policy.state_dict()
+    assert all(th.equal(before[k], after[k]) for k in before)
