@@ -20,6 +20,9 @@ import pytest
 
 from mrmel_sb3.cli import main
 
+#: seconds a child process may take: a limit for a hung process on a loaded 2-core machine, not a speed check
+SUBPROCESS_TIMEOUT = 600
+
 pytest.importorskip("libsumo")
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -228,11 +231,11 @@ def test_plot_time_space(run: Path, tmp_path: Path, what: str) -> None:
 # the console entry ---------------------------------------------------------------------------------
 def test_module_entry_point_exit_status(evaluations: dict[str, Path], tmp_path: Path) -> None:
     ok = subprocess.run([sys.executable, "-m", "mrmel_sb3.cli", "compare", *map(str, evaluations.values()),
-                         "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)  # fmt: skip
+                         "--out", str(tmp_path)], capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT)  # fmt: skip
     assert ok.returncode == 0, ok.stderr
     assert (tmp_path / "table.md").is_file() and "wrote" in ok.stdout
     bad = subprocess.run([sys.executable, "-m", "mrmel_sb3.cli", "train", str(CONFIG), "--set", "ppo.bogus=1"],
-                         capture_output=True, text=True, timeout=120, cwd=tmp_path)  # fmt: skip
+                         capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT, cwd=tmp_path)  # fmt: skip
     assert bad.returncode == 2
     assert bad.stderr.strip().splitlines() == [bad.stderr.strip()]
     assert bad.stderr.startswith("mrmel-sb3: error: ppo.bogus is an unknown key")
@@ -241,7 +244,7 @@ def test_module_entry_point_exit_status(evaluations: dict[str, Path], tmp_path: 
 @pytest.mark.skipif(shutil.which("mrmel-sb3") is None, reason="console script not installed")
 def test_console_script_exit_status(tmp_path: Path) -> None:
     done = subprocess.run(["mrmel-sb3", "evaluate", "idm", "--n-scenarios", "-1", "--out", str(tmp_path / "x.csv")],
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+                          capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT)  # fmt: skip
     assert done.returncode == 2
     assert done.stderr.startswith("mrmel-sb3: error: --n-scenarios=-1 is invalid")
 

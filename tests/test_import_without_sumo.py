@@ -9,6 +9,9 @@ import textwrap
 
 import pytest
 
+#: seconds a child process may take: a limit for a hung process on a loaded 2-core machine, not a speed check
+SUBPROCESS_TIMEOUT = 600
+
 SCRIPT = textwrap.dedent(
     """
     import sys
@@ -67,7 +70,9 @@ SCRIPT = textwrap.dedent(
 
 def test_core_plugin_imports_and_trains_without_sumo() -> None:
     env = {k: v for k, v in os.environ.items() if k != "SUMO_HOME"}
-    result = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, timeout=120, env=env)
+    result = subprocess.run(
+        [sys.executable, "-c", SCRIPT], capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT, env=env
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     last = result.stdout.strip().splitlines()[-1]
     assert last.startswith("OK ")

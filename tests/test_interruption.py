@@ -6,21 +6,29 @@ The kill comes as soon as the first checkpoint that follows a PPO update is comp
 state in it is non-empty). ``mrmel-sb3 train --resume`` in a new process must then:
 
 - resume at the newest complete checkpoint (the ``resuming ... at N timesteps`` line = the folder's N);
-- lose at most one checkpoint interval of the steps done before the kill (progress from the checkpoints
-  and the TensorBoard events, whose step is ``num_timesteps`` at every rollout);
+- lose at most one checkpoint interval rounded up to whole rollouts (:data:`LOSS_BOUND`) of the steps
+  collected before the kill (progress from the checkpoints and the TensorBoard events, whose step is
+  ``num_timesteps`` at the end of every rollout, written before that rollout is trained on and checkpointed);
 - reach the budget (the final model's ``num_timesteps``);
 - continue the VecNormalize statistics of the checkpoint (their sample count grows by exactly the steps
   run after the resume; fresh statistics would have lost the checkpoint's count);
-- restore the optimiser (the checkpoint's Adam state is non-empty and ``PPO.load`` gives exactly it);
-- carry the env's sampler state in ``env_state.pkl`` (once ``EcoDrivingVecEnv.get_state`` exists).
+- continue from exactly the checkpoint: the model that ``train(..., resume=True)`` hands to ``learn`` has the
+  checkpoint's step count, policy weights, Adam state and VecNormalize statistics, and its env the
+  checkpoint's sampler state (:func:`resume_start` resumes in-process to look);
+- continue the scenario sequence of an uninterrupted run: the checkpoint's sampler state is the one an
+  uninterrupted env with the run's seed has after as many sim episodes, and the resumed run starts, in every
+  simulation, the (scenario, episode seed) the uninterrupted env starts next.
 
 Budget: one run of 2 simulations × 8 slots, rollouts of 16 × 16 = 256 steps, checkpoints every 400,
-2000 steps in all; about 30-40 s on a loaded 2-core machine.
+2000 steps in all; about 30-40 s on an idle 2-core machine (the time limits below are sized for a loaded one).
 """
 
 from __future__ import annotations
 
+import atexit
+import copy
 import io
+import math
 import os
 import pickle
 import re
@@ -42,9 +50,23 @@ pytest.importorskip("libsumo")
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "mrmel.yaml"
 
+# The in-process resume (:func:`resume_start`) builds scenarios too: a temporary cache, never ~/.cache. Set at
+# import, so that a forkserver the simulations' worker processes fork from, started later, inherits it.
+if "MRMEL_SB3_CACHE" not in os.environ:
+    _CACHE = tempfile.mkdtemp(prefix="mrmel-sb3-interrupt-inprocess-cache-")
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+    os.environ["MRMEL_SB3_CACHE"] = _CACHE
+
 N_SIMS, SLOTS, N_STEPS = 2, 8, 16
 ROLLOUT = N_SIMS * SLOTS * N_STEPS  # 256 timesteps per PPO rollout
 INTERVAL = 400  # checkpoint interval (a multiple of the 16 steps per env step)
+# The guarantee of CheckpointEveryCallback: a checkpoint is written at the start of the first rollout at or
+# after each multiple of INTERVAL, before any step of that rollout. Checkpoints sit at rollout boundaries
+# (multiples of ROLLOUT), so two consecutive ones are at most ceil(INTERVAL / ROLLOUT) rollouts apart, and a
+# run never collects a step beyond the next checkpoint's boundary before that checkpoint is complete. A kill
+# at any instant thus loses at most this many of the steps collected (512 here: 1792 collected and logged,
+# killed while training on them, resumes at 1280):
+LOSS_BOUND = math.ceil(INTERVAL / ROLLOUT) * ROLLOUT
 # The first run's budget is out of reach, so it is always killed mid-run however fast the machine is; the
 # resumed run extends from the newest checkpoint by two rollouts (only the budget may change on resume).
 FIRST_BUDGET = 10_000_000
@@ -61,7 +83,9 @@ TINY = [
     f"train.checkpoint_freq={INTERVAL}",
     "train.eval_freq=0",
 ]
-START_TIMEOUT = 60.0  # s until the first checkpoint must exist
+# Limits for a hung run, sized for a loaded 2-core machine (not speed checks: a healthy run passes them by far)
+START_TIMEOUT = 600.0  # s until the first checkpoint after an update must exist
+RUN_TIMEOUT = 900  # s for the resumed run
 
 
 def _command(out: Path, resume: bool, budget: int) -> list[str]:
@@ -161,10 +185,10 @@ def interrupted(tmp_path_factory: pytest.TempPathFactory) -> dict:
         finally:
             if proc.poll() is None:
                 os.killpg(pgid, signal.SIGKILL)
-            proc.wait(timeout=30)
+            proc.wait(timeout=120)
             log.close()
         status = proc.returncode
-        for _ in range(200):  # the workers are reparented and reaped by init; wait for the group to vanish
+        for _ in range(1200):  # the workers are reparented and reaped by init; wait (up to 60 s) for the group to go
             if not _group_alive(pgid):
                 break
             time.sleep(0.05)
@@ -179,7 +203,7 @@ def interrupted(tmp_path_factory: pytest.TempPathFactory) -> dict:
 
         budget = _step_of(newest) + 2 * ROLLOUT
         resumed = subprocess.run(_command(run, resume=True, budget=budget), capture_output=True, text=True, env=_env(cache),
-                                 timeout=240, start_new_session=True)  # fmt: skip
+                                 timeout=RUN_TIMEOUT, start_new_session=True)  # fmt: skip
         return {
             "run": run,
             "status": status,
@@ -223,7 +247,26 @@ def test_loses_at_most_one_checkpoint_interval(interrupted: dict) -> None:
         f"kill at >= {interrupted['kill_step']} steps, checkpoints {interrupted['checkpoints_at_kill']}, resumed at {step}"
     )
     assert interrupted["kill_step"] >= step
-    assert step >= interrupted["kill_step"] - INTERVAL, (interrupted["kill_step"], step)
+    assert interrupted["kill_step"] - step <= LOSS_BOUND, (interrupted["kill_step"], step, LOSS_BOUND)
+    # the newest checkpoint is one of the rollout boundaries the callback schedules
+    assert step % ROLLOUT == 0
+
+
+def test_loss_bound_is_what_the_callback_schedules(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Drive CheckpointEveryCallback through 40 rollouts: the largest gap between its checkpoints is LOSS_BOUND."""
+    from mrmel_sb3.experiments import checkpoints
+
+    saved: list[int] = []
+    monkeypatch.setattr(checkpoints, "save_checkpoint", lambda model, folder, keep: saved.append(model.num_timesteps))
+    callback = checkpoints.CheckpointEveryCallback(Path("unused"), INTERVAL)
+    callback.model = model = type("Model", (), {"num_timesteps": 0})()
+    callback.num_timesteps = 0
+    callback._on_training_start()
+    for boundary in range(0, 40 * ROLLOUT + 1, ROLLOUT):  # the start of the rollout after `boundary` steps
+        callback.num_timesteps = model.num_timesteps = boundary
+        callback._on_rollout_start()
+    assert saved[:4] == [512, 1024, 1280, 1792]
+    assert np.diff([0, *saved]).max() == LOSS_BOUND
 
 
 def test_reaches_the_budget(interrupted: dict) -> None:
@@ -231,7 +274,7 @@ def test_reaches_the_budget(interrupted: dict) -> None:
 
     _resumed_at(interrupted)
     model = PPO.load(interrupted["run"] / "model.zip", device="cpu")
-    assert model.num_timesteps >= interrupted["budget"]
+    assert model.num_timesteps == interrupted["budget"]  # checkpoint + two whole rollouts, as uninterrupted
     assert (interrupted["run"] / "done.json").is_file()
 
 
@@ -251,26 +294,136 @@ def test_vecnormalize_statistics_were_restored(interrupted: dict) -> None:
         assert obs_final == pytest.approx(obs_ckpt + (final_steps - step), abs=1e-3)
 
 
-def test_optimizer_state_was_restored(interrupted: dict) -> None:
+def _policy_state(model_zip: Path) -> dict:
+    with zipfile.ZipFile(model_zip) as archive:
+        data = archive.read("policy.pth")
+    return th.load(io.BytesIO(data), map_location="cpu", weights_only=False)
+
+
+def _assert_same_tensors(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for key in a:
+        if isinstance(a[key], dict):
+            _assert_same_tensors(a[key], b[key])
+        else:
+            np.testing.assert_array_equal(th.as_tensor(a[key]).numpy(), th.as_tensor(b[key]).numpy(), err_msg=str(key))
+
+
+SEQUENCE_KEYS = ("seed", "sim_index", "sampler_rng", "episode")  # the scenario sequence and where it stands
+
+
+def _sim_states(state: dict, keys: tuple[str, ...] = (*SEQUENCE_KEYS, "reward_rng")) -> list[dict]:
+    """What of each sim's sampler state a resume must carry (``reward_rng`` advances per step, not episode)."""
+    return [{k: s[k] for k in keys} for s in state["sims"]]
+
+
+@pytest.fixture(scope="module")
+def resume_start(interrupted: dict, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """Resume the killed run in this process and record what ``learn`` is handed, before it trains.
+
+    ``PPO.learn`` is replaced by a probe that records the model, its optimiser, the VecNormalize statistics
+    and the env's sampler state, then runs SB3's ``_setup_learn`` (which resets the env, so every
+    simulation starts its first sim episode after the resume) and records the (scenario, episode seed)
+    started, without training.
+    """
     from stable_baselines3 import PPO
 
+    from mrmel_sb3.experiments.config import load_config
+    from mrmel_sb3.experiments.runner import train
+
+    run = tmp_path_factory.mktemp("resume-in-process") / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    shutil.copy(interrupted["run"] / "config.yaml", run / "config.yaml")
+    shutil.copytree(interrupted["snapshot"], run / "checkpoints" / interrupted["newest"].name)
+    (run / "checkpoints" / "latest").write_text(interrupted["newest"].name)
+    seen: dict = {}
+
+    def probe(self, total_timesteps, callback=None, log_interval=1, tb_log_name="run", reset_num_timesteps=True,
+              progress_bar=False):  # fmt: skip
+        env = self.get_env()
+        raw = env.unwrapped
+        seen["num_timesteps"] = self.num_timesteps
+        seen["reset_num_timesteps"] = reset_num_timesteps
+        seen["policy"] = copy.deepcopy(self.policy.state_dict())
+        seen["optimizer"] = copy.deepcopy(self.policy.optimizer.state_dict())
+        seen["ret_rms"] = copy.deepcopy(env.ret_rms)
+        seen["obs_rms"] = copy.deepcopy(env.__dict__.get("obs_rms"))  # only with norm_obs
+        seen["training"] = env.training
+        seen["env_state"] = raw.get_state()
+        self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        seen["started"] = list(zip(raw.get_attr("scenario_name"), raw.get_attr("episode_seed")))[:: raw.slots_per_sim]
+        seen["episode"] = raw.get_attr("_episode")[:: raw.slots_per_sim]
+        return self
+
+    cfg = load_config(CONFIG, [*TINY, f"train.total_timesteps={interrupted['budget']}"])
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(PPO, "learn", probe)
+        train(cfg, run, resume=True, progress_bar=False)
+    seen["cfg"] = cfg
+    return seen
+
+
+def test_resume_hands_learn_the_checkpoint(interrupted: dict, resume_start: dict) -> None:
+    """Step count, weights, Adam state, VecNormalize statistics and sampler state are the checkpoint's."""
     snapshot = interrupted["snapshot"]
+    assert resume_start["num_timesteps"] == _step_of(interrupted["newest"])
+    assert resume_start["reset_num_timesteps"] is False  # SB3 would restart the step count (and the TB steps)
+    _assert_same_tensors(resume_start["policy"], _policy_state(snapshot / "model.zip"))
     saved = _optimizer_state(snapshot / "model.zip")
     assert saved["state"], "the checkpoint's Adam state is empty"
-    loaded = PPO.load(snapshot / "model.zip", device="cpu").policy.optimizer.state_dict()
-    assert saved["state"].keys() == loaded["state"].keys()
-    for key, entry in saved["state"].items():
-        assert entry.keys() == loaded["state"][key].keys()
-        for name, value in entry.items():
-            np.testing.assert_array_equal(th.as_tensor(value).numpy(), th.as_tensor(loaded["state"][key][name]).numpy())
-    assert saved["param_groups"][0]["lr"] == loaded["param_groups"][0]["lr"]
+    _assert_same_tensors(resume_start["optimizer"]["state"], saved["state"])
+    assert resume_start["optimizer"]["param_groups"] == saved["param_groups"]  # lr, betas, Adam's step count
+    with (snapshot / "vecnormalize.pkl").open("rb") as fh:
+        vecnorm = pickle.load(fh).__dict__
+    ret = resume_start["ret_rms"]
+    assert resume_start["training"] is True  # statistics keep updating after the resume
+    assert (ret.count, ret.mean.tolist(), ret.var.tolist()) == (
+        vecnorm["ret_rms"].count, vecnorm["ret_rms"].mean.tolist(), vecnorm["ret_rms"].var.tolist()
+    )  # fmt: skip
+    assert ret.count == pytest.approx(resume_start["num_timesteps"], abs=1e-3)  # not fresh statistics
+    assert (resume_start["obs_rms"] is None) == (vecnorm.get("obs_rms") is None)
+    with (snapshot / "env_state.pkl").open("rb") as fh:
+        env_state = pickle.load(fh)
+    assert env_state is not None, "the checkpoint carries no sampler state"
+    assert _sim_states(resume_start["env_state"]) == _sim_states(env_state)
+    assert resume_start["env_state"]["excluded_scenarios"] == env_state["excluded_scenarios"]
 
 
-def test_sampler_state_is_checkpointed(interrupted: dict) -> None:
-    from mrmel_sb3.ecodriving.vec_env import EcoDrivingVecEnv
+def test_resume_continues_the_uninterrupted_scenario_sequence(interrupted: dict, resume_start: dict) -> None:
+    """Against an uninterrupted env built and seeded as the first run's: same sampler, next scenarios."""
+    from mrmel_sb3.experiments import factory
 
-    if not hasattr(EcoDrivingVecEnv, "get_state"):
-        pytest.skip("EcoDrivingVecEnv.get_state/set_state do not exist yet: env_state.pkl holds None")
+    cfg = resume_start["cfg"]
     with (interrupted["snapshot"] / "env_state.pkl").open("rb") as fh:
-        state = pickle.load(fh)
-    assert state is not None
+        at_checkpoint = pickle.load(fh)
+    episodes = [s["episode"] for s in at_checkpoint["sims"]]
+    train_set, _, _ = factory.scenario_sets(cfg.env)
+    raw = factory.make_env(cfg, factory.with_penetrations(train_set, cfg.env.penetration), seed=cfg.train.seed)
+    try:
+        env = factory.wrap_env(cfg, raw)
+        factory.make_model(cfg, env, None, seed=cfg.train.seed)  # seeds the env as the first run's model did
+        env.reset()
+        slots = raw.slots_per_sim
+        zeros = np.zeros((raw.num_envs, 1), dtype=np.float32)
+        state_at: dict[int, dict] = {}
+        started_next: dict[int, tuple[str, int]] = {}
+        for _ in range(20 * int(cfg.env.horizon / 0.5)):  # a limit: ~20 sim episodes of 0.5 s steps
+            now = raw.get_attr("_episode")[::slots]
+            sims = raw.get_state()["sims"]
+            names = list(zip(raw.get_attr("scenario_name"), raw.get_attr("episode_seed")))[::slots]
+            for k in range(raw.n_sims):
+                if now[k] == episodes[k] and k not in state_at:
+                    state_at[k] = _sim_states({"sims": [sims[k]]}, SEQUENCE_KEYS)[0]
+                if now[k] == episodes[k] + 1 and k not in started_next:
+                    started_next[k] = names[k]
+            if len(started_next) == raw.n_sims:
+                break
+            raw.step(zeros)
+    finally:
+        raw.close()
+    assert len(started_next) == raw.n_sims, f"no sim episode after {episodes} in the uninterrupted env"
+    # The checkpoint holds the sampler an uninterrupted run has after as many episodes ...
+    assert [state_at[k] for k in range(raw.n_sims)] == _sim_states(at_checkpoint, SEQUENCE_KEYS)
+    # ... and the resumed run starts, in every simulation, what the uninterrupted run starts next.
+    assert resume_start["episode"] == [e + 1 for e in episodes]
+    assert resume_start["started"] == [started_next[k] for k in range(raw.n_sims)]

@@ -18,6 +18,9 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from mrmel_sb3 import ConstantExpert, MRMELActionSpace, MRMELPolicy, MRMELVecEnv, ZeroExpert
 
+#: seconds a child process may take: a limit for a hung process on a loaded 2-core machine, not a speed check
+SUBPROCESS_TIMEOUT = 600
+
 LOAD_SCRIPT = textwrap.dedent(
     """
     import json, sys
@@ -99,7 +102,10 @@ def test_fresh_process_gives_identical_deterministic_actions(tmp_path: Path) -> 
         np.save(tmp_path / f"{kind}_actions.npy", actions)
         model.save(tmp_path / f"{kind}_model.zip")
     result = subprocess.run(
-        [sys.executable, "-c", LOAD_SCRIPT, str(tmp_path), *kinds], capture_output=True, text=True, timeout=120
+        [sys.executable, "-c", LOAD_SCRIPT, str(tmp_path), *kinds],
+        capture_output=True,
+        text=True,
+        timeout=SUBPROCESS_TIMEOUT,
     )
     assert result.returncode == 0, result.stderr
     info = json.loads(result.stdout.strip().splitlines()[-1])

@@ -34,6 +34,9 @@ from mrmel_sb3.ecodriving.context import (
 )
 from mrmel_sb3.ecodriving.sumo_home import ensure_sumo_home, sumo_binary
 
+#: seconds a child process may take: a limit for a hung process on a loaded 2-core machine, not a speed check
+SUBPROCESS_TIMEOUT = 600
+
 
 def run_sumo(built: BuiltScenario, tmp_path: Path, end: float = 200.0, extra: list[str] | None = None) -> list[dict]:
     """Run the ``sumo`` binary on a built scenario; return the tripinfos of arrived vehicles."""
@@ -49,7 +52,7 @@ def run_sumo(built: BuiltScenario, tmp_path: Path, end: float = 200.0, extra: li
         "--tripinfo-output", str(tripinfo),
         *(extra or []),
     ]  # fmt: skip
-    result = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT)
     assert result.returncode == 0, result.stderr
     assert "Error" not in result.stderr, result.stderr
     return [dict(t.attrib) for t in ET.parse(tripinfo).getroot().iter("tripinfo")]
@@ -139,7 +142,9 @@ def test_signal_phases_match_sumo(tmp_path, scenario_cache, tiny_context_factory
         print(json.dumps(out))
         """
     )
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT, check=True
+    )
     import json
 
     for t, phase, left in json.loads(result.stdout.strip().splitlines()[-1]):
@@ -315,7 +320,7 @@ def test_emission_classes_accepted_by_sumo(tmp_path, scenario_cache, tiny_contex
         [sumo_binary("sumo"), "-n", str(built.net_file), "-r", str(route_file), "--end", "2", "--no-step-log", "true"],
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=SUBPROCESS_TIMEOUT,
     )
     assert result.returncode == 0 and "Error" not in result.stderr, result.stderr
 

@@ -16,6 +16,9 @@ from mrmel_sb3.ecodriving.intersectionzoo import (
 )
 from mrmel_sb3.ecodriving.scenarios import ScenarioSet
 
+#: seconds a child process may take: a limit for a hung process on a loaded 2-core machine, not a speed check
+SUBPROCESS_TIMEOUT = 600
+
 CITY = Path(__file__).resolve().parents[1] / "fixtures" / "intersectionzoo" / "testville"
 
 
@@ -117,7 +120,7 @@ def test_built_routes_drive_on_the_dataset_net(testville, tmp_path):
         result = subprocess.run(
             [sumo_binary("sumo"), *built.sumo_args(), "--end", "200", "--step-length", "0.5", "--no-step-log", "true",
              "--no-warnings", "true", "--time-to-teleport", "-1", "--tripinfo-output", str(tripinfo)],
-            capture_output=True, text=True, timeout=60,
+            capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT,
         )  # fmt: skip
         assert result.returncode == 0, result.stderr
         trips = list(ET.parse(tripinfo).getroot().iter("tripinfo"))
