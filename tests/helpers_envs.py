@@ -216,3 +216,45 @@ def make_point_mass(dim: int = 1, seed: int = 0, **kwargs: Any) -> PointMassEnv:
     env = PointMassEnv(dim=dim, **kwargs)
     env.reset(seed=seed)
     return env
+
+
+class HandoverSlotEnv(gym.Env):
+    """One vehicle slot whose vehicles come and go: vehicle ``k`` drives ``length`` steps, then leaves (the
+    episode ends, terminated or truncated) and vehicle ``k + 1`` takes the slot at the reset.
+
+    Observation ``[vehicle, t, active = 1]`` (``t``: steps the vehicle has driven); the reward of a step
+    is :meth:`reward_of` the observation it was taken from, so a test can recompute it from a rollout.
+
+    :param length: steps each vehicle drives
+    :param truncate: the vehicle leaving is a truncation (``TimeLimit.truncated``) instead of a termination
+    """
+
+    def __init__(self, length: int = 3, truncate: bool = False) -> None:
+        super().__init__()
+        self.observation_space = spaces.Box(-100.0, 100.0, shape=(3,), dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.length = length
+        self.truncate = truncate
+        self.vehicle = -1
+        self.t = 0
+
+    @staticmethod
+    def reward_of(obs: np.ndarray) -> np.ndarray:
+        """Reward of the step taken from observation(s) ``obs``: ``1 + vehicle + 0.1·t``."""
+        obs = np.asarray(obs, dtype=np.float64)
+        return 1.0 + obs[..., 0] + 0.1 * obs[..., 1]
+
+    def _obs(self) -> np.ndarray:
+        return np.array([self.vehicle, self.t, 1.0], dtype=np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        self.vehicle += 1
+        self.t = 0
+        return self._obs(), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        reward = float(self.reward_of(self._obs()))
+        self.t += 1
+        leaves = self.t >= self.length
+        return self._obs(), reward, leaves and not self.truncate, leaves and self.truncate, {}

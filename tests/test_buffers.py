@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
-from helpers_envs import ActiveFlagEnv
+from helpers_envs import ActiveFlagEnv, HandoverSlotEnv
 from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.vec_env import DummyVecEnv
 
@@ -173,3 +173,63 @@ def test_rollout_without_active_samples_does_not_crash() -> None:
     with pytest.raises(ValueError, match="no active sample in this rollout") as err:
         model.learn(16)
     assert "\n" not in str(err.value)
+
+
+# GAE across a slot handover -------------------------------------------------------------------------
+def test_gae_does_not_bootstrap_across_a_slot_handover() -> None:
+    """Vehicle A holds the slot for steps 0-2 and leaves (done); vehicle B takes the slot at step 3.
+
+    A's last advantage must be ``r − V(s)``: nothing of B's value leaks into A's return. Expected values
+    worked out by hand with GAE (γ = 0.9, λ = 0.8): δ_t = r_t + γ·V_{t+1}·(1 − start_{t+1}) − V_t and
+    A_t = δ_t + γλ·(1 − start_{t+1})·A_{t+1}, with V_5 = 3 (B is still driving at the end).
+    """
+    rewards = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    values = np.array([0.5, 0.25, 2.0, 10.0, -1.0])
+    starts = np.array([1.0, 0.0, 0.0, 1.0, 0.0])  # A starts at 0, B at 3 (A was done at step 2)
+    # A4 = 5 + 0.9·3 − (−1) = 8.7
+    # A3 = 4 + 0.9·(−1) − 10 + 0.72·8.7 = −0.636
+    # A2 = 3 − 2 = 1 (A leaves: not 3 + 0.9·10 − 2 + 0.72·A3)
+    # A1 = 2 + 0.9·2 − 0.25 + 0.72·1 = 4.27
+    # A0 = 1 + 0.9·0.25 − 0.5 + 0.72·4.27 = 3.7994
+    expected = np.array([3.7994, 4.27, 1.0, -0.636, 8.7])
+    buffer = ActiveAgentRolloutBuffer(5, OBS_SPACE, ACTION_SPACE, device="cpu", gamma=0.9, gae_lambda=0.8, n_envs=1)
+    for t in range(5):
+        obs = np.array([[t, 0.0, 1.0]], dtype=np.float32)  # sample id, -, active
+        action = ACTION_SPACE.sample()[None]
+        buffer.add(obs, action, rewards[t : t + 1], starts[t : t + 1], th.tensor([values[t]]), th.zeros(1))
+    buffer.compute_returns_and_advantage(last_values=th.tensor([3.0]), dones=np.zeros(1))
+    np.testing.assert_allclose(buffer.advantages[:, 0], expected, rtol=1e-5)
+    np.testing.assert_allclose(buffer.returns[:, 0], expected + values, rtol=1e-5)
+    # What the active-agent sampling yields for A's last sample is that same r − V(s).
+    batches = list(buffer.get(None))
+    ids = batches[0].observations[:, 0].long().numpy()
+    np.testing.assert_allclose(batches[0].advantages.numpy(), expected[ids], rtol=1e-5)
+
+
+@pytest.mark.parametrize("truncate", [False, True], ids=["terminated", "truncated"])
+def test_ppo_rollout_keeps_vehicles_apart_at_a_handover(truncate: bool) -> None:
+    """A real PPO rollout through MRMELVecEnv: the leaving vehicle's last advantage is ``r − V(s)``
+    (terminated) or ``r + γ·V(its own terminal observation) − V(s)`` (truncated), never from the next vehicle."""
+    gamma = 0.9
+    venv = DummyVecEnv([lambda: HandoverSlotEnv(length=3, truncate=truncate) for _ in range(2)])
+    env = MRMELVecEnv(venv, [ConstantExpert(0.5, name="half"), ZeroExpert()])
+    model = PPO(
+        MRMELPolicy, env, n_steps=8, batch_size=8, n_epochs=1, gamma=gamma, gae_lambda=0.95, seed=0, device="cpu",
+        policy_kwargs={"net_arch": [8]}, rollout_buffer_class=ActiveAgentRolloutBuffer,
+    )  # fmt: skip
+    buffer = model.rollout_buffer
+    _, callback = model._setup_learn(16, callback=None)
+    model.collect_rollouts(model.env, callback, buffer, model.n_steps)
+    obs, values = buffer.observations, buffer.values  # (n_steps, n_envs, 3), (n_steps, n_envs)
+    leaving = np.argwhere(obs[:, :, 1] == 2)  # the last step of a vehicle (t = length − 1)
+    assert len(leaving) >= 4
+    for step, slot in leaving:
+        if step + 1 < buffer.buffer_size:  # the next vehicle took the slot: its first sample starts an episode
+            assert buffer.episode_starts[step + 1, slot] == 1.0
+            assert obs[step + 1, slot, 0] == obs[step, slot, 0] + 1 and obs[step + 1, slot, 1] == 0
+        reward = HandoverSlotEnv.reward_of(obs[step, slot])
+        if truncate:
+            terminal = th.tensor([[obs[step, slot, 0], 3.0, 1.0]])  # the leaving vehicle's own last observation
+            with th.no_grad():
+                reward += gamma * float(model.policy.predict_values(terminal)[0, 0])
+        assert buffer.advantages[step, slot] == pytest.approx(reward - values[step, slot], rel=1e-5, abs=1e-5)
