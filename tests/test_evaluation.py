@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 
@@ -58,3 +59,47 @@ def test_bad_backend_and_workers(tasks: list[EvalTask]) -> None:
         run_tasks(tasks[:1], workers=0)
     with pytest.raises(ValueError, match="controller='pid' is invalid"):
         EvalTask("m", "c", 0, {}, 0.3, 0, 90.0, 25.0, "pid")
+
+
+@pytest.mark.parametrize("gating", ["hard", "soft"])
+def test_evaluated_model_drives_as_in_training(gating: str, tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Evaluation equals training: for the same saved model and the same raw observations, the controller
+    that evaluation builds (``make_controller``: ``PPO.load`` + ``make_mixer``) applies exactly the actions
+    the training env stack (``factory.wrap_env``) applies (deterministic policy, hard and soft gating)."""
+    import numpy as np
+    import torch as th
+
+    from mrmel_sb3 import find_mrmel_wrapper
+    from mrmel_sb3.experiments import factory
+    from mrmel_sb3.experiments.config import load_config
+    from mrmel_sb3.experiments.evaluation import make_controller
+
+    monkeypatch.setenv("MRMEL_SB3_CACHE", str(tmp_path / "cache"))
+    config = Path(__file__).resolve().parents[1] / "configs" / "mrmel.yaml"
+    cfg = load_config(config, [f"gating={gating}", "env.n_sims=1", "env.slots_per_sim=6", "env.horizon=60",
+                               "policy.net_arch=[16]", "env.penetration=[1.0]", "ppo.batch_size=64"])  # fmt: skip
+    scenarios = ScenarioSet.from_profile("salt-lake-city", 1, seed=3, length_scale=0.3)
+    raw = factory.make_env(cfg, factory.with_penetrations(scenarios, [1.0]), seed=0)
+    try:
+        env = factory.wrap_env(cfg, raw)
+        model = factory.make_model(cfg, env, None, seed=0)
+        with th.no_grad():  # a head whose most likely expert and residual vary with the observation
+            model.policy.action_net.weight.normal_(0.0, 0.3, generator=th.Generator().manual_seed(0))
+        model.save(tmp_path / "model.zip")
+        task = EvalTask("m", "slc", 0, scenarios[0].to_dict(), 1.0, 0, 60.0, 25.0, "model",
+                        str(tmp_path / "model.zip"), tuple(cfg.experts), cfg.gating)  # fmt: skip
+        controller = make_controller(task)
+        mixed = find_mrmel_wrapper(env)
+        obs = env.reset()
+        active = raw.layout.index("active")
+        compared = 0
+        for _ in range(40):
+            raw_obs = mixed.raw_observation.copy()
+            actions, _ = model.predict(obs, deterministic=True)
+            obs, _, _, _ = env.step(actions)
+            np.testing.assert_array_equal(controller(raw_obs), mixed.last_applied_action)
+            np.testing.assert_array_equal(controller.last.expert, mixed.last_expert)
+            compared += int((raw_obs[:, active] > 0.5).sum())
+        assert compared > 0  # AVs were driven, not only empty slots
+    finally:
+        raw.close()

@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import torch as th
 from helpers_envs import PointMassEnv, RecordingExpert, make_point_mass
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor, VecNormalize
@@ -314,3 +315,45 @@ def test_expert_reset_hook_and_step_before_reset(point_vec_1d: DummyVecEnv) -> N
 def test_find_mrmel_wrapper_none_for_plain_env() -> None:
     assert find_mrmel_wrapper(DummyVecEnv([lambda: PointMassEnv()])) is None
     assert find_mrmel_wrapper(None) is None
+
+
+# Evaluation equals training: MRMELController vs MRMELVecEnv -----------------------------------------
+@pytest.mark.parametrize("normalize", [False, True], ids=["raw", "vecnormalize"])
+@pytest.mark.parametrize("gating", ["hard", "soft"])
+def test_controller_applies_what_the_vec_env_applies(gating: str, normalize: bool) -> None:
+    """The same model on the same raw observations: ``MRMELController`` (behind every evaluation number)
+    sends the task exactly the actions ``MRMELVecEnv`` sends it in training (deterministic policy)."""
+    from mrmel_sb3 import ExpertMixer, MRMELController
+
+    def experts() -> list[Any]:
+        return [RecordingExpert("p_ctrl", dim=2), ConstantExpert([0.5, -1.5], name="const"), ZeroExpert(2)]
+
+    inner = DummyVecEnv([lambda: PointMassEnv(dim=2, action_low=[-1.0, -2.0], action_high=[1.0, 3.0])] * 4)
+    inner.seed(3)
+    mixed = MRMELVecEnv(inner, experts(), gating=gating, residual_bounds=0.8)
+    env = VecNormalize(mixed, norm_obs_keys=["observation"] if gating == "soft" else None) if normalize else mixed
+    model = PPO(MRMELPolicy, env, n_steps=8, batch_size=16, n_epochs=1, seed=0, device="cpu",
+                policy_kwargs={"net_arch": [16]})  # fmt: skip
+    model.learn(32)  # VecNormalize statistics that are not the identity
+    with th.no_grad():  # a head whose most likely expert and residual vary with the observation
+        model.policy.action_net.weight.normal_(0.0, 0.3, generator=th.Generator().manual_seed(0))
+    mixer = ExpertMixer(experts(), inner.action_space, inner.observation_space, residual_bounds=0.8, gating=gating)
+    controller = MRMELController(model, mixer, deterministic=True, vec_normalize=env if normalize else None)
+    if normalize:
+        env.training = False  # frozen statistics: the controller normalises with the same ones
+    obs = env.reset()
+    chosen, mixtures = set(), 0
+    for _ in range(12):
+        raw = mixed.raw_observation.copy()
+        actions, _ = model.predict(obs, deterministic=True)
+        obs, _, _, infos = env.step(actions)
+        expected = applied_actions(infos)  # what the inner env received in training
+        np.testing.assert_array_equal(mixed.last_applied_action, expected)
+        np.testing.assert_array_equal(controller(raw), expected)
+        np.testing.assert_array_equal(controller.last.expert, mixed.last_expert)
+        chosen |= set(mixed.last_expert.tolist())
+        mixtures += int(((controller.last.weights > 0.05) & (controller.last.weights < 0.95)).any())
+    if gating == "hard":
+        assert len(chosen) >= 2, chosen  # not a trivial policy that always picks one expert
+    else:
+        assert mixtures > 0  # the gate blends experts (not a one-hot in disguise)
