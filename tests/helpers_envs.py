@@ -258,3 +258,27 @@ class HandoverSlotEnv(gym.Env):
         self.t += 1
         leaves = self.t >= self.length
         return self._obs(), reward, leaves and not self.truncate, leaves and self.truncate, {}
+
+
+class TargetBanditEnv(gym.Env):
+    """One-step episodes with a constant observation: the reward is ``−|a − target|`` for the applied
+    action ``a``. Over experts ``ConstantExpert(target)`` and ``ConstantExpert(−target)`` (residuals within
+    ±1 cannot close the gap), the first is clearly the better one.
+
+    :param target: the best action, in (0, 1]
+    """
+
+    observation_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+    action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+
+    def __init__(self, target: float = 0.8) -> None:
+        super().__init__()
+        self.target = target
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        return np.array([1.0, -1.0], dtype=np.float32), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        reward = -abs(float(np.asarray(action).reshape(-1)[0]) - self.target)
+        return np.array([1.0, -1.0], dtype=np.float32), reward, True, False, {}

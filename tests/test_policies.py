@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch as th
-from helpers_envs import EnvIndexAvailableExpert, PointMassEnv, RecordingExpert
+from helpers_envs import EnvIndexAvailableExpert, PointMassEnv, RecordingExpert, TargetBanditEnv
 from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.vec_env import DummyVecEnv
@@ -296,3 +296,28 @@ def test_expert_mask_key_must_exist(mrmel_1d: MRMELVecEnv) -> None:
     with pytest.raises(ValueError, match="expert_mask_key='mask' is not a key") as err:
         PPO(MRMELPolicy, mrmel_1d, device="cpu", policy_kwargs={"expert_mask_key": "mask"})
     assert "\n" not in str(err.value)
+
+
+# The direction of the hybrid update ----------------------------------------------------------------
+@pytest.mark.parametrize("gating", ["hard", "soft"])
+def test_ppo_raises_the_better_experts_probability(gating: str) -> None:
+    """A two-expert bandit: the applied action of expert ``good`` (0.8) earns about 0, that of ``bad``
+    (−0.8) about −1.6 whatever the residual (±1). A few PPO updates must move the choice (hard) or the gate
+    weight (soft) towards ``good``, from an even start."""
+    venv = DummyVecEnv([TargetBanditEnv] * 8)
+    env = MRMELVecEnv(venv, [ConstantExpert(-0.8, name="bad"), ConstantExpert(0.8, name="good")], gating=gating)
+    model = PPO(
+        MRMELPolicy, env, n_steps=16, batch_size=64, n_epochs=4, learning_rate=3e-3, ent_coef=0.0, seed=0,
+        device="cpu", policy_kwargs={"net_arch": [16]},
+    )  # fmt: skip
+    obs_tensor = model.policy.obs_to_tensor(env.reset())[0]
+
+    def p_good() -> float:
+        return float(model.policy.expert_probabilities(obs_tensor)[:, 1].mean())
+
+    before = p_good()
+    assert before == pytest.approx(0.5, abs=0.05)  # the head starts near uniform (gain 0.01)
+    model.learn(4 * 16 * 8)  # four PPO updates
+    after = p_good()
+    assert after > before + 0.1, (before, after)
+    assert after > 0.6
