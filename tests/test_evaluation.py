@@ -52,6 +52,28 @@ def test_ray_backend_is_bit_identical_to_local(
     assert remote == local
 
 
+def test_ray_tasks_pin_torch_threads_like_local_workers() -> None:
+    """A Ray task runs single-threaded torch like a local pool worker, also where the cluster's environment
+    sets OMP_NUM_THREADS (here 2, on which torch would use 2 threads unpinned)."""
+    ray = pytest.importorskip("ray")
+    from tqdm.auto import tqdm
+
+    from mrmel_sb3.experiments.evaluation import _run_ray
+
+    if ray.is_initialized():  # pragma: no cover - another test left Ray running
+        ray.shutdown()
+    ray.init(include_dashboard=False, num_cpus=2, log_to_driver=False, _node_ip_address="127.0.0.1",
+             runtime_env={"env_vars": {"OMP_NUM_THREADS": "2"}})  # fmt: skip
+    try:
+        unpinned = ray.get(ray.remote(num_cpus=1)(lambda: __import__("torch").get_num_threads()).remote())
+        assert unpinned == 2  # the premise: without pinning a task would use the environment's 2 threads
+        with tqdm(disable=True) as bar:
+            threads = _run_ray([0, 1, 2], None, bar, fn=lambda _task: __import__("torch").get_num_threads())
+        assert threads == [1, 1, 1]
+    finally:
+        ray.shutdown()
+
+
 def test_bad_backend_and_workers(tasks: list[EvalTask]) -> None:
     with pytest.raises(ValueError, match="backend='spark' is invalid"):
         run_tasks(tasks[:1], backend="spark")

@@ -130,6 +130,12 @@ def _init_worker() -> None:
     torch.set_num_threads(1)
 
 
+def _pinned(fn: Callable[[Any], Any], task: Any) -> Any:
+    """``fn(task)`` with torch pinned to one thread, as in a local worker (what a Ray task runs)."""
+    _init_worker()
+    return fn(task)
+
+
 def run_tasks(
     tasks: Sequence[EvalTask],
     backend: str = "local",
@@ -166,7 +172,9 @@ def run_tasks(
         bar.close()
 
 
-def _run_ray(tasks: Sequence[EvalTask], address: str | None, bar: Any) -> list[dict[str, Any]]:
+def _run_ray(
+    tasks: Sequence[Any], address: str | None, bar: Any, fn: Callable[[Any], Any] = run_task
+) -> list[dict[str, Any]]:
     # No usage reporting to the outside world from a research cluster (and none is reachable here).
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     try:
@@ -182,8 +190,10 @@ def _run_ray(tasks: Sequence[EvalTask], address: str | None, bar: Any) -> list[d
             ray.init(address=address, log_to_driver=False)
         started = True
     try:
-        remote = ray.remote(num_cpus=1)(run_task)
-        pending = {remote.remote(t): i for i, t in enumerate(tasks)}
+        # A Ray worker is not a local pool worker: pin its torch threads in the task itself (Ray's own
+        # OMP_NUM_THREADS default does not apply where the cluster's environment sets that variable).
+        remote = ray.remote(num_cpus=1)(_pinned)
+        pending = {remote.remote(fn, t): i for i, t in enumerate(tasks)}
         rows: list[dict[str, Any] | None] = [None] * len(tasks)
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
