@@ -14,6 +14,7 @@ Every row lists the fragments the message must contain: the bad value (or file) 
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -276,6 +277,10 @@ TABLE: list[Any] = [
         id="config-out-of-range",
     ),
     pytest.param(
+        Row("cli", _train("--set", "ppo.learning_rate=-1"), ("ppo.learning_rate=-1.0 is invalid", "must be > 0")),
+        id="config-out-of-range-negative",
+    ),
+    pytest.param(
         Row(
             "cli",
             _train("--set", "env.penetration=[0.3,1.5]"),
@@ -337,6 +342,10 @@ TABLE: list[Any] = [
         Row("cli", _train("--set", "=3"), ("--set '=3' is invalid", "use key.path=value")), id="flag-set-no-key"
     ),
     pytest.param(
+        Row("cli", _train("--set", "ppo..n_steps=1"), ("--set 'ppo..n_steps=1' is invalid", "use key.path=value")),
+        id="flag-set-empty-key-part",
+    ),
+    pytest.param(
         Row("cli", _train("--set", "ppo.n_steps.x=1"), ("ppo.n_steps.x=1", "n_steps is not a section")),
         id="flag-set-not-a-section",
     ),
@@ -345,8 +354,16 @@ TABLE: list[Any] = [
         id="flag-penetration",
     ),
     pytest.param(
+        Row("cli", _evaluate_idm("--penetration", "-0.1"), ("--penetration=-0.1 is invalid", "must be in [0, 1]")),
+        id="flag-penetration-negative",
+    ),
+    pytest.param(
         Row("cli", _evaluate_idm("--n-scenarios", "0"), ("--n-scenarios=0 is invalid", "must be >= 1")),
         id="flag-n-scenarios",
+    ),
+    pytest.param(
+        Row("cli", _evaluate_idm("--n-scenarios", "-1"), ("--n-scenarios=-1 is invalid", "must be >= 1")),
+        id="flag-n-scenarios-negative",
     ),
     pytest.param(
         Row("cli", _evaluate_idm("--workers", "0"), ("workers=0 is invalid", "must be >= 1")), id="flag-workers"
@@ -390,7 +407,7 @@ TABLE: list[Any] = [
         Row(
             "cli",
             lambda tmp, a: ["train", str(CONFIG), "--out", str(tmp / "empty"), "--resume"],
-            ("--resume", "empty", "has no config.yaml"),
+            ("--resume", "empty", "has no config.yaml", "nothing to resume"),
         ),
         id="resume-without-run",
     ),
@@ -570,7 +587,7 @@ def _check_line(line: str, must: tuple[str, ...]) -> None:
 def test_bad_input(row: Row, tmp_path: Path, assets: Assets, capfd: pytest.CaptureFixture[str]) -> None:
     made = row.make(tmp_path, assets)
     if row.kind == "api":
-        with pytest.raises(ValueError) as err:
+        with pytest.raises(ValueError, match=re.escape(row.must[0])) as err:
             made()
         message = str(err.value)
         assert "\n" not in message, message
@@ -592,14 +609,15 @@ def test_bad_input(row: Row, tmp_path: Path, assets: Assets, capfd: pytest.Captu
     assert len(lines) == 1, err
     assert lines[0].startswith("mrmel-sb3: error: "), err
     _check_line(lines[0], row.must)
-    assert not (tmp_path / "x.csv").exists()
+    for output in ("x.csv", "run", "empty"):  # nothing written: no CSV, no run folder (train, --resume)
+        assert not (tmp_path / output).exists(), output
 
 
 @pytest.mark.parametrize(("value", "shown"), [(np.nan, "nan"), (np.inf, "inf"), (-np.inf, "-inf")])
 def test_non_finite_actions_to_the_eco_driving_env(eco_env: Any, value: float, shown: str) -> None:
     actions = np.zeros((eco_env.num_envs, 1), np.float32)
     actions[1, 0] = value
-    with pytest.raises(ValueError) as err:
+    with pytest.raises(ValueError, match=re.escape("env 1 (sim 0, slot 1)")) as err:
         eco_env.step(actions)
     message = str(err.value)
     assert "\n" not in message

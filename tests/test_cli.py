@@ -1,5 +1,7 @@
-"""The ``mrmel-sb3`` command line end to end on a tiny budget: train (and resume), evaluate, compare, plot,
-and its one-line errors on bad input.
+"""The ``mrmel-sb3`` command line end to end on a tiny budget: train (and resume), evaluate, compare, plot.
+
+The one-line errors on bad input are rows of ``tests/test_bad_input_table.py``; only the one that needs a
+trained run (an existing run folder without ``--resume``) is here.
 
 One tiny MRMEL run is trained once for the module (:func:`run`) and reused. Budget: one simulation of
 4 slots, rollouts of ``N_STEPS × SLOTS = 128`` steps, 100 s episodes, 2 held-out scenarios.
@@ -157,12 +159,6 @@ def test_resume_extends_the_run_and_continues_its_log(
     assert steps == list(range(ROLLOUT, expected + 1, ROLLOUT))
 
 
-def test_resume_without_a_run_is_an_error(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    line = one_line_error(capsys, "train", CONFIG, "--out", tmp_path / "nothing", *sets(TINY), "--resume")
-    assert "nothing to resume" in line
-    assert not (tmp_path / "nothing" / "checkpoints").exists()
-
-
 def test_existing_run_without_resume_is_an_error(capsys: pytest.CaptureFixture[str], run: Path) -> None:
     before = (run / "config.yaml").read_text()
     line = one_line_error(capsys, "train", CONFIG, "--out", run, *sets(TINY))
@@ -247,52 +243,3 @@ def test_console_script_exit_status(tmp_path: Path) -> None:
                           capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT)  # fmt: skip
     assert done.returncode == 2
     assert done.stderr.startswith("mrmel-sb3: error: --n-scenarios=-1 is invalid")
-
-
-# bad input -----------------------------------------------------------------------------------------
-def test_unknown_key_in_set_names_its_path(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    line = one_line_error(capsys, "train", CONFIG, "--out", tmp_path / "r", "--set", "env.reward.w_bogus=1")
-    assert "env.reward.w_bogus is an unknown key" in line
-    assert not (tmp_path / "r").exists()
-
-
-def test_unknown_key_in_config_file_names_its_path(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    config = tmp_path / "bad.yaml"
-    config.write_text(CONFIG.read_text().replace("  n_sims: 2", "  n_simz: 2"))
-    line = one_line_error(capsys, "train", config, "--out", tmp_path / "r")
-    assert "env.n_simz is an unknown key" in line
-
-
-def test_bad_value_names_its_path(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    line = one_line_error(capsys, "train", CONFIG, "--out", tmp_path / "r", "--set", "ppo.learning_rate=-1")
-    assert "ppo.learning_rate=-1.0 is invalid" in line
-
-
-def test_nonexistent_config(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    line = one_line_error(capsys, "train", tmp_path / "missing.yaml", "--out", tmp_path / "r")
-    assert "missing.yaml" in line and "does not exist" in line
-
-
-@pytest.mark.parametrize("item", ["novalue", "=1", "ppo..n_steps=1"])
-def test_bad_set_syntax(capsys: pytest.CaptureFixture[str], tmp_path: Path, item: str) -> None:
-    line = one_line_error(capsys, "train", CONFIG, "--out", tmp_path / "r", "--set", item)
-    assert f"--set {item!r} is invalid" in line
-
-
-@pytest.mark.parametrize(("args", "match"), [
-    (["--n-scenarios", "-1"], "--n-scenarios=-1 is invalid"),
-    (["--n-scenarios", "0"], "--n-scenarios=0 is invalid"),
-    (["--penetration", "1.5"], "--penetration=1.5 is invalid"),
-    (["--penetration", "-0.1"], "--penetration=-0.1 is invalid"),
-])  # fmt: skip
-def test_bad_evaluate_arguments(
-    capsys: pytest.CaptureFixture[str], tmp_path: Path, args: list[str], match: str
-) -> None:
-    line = one_line_error(capsys, "evaluate", "idm", *args, "--out", tmp_path / "x.csv")
-    assert match in line
-    assert not (tmp_path / "x.csv").exists()
-
-
-def test_evaluate_unknown_target(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    line = one_line_error(capsys, "evaluate", tmp_path / "no-run", "--out", tmp_path / "x.csv")
-    assert "neither a run folder" in line

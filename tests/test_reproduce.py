@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from mrmel_sb3.cli import main
+from mrmel_sb3.experiments.compare import compare, read_rows, table
 
 pytest.importorskip("libsumo")
 
@@ -33,9 +34,26 @@ def test_reproduce_writes_table_figures_and_resumes(tmp_path: Path, monkeypatch:
         args += ["--set", item]
     assert main(args) == 0
     results = tmp_path / "results"
-    table = (results / "table.md").read_text()
-    assert "| glosa |" in table and "| mrmel |" in table  # IDM is the baseline, not a row
-    assert table.index("| glosa |") < table.index("| mrmel |")  # the paper's row order
+    table_md = (results / "table.md").read_text()
+    assert "| glosa |" in table_md and "| mrmel |" in table_md  # IDM is the baseline, not a row
+    assert table_md.index("| glosa |") < table_md.index("| mrmel |")  # the paper's row order
+    # The table is what compare() computes from the evaluation CSVs that were written (nothing else).
+    csvs = sorted((results / "eval").glob("*.csv"))
+    assert [p.stem for p in csvs] == ["glosa", "idm", "mrmel"]
+    expected = compare(read_rows(csvs))
+    assert len(expected) == 2 * 2  # (glosa, mrmel) × penetrations (0.3, 1.0)
+    with (results / "table.csv").open(newline="") as fh:
+        written = list(csv.DictReader(fh))
+    assert [(r["method"], r["city"], float(r["penetration"])) for r in written] == list(expected)
+    for row, benefit in zip(written, expected.values()):
+        for column, value in (("emission_benefit_pct", benefit.emission), ("emission_ci95", benefit.emission_ci),
+                              ("throughput_benefit_pct", benefit.throughput),
+                              ("throughput_ci95", benefit.throughput_ci)):  # fmt: skip
+            assert row[column] == f"{value:.4f}", (row, column)
+        assert (int(row["n_scenarios"]), int(row["n_seeds"])) == (benefit.n_scenarios, benefit.n_seeds) == (2, 1)
+    header, body = table(expected)
+    assert table_md.splitlines()[0] == "| " + " | ".join(header) + " |"
+    assert table_md.splitlines()[2:] == ["| " + " | ".join(cells) + " |" for cells in body]
     for name in ("expert_usage_mrmel.png", "benefits_mrmel_100.png", "time_space_mrmel.png", "time_space_idm.png"):
         assert (results / name).stat().st_size > 1000
     with (results / "eval" / "mrmel.csv").open() as fh:
@@ -62,5 +80,9 @@ def test_quickstart_prints_a_benefit_table(tmp_path: Path, monkeypatch: pytest.M
     assert main(["quickstart", "--timesteps", "256", "--out", str(tmp_path / "qs")]) == 0
     out = capsys.readouterr().out
     assert "MRMEL vs all-human driving" in out
-    assert out.count("Emis. ↑") == 2 and out.count("Thr. ↑") == 2  # 30 % and 100 %
-    assert (tmp_path / "qs" / "run" / "model.zip").is_file() and (tmp_path / "qs" / "eval_mrmel.csv").is_file()
+    assert (tmp_path / "qs" / "run" / "model.zip").is_file()
+    # The printed cells are what compare() computes from the evaluation CSVs the quick start wrote.
+    header, body = table(compare(read_rows([tmp_path / "qs" / "eval_idm.csv", tmp_path / "qs" / "eval_mrmel.csv"])))
+    assert len(body) == 1 and body[0][0] == "mrmel" and len(header) == 1 + 2 * 2  # 30 % and 100 %: Emis., Thr.
+    printed = out.split("MRMEL vs all-human driving", 1)[1].splitlines()[1:5]
+    assert printed == [f"  {name:40s} {cell}" for name, cell in zip(header[1:], body[0][1:])]

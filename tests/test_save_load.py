@@ -182,5 +182,5 @@ def test_load_with_mismatched_experts_is_refused(tmp_path: Path) -> None:
     model.save(tmp_path / "model.zip")
     venv = DummyVecEnv([lambda: PointMassEnv(dim=1, max_steps=6) for _ in range(3)])
     reordered = MRMELVecEnv(venv, [ZeroExpert(name="zero"), ConstantExpert(0.7, name="c07"), RecordingExpert("p_ctrl")])
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="Action spaces do not match"):  # same K, other order: not equal
         PPO.load(tmp_path / "model.zip", env=reordered, device="cpu")

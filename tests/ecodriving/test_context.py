@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import textwrap
@@ -51,7 +52,7 @@ def _assert_one_line(error: pytest.ExceptionInfo, *words: str) -> None:
     ],
 )
 def test_approach_validation_names_field(field, value, allowed):
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape(f"{field}=")) as error:
         _approach(**{field: value})
     _assert_one_line(error, f"{field}=", allowed)
 
@@ -71,56 +72,56 @@ def test_approach_validation_names_field(field, value, allowed):
     ],
 )
 def test_context_validation_names_field(tiny_context, field, value):
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape(field)) as error:
         tiny_context.replace(**{field: value})
     _assert_one_line(error, field)
 
 
 def test_context_structure_errors(tiny_context):
     a, b, c, d = tiny_context.approaches
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape("approaches")) as error:
         make_context("two", (a, b))
     _assert_one_line(error, "approaches", "3 or 4")
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape("sorted")) as error:
         replace(tiny_context, approaches=(b, a, c, d))
     _assert_one_line(error, "sorted")
     # a link from a lane the approach does not have
     narrow = replace(a, lanes=1)
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape("from_lane")) as error:
         replace(tiny_context, approaches=(narrow, b, c, d))
     _assert_one_line(error, "from_lane", "approach A has 1 lanes")
 
 
 def test_vehicle_mix_validation(tiny_context):
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape("fuel='gasoline'")) as error:
         VehicleMixEntry("truck", "gasoline", 5, 1.0)
     _assert_one_line(error, "fuel='gasoline'", "diesel")
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape("vehicle_class")) as error:
         VehicleMixEntry("spaceship", "diesel", 5, 1.0)
     _assert_one_line(error, "vehicle_class", "passenger")
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape("age=99")) as error:
         VehicleMixEntry("passenger", "diesel", 99, 1.0)
     _assert_one_line(error, "age=99", "0..40")
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape("vehicle_mix")) as error:
         tiny_context.replace(vehicle_mix=(VehicleMixEntry("passenger", "diesel", 5, 0.5),))
     _assert_one_line(error, "vehicle_mix", "sum to 1")
 
 
 def test_signal_validation():
     link = SignalLink("A", "s", 0, "C", 0)
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape("state=")) as error:
         SignalPhase(10.0, "GxG")
     _assert_one_line(error, "state=")
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape("duration=0.0")) as error:
         SignalPhase(0.0, "G")
     _assert_one_line(error, "duration=0.0")
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape("phases[0].state")) as error:
         SignalPlan((SignalPhase(10.0, "GG"),), (link,))
     _assert_one_line(error, "phases[0].state", "number of links (1)")
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape("offset=10.0")) as error:
         SignalPlan((SignalPhase(10.0, "G"),), (link,), offset=10.0)
     _assert_one_line(error, "offset=10.0")
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape("direction='x'")) as error:
         SignalLink("A", "x", 0, "C", 0)
     _assert_one_line(error, "direction='x'")
 
@@ -128,7 +129,7 @@ def test_signal_validation():
 def test_access_and_destinations(tiny_context):
     assert tiny_context.approach_names == ("A", "B", "C", "D")
     assert tiny_context.approach("B").lanes == 1
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape("'E'")) as error:
         tiny_context.approach("E")
     _assert_one_line(error, "'E'", "A, B, C, D")
     # IntersectionZoo orientation: A north, clockwise; from A, right is D, straight C, left B
@@ -169,12 +170,12 @@ def test_roundtrip_json_and_hash(tiny_context):
     assert again.content_hash() == tiny_context.content_hash()
     assert len(tiny_context.content_hash()) == 16
     assert tiny_context.replace(penetration=0.9).content_hash() != tiny_context.content_hash()
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape("colour")) as error:
         ScenarioContext.from_dict({**data, "colour": "red"})
     _assert_one_line(error, "colour")
     broken = dict(data)
     del broken["signal"]
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape("malformed")) as error:
         ScenarioContext.from_dict(broken)
     _assert_one_line(error, "malformed")
 
@@ -226,19 +227,19 @@ def test_standard_plan_every_layout(n_green, missing):
 
 def test_standard_plan_errors():
     approaches = [_approach(name=n) for n in "ABCD"]
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape("n_green_phases=5")) as error:
         standard_signal_plan(approaches, cycle=60.0, n_green_phases=5)
     _assert_one_line(error, "n_green_phases=5")
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape("cycle=20.0")) as error:
         standard_signal_plan(approaches, cycle=20.0, n_green_phases=4)
     _assert_one_line(error, "cycle=20.0")
 
 
 def test_wrong_types_are_refused(tiny_context):
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape("signal is a dict")) as error:
         tiny_context.replace(signal=tiny_context.to_dict()["signal"])
     _assert_one_line(error, "signal is a dict", "SignalPlan")
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape("approaches[0] is a dict")) as error:
         tiny_context.replace(approaches=[a.__dict__ for a in tiny_context.approaches])
     _assert_one_line(error, "approaches[0] is a dict")
 

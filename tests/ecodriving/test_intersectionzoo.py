@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import xml.etree.ElementTree as ET
@@ -155,7 +156,7 @@ def test_built_routes_drive_on_the_dataset_net(testville, tmp_path):
 def test_malformed_intersection_errors(copy_of, damage, words):
     folder = copy_of("0")
     damage(folder)
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape(words[-1])) as error:
         load_intersectionzoo(folder.parent)
     message = str(error.value)
     assert "\n" not in message

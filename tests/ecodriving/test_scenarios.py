@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -89,7 +90,7 @@ def test_profile_options():
     ],
 )
 def test_profile_errors(kwargs, words):
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape(words[0])) as error:
         ScenarioSet.from_profile(**kwargs)
     assert "\n" not in str(error.value)
     for word in words:
@@ -149,6 +150,6 @@ def test_load_errors(tmp_path, slc):
     data = slc[:2].to_dict()
     data["contexts"][1]["penetration"] = 7.0
     bad.write_text(json.dumps(data))
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(ValueError, match=re.escape("contexts[1]")) as error:
         ScenarioSet.load(bad)
     assert "contexts[1]" in str(error.value) and "penetration" in str(error.value)
