@@ -18,6 +18,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from mrmel_sb3.cli import main
@@ -204,24 +205,85 @@ def test_compare_writes_the_table(evaluations: dict[str, Path], tmp_path: Path) 
     assert md[2].startswith("| glosa |") and md[3].startswith("| mrmel |")
 
 
-def test_plot_usage(run: Path, tmp_path: Path) -> None:
+@pytest.fixture
+def figures(monkeypatch: pytest.MonkeyPatch) -> list:
+    """The matplotlib Figures the plot commands save, in order (each still holds its axes and artists)."""
+    from mrmel_sb3.experiments import plots
+
+    saved: list = []
+    original = plots._save
+
+    def keep(fig, out_file):
+        saved.append(fig)
+        return original(fig, out_file)
+
+    monkeypatch.setattr(plots, "_save", keep)
+    return saved
+
+
+def assert_png(path: Path, height: int, width: int) -> None:
+    """A PNG of the figure's size (figsize × 120 dpi) that is not blank: a good share of non-white pixels."""
+    from matplotlib import image
+
+    pixels = image.imread(path)
+    assert pixels.shape[:2] == (height, width)
+    ink = (pixels[..., :3] < 0.9).any(axis=-1)
+    assert 0.02 < ink.mean() < 0.9, ink.mean()  # axes, labels and data drawn, not a blank or black canvas
+    assert pixels[..., :3].std() > 0.05
+
+
+def test_plot_usage(run: Path, tmp_path: Path, figures: list) -> None:
     out = tmp_path / "usage.png"
     assert cli("plot", "usage", run / "tb", "--out", out) == 0
-    assert out.read_bytes().startswith(b"\x89PNG") and out.stat().st_size > 1000
+    assert_png(out, 4 * 120, 7 * 120)
+    (fig,) = figures
+    ax = fig.axes[0]
+    shares = {line.get_label(): line for line in ax.get_lines()}
+    assert sorted(shares) == sorted(EXPERTS)  # one curve per expert, named after it
+    logged = scalars(run / "tb")
+    for name, line in shares.items():  # in percent, at the logged steps
+        steps, values = zip(*logged[f"mrmel/expert_share/{name}"])
+        np.testing.assert_array_equal(line.get_xdata(), steps)
+        np.testing.assert_allclose(line.get_ydata(), 100 * np.asarray(values))
+    total = sum(np.asarray(line.get_ydata()) for line in shares.values())
+    np.testing.assert_allclose(total, 100.0, rtol=1e-4)  # hard gating: the shares of every rollout sum to 100 %
+    assert ax.get_xlabel() == "environment steps" and "%" in ax.get_ylabel()
 
 
-def test_plot_benefits(evaluations: dict[str, Path], tmp_path: Path) -> None:
+def test_plot_benefits(evaluations: dict[str, Path], tmp_path: Path, figures: list) -> None:
+    from mrmel_sb3.experiments.compare import read_rows
+    from mrmel_sb3.experiments.plots import per_scenario_benefits
+
     out = tmp_path / "benefits.png"
     assert cli("plot", "benefits", evaluations["run"], evaluations["idm"], "--method", "mrmel", "--out", out) == 0
-    assert out.read_bytes().startswith(b"\x89PNG") and out.stat().st_size > 1000
+    assert_png(out, 5 * 120, 6 * 120)
+    (fig,) = figures
+    ax = fig.axes[0]
+    # No latitude/longitude in the generated scenarios: a histogram of the per-scenario benefits.
+    rows = read_rows([evaluations["run"], evaluations["idm"]])
+    expected = per_scenario_benefits([r for r in rows if r["method"] == "idm" or float(r["penetration"]) == 1.0],
+                                     "mrmel")  # fmt: skip
+    heights = [patch.get_height() for patch in ax.patches]
+    assert sum(heights) == len(expected) == 2  # every held-out scenario counted once
+    assert ax.get_xlabel() == "emission benefit (%)"
 
 
 @pytest.mark.parametrize("what", ["run", "idm"])
-def test_plot_time_space(run: Path, tmp_path: Path, what: str) -> None:
+def test_plot_time_space(run: Path, tmp_path: Path, what: str, figures: list) -> None:
     out = tmp_path / "time_space.png"
     target = run if what == "run" else what
     assert cli("plot", "time-space", target, "--config", run / "config.yaml", "--horizon", "60", "--out", out) == 0
-    assert out.read_bytes().startswith(b"\x89PNG") and out.stat().st_size > 1000
+    assert_png(out, 5 * 120, 8 * 120)
+    (fig,) = figures
+    lines = fig.axes[0].get_lines()
+    dashed = [line for line in lines if line.get_linestyle() == "--"]  # AVs
+    solid_black = [line for line in lines if line.get_linestyle() == "-" and line.get_color() == "black"]  # humans
+    signal = [line for line in lines if line.get_linewidth() == 4]  # the signal state at the stop line
+    assert signal and len(dashed) + len(solid_black) + len(signal) == len(lines)
+    if what == "idm":
+        assert not dashed and solid_black  # the baseline: everyone human
+    else:
+        assert dashed  # the trained policy drives AVs (the run's penetration is 1.0)
 
 
 # the console entry ---------------------------------------------------------------------------------

@@ -54,8 +54,12 @@ def test_reproduce_writes_table_figures_and_resumes(tmp_path: Path, monkeypatch:
     header, body = table(expected)
     assert table_md.splitlines()[0] == "| " + " | ".join(header) + " |"
     assert table_md.splitlines()[2:] == ["| " + " | ".join(cells) + " |" for cells in body]
+    from matplotlib import image
+
     for name in ("expert_usage_mrmel.png", "benefits_mrmel_100.png", "time_space_mrmel.png", "time_space_idm.png"):
-        assert (results / name).stat().st_size > 1000
+        pixels = image.imread(results / name)[..., :3]
+        assert min(pixels.shape[:2]) >= 400  # a figure, at 120 dpi
+        assert 0.02 < (pixels < 0.9).any(axis=-1).mean() < 0.9, name  # drawn on: not a blank canvas
     with (results / "eval" / "mrmel.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == 2 * 2 * 1  # scenarios × penetrations (0.3, 1.0) × seeds
