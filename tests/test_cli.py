@@ -1,5 +1,7 @@
-"""The ``mrmel-sb3`` command line end to end on a tiny budget: train (and resume), evaluate, compare, plot,
-and its one-line errors on bad input.
+"""The ``mrmel-sb3`` command line end to end on a tiny budget: train (and resume), evaluate, compare, plot.
+
+The one-line errors on bad input are rows of ``tests/test_bad_input_table.py``; only the one that needs a
+trained run (an existing run folder without ``--resume``) is here.
 
 One tiny MRMEL run is trained once for the module (:func:`run`) and reused. Budget: one simulation of
 4 slots, rollouts of ``N_STEPS × SLOTS = 128`` steps, 100 s episodes, 2 held-out scenarios.
@@ -16,9 +18,13 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from mrmel_sb3.cli import main
+
+#: seconds a child process may take: a limit for a hung process on a loaded 2-core machine, not a speed check
+SUBPROCESS_TIMEOUT = 600
 
 pytest.importorskip("libsumo")
 
@@ -154,12 +160,6 @@ def test_resume_extends_the_run_and_continues_its_log(
     assert steps == list(range(ROLLOUT, expected + 1, ROLLOUT))
 
 
-def test_resume_without_a_run_is_an_error(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    line = one_line_error(capsys, "train", CONFIG, "--out", tmp_path / "nothing", *sets(TINY), "--resume")
-    assert "nothing to resume" in line
-    assert not (tmp_path / "nothing" / "checkpoints").exists()
-
-
 def test_existing_run_without_resume_is_an_error(capsys: pytest.CaptureFixture[str], run: Path) -> None:
     before = (run / "config.yaml").read_text()
     line = one_line_error(capsys, "train", CONFIG, "--out", run, *sets(TINY))
@@ -205,34 +205,95 @@ def test_compare_writes_the_table(evaluations: dict[str, Path], tmp_path: Path) 
     assert md[2].startswith("| glosa |") and md[3].startswith("| mrmel |")
 
 
-def test_plot_usage(run: Path, tmp_path: Path) -> None:
+@pytest.fixture
+def figures(monkeypatch: pytest.MonkeyPatch) -> list:
+    """The matplotlib Figures the plot commands save, in order (each still holds its axes and artists)."""
+    from mrmel_sb3.experiments import plots
+
+    saved: list = []
+    original = plots._save
+
+    def keep(fig, out_file):
+        saved.append(fig)
+        return original(fig, out_file)
+
+    monkeypatch.setattr(plots, "_save", keep)
+    return saved
+
+
+def assert_png(path: Path, height: int, width: int) -> None:
+    """A PNG of the figure's size (figsize × 120 dpi) that is not blank: a good share of non-white pixels."""
+    from matplotlib import image
+
+    pixels = image.imread(path)
+    assert pixels.shape[:2] == (height, width)
+    ink = (pixels[..., :3] < 0.9).any(axis=-1)
+    assert 0.02 < ink.mean() < 0.9, ink.mean()  # axes, labels and data drawn, not a blank or black canvas
+    assert pixels[..., :3].std() > 0.05
+
+
+def test_plot_usage(run: Path, tmp_path: Path, figures: list) -> None:
     out = tmp_path / "usage.png"
     assert cli("plot", "usage", run / "tb", "--out", out) == 0
-    assert out.read_bytes().startswith(b"\x89PNG") and out.stat().st_size > 1000
+    assert_png(out, 4 * 120, 7 * 120)
+    (fig,) = figures
+    ax = fig.axes[0]
+    shares = {line.get_label(): line for line in ax.get_lines()}
+    assert sorted(shares) == sorted(EXPERTS)  # one curve per expert, named after it
+    logged = scalars(run / "tb")
+    for name, line in shares.items():  # in percent, at the logged steps
+        steps, values = zip(*logged[f"mrmel/expert_share/{name}"])
+        np.testing.assert_array_equal(line.get_xdata(), steps)
+        np.testing.assert_allclose(line.get_ydata(), 100 * np.asarray(values))
+    total = sum(np.asarray(line.get_ydata()) for line in shares.values())
+    np.testing.assert_allclose(total, 100.0, rtol=1e-4)  # hard gating: the shares of every rollout sum to 100 %
+    assert ax.get_xlabel() == "environment steps" and "%" in ax.get_ylabel()
 
 
-def test_plot_benefits(evaluations: dict[str, Path], tmp_path: Path) -> None:
+def test_plot_benefits(evaluations: dict[str, Path], tmp_path: Path, figures: list) -> None:
+    from mrmel_sb3.experiments.compare import read_rows
+    from mrmel_sb3.experiments.plots import per_scenario_benefits
+
     out = tmp_path / "benefits.png"
     assert cli("plot", "benefits", evaluations["run"], evaluations["idm"], "--method", "mrmel", "--out", out) == 0
-    assert out.read_bytes().startswith(b"\x89PNG") and out.stat().st_size > 1000
+    assert_png(out, 5 * 120, 6 * 120)
+    (fig,) = figures
+    ax = fig.axes[0]
+    # No latitude/longitude in the generated scenarios: a histogram of the per-scenario benefits.
+    rows = read_rows([evaluations["run"], evaluations["idm"]])
+    expected = per_scenario_benefits([r for r in rows if r["method"] == "idm" or float(r["penetration"]) == 1.0],
+                                     "mrmel")  # fmt: skip
+    heights = [patch.get_height() for patch in ax.patches]
+    assert sum(heights) == len(expected) == 2  # every held-out scenario counted once
+    assert ax.get_xlabel() == "emission benefit (%)"
 
 
 @pytest.mark.parametrize("what", ["run", "idm"])
-def test_plot_time_space(run: Path, tmp_path: Path, what: str) -> None:
+def test_plot_time_space(run: Path, tmp_path: Path, what: str, figures: list) -> None:
     out = tmp_path / "time_space.png"
     target = run if what == "run" else what
     assert cli("plot", "time-space", target, "--config", run / "config.yaml", "--horizon", "60", "--out", out) == 0
-    assert out.read_bytes().startswith(b"\x89PNG") and out.stat().st_size > 1000
+    assert_png(out, 5 * 120, 8 * 120)
+    (fig,) = figures
+    lines = fig.axes[0].get_lines()
+    dashed = [line for line in lines if line.get_linestyle() == "--"]  # AVs
+    solid_black = [line for line in lines if line.get_linestyle() == "-" and line.get_color() == "black"]  # humans
+    signal = [line for line in lines if line.get_linewidth() == 4]  # the signal state at the stop line
+    assert signal and len(dashed) + len(solid_black) + len(signal) == len(lines)
+    if what == "idm":
+        assert not dashed and solid_black  # the baseline: everyone human
+    else:
+        assert dashed  # the trained policy drives AVs (the run's penetration is 1.0)
 
 
 # the console entry ---------------------------------------------------------------------------------
 def test_module_entry_point_exit_status(evaluations: dict[str, Path], tmp_path: Path) -> None:
     ok = subprocess.run([sys.executable, "-m", "mrmel_sb3.cli", "compare", *map(str, evaluations.values()),
-                         "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)  # fmt: skip
+                         "--out", str(tmp_path)], capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT)  # fmt: skip
     assert ok.returncode == 0, ok.stderr
     assert (tmp_path / "table.md").is_file() and "wrote" in ok.stdout
     bad = subprocess.run([sys.executable, "-m", "mrmel_sb3.cli", "train", str(CONFIG), "--set", "ppo.bogus=1"],
-                         capture_output=True, text=True, timeout=120, cwd=tmp_path)  # fmt: skip
+                         capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT, cwd=tmp_path)  # fmt: skip
     assert bad.returncode == 2
     assert bad.stderr.strip().splitlines() == [bad.stderr.strip()]
     assert bad.stderr.startswith("mrmel-sb3: error: ppo.bogus is an unknown key")
@@ -241,55 +302,6 @@ def test_module_entry_point_exit_status(evaluations: dict[str, Path], tmp_path: 
 @pytest.mark.skipif(shutil.which("mrmel-sb3") is None, reason="console script not installed")
 def test_console_script_exit_status(tmp_path: Path) -> None:
     done = subprocess.run(["mrmel-sb3", "evaluate", "idm", "--n-scenarios", "-1", "--out", str(tmp_path / "x.csv")],
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+                          capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT)  # fmt: skip
     assert done.returncode == 2
     assert done.stderr.startswith("mrmel-sb3: error: --n-scenarios=-1 is invalid")
-
-
-# bad input -----------------------------------------------------------------------------------------
-def test_unknown_key_in_set_names_its_path(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    line = one_line_error(capsys, "train", CONFIG, "--out", tmp_path / "r", "--set", "env.reward.w_bogus=1")
-    assert "env.reward.w_bogus is an unknown key" in line
-    assert not (tmp_path / "r").exists()
-
-
-def test_unknown_key_in_config_file_names_its_path(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    config = tmp_path / "bad.yaml"
-    config.write_text(CONFIG.read_text().replace("  n_sims: 2", "  n_simz: 2"))
-    line = one_line_error(capsys, "train", config, "--out", tmp_path / "r")
-    assert "env.n_simz is an unknown key" in line
-
-
-def test_bad_value_names_its_path(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    line = one_line_error(capsys, "train", CONFIG, "--out", tmp_path / "r", "--set", "ppo.learning_rate=-1")
-    assert "ppo.learning_rate=-1.0 is invalid" in line
-
-
-def test_nonexistent_config(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    line = one_line_error(capsys, "train", tmp_path / "missing.yaml", "--out", tmp_path / "r")
-    assert "missing.yaml" in line and "does not exist" in line
-
-
-@pytest.mark.parametrize("item", ["novalue", "=1", "ppo..n_steps=1"])
-def test_bad_set_syntax(capsys: pytest.CaptureFixture[str], tmp_path: Path, item: str) -> None:
-    line = one_line_error(capsys, "train", CONFIG, "--out", tmp_path / "r", "--set", item)
-    assert f"--set {item!r} is invalid" in line
-
-
-@pytest.mark.parametrize(("args", "match"), [
-    (["--n-scenarios", "-1"], "--n-scenarios=-1 is invalid"),
-    (["--n-scenarios", "0"], "--n-scenarios=0 is invalid"),
-    (["--penetration", "1.5"], "--penetration=1.5 is invalid"),
-    (["--penetration", "-0.1"], "--penetration=-0.1 is invalid"),
-])  # fmt: skip
-def test_bad_evaluate_arguments(
-    capsys: pytest.CaptureFixture[str], tmp_path: Path, args: list[str], match: str
-) -> None:
-    line = one_line_error(capsys, "evaluate", "idm", *args, "--out", tmp_path / "x.csv")
-    assert match in line
-    assert not (tmp_path / "x.csv").exists()
-
-
-def test_evaluate_unknown_target(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    line = one_line_error(capsys, "evaluate", tmp_path / "no-run", "--out", tmp_path / "x.csv")
-    assert "neither a run folder" in line
