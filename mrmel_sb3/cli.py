@@ -12,6 +12,8 @@ from pathlib import Path
 
 
 def _parser() -> argparse.ArgumentParser:
+    from mrmel_sb3.ecodriving.emissions import EMISSION_MODEL_NAMES
+
     parser = argparse.ArgumentParser(prog="mrmel-sb3", description="MRMEL for Stable-Baselines3: eco-driving on SUMO")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -34,6 +36,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="simulation seeds")
     p.add_argument("--horizon", type=float, default=None, help="episode length in s (default: the config's)")
     p.add_argument("--method", default=None, help="method name written in the CSV")
+    p.add_argument("--emission-model", choices=EMISSION_MODEL_NAMES, default=None,
+                   help="CO2 model: sumo (HBEFA4, default) or neuralmoves (the paper's MOVES surrogates)")  # fmt: skip
     p.add_argument("--workers", type=int, default=1, help="local worker processes")
     p.add_argument("--backend", choices=("local", "ray"), default="local", help="where to run the episodes")
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local instance)")

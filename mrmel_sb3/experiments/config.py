@@ -17,6 +17,8 @@ from typing import Any
 
 import yaml
 
+from mrmel_sb3.ecodriving.emissions import EMISSION_MODEL_NAMES
+
 EXPERT_NAMES = ("glosa", "idm", "const_acc", "const_dec", "zero")
 CONTROLLERS = ("idm", "glosa")
 ACTIVATIONS = ("tanh", "relu", "elu", "leaky_relu")
@@ -60,6 +62,7 @@ class EnvSection:
     warmup: float = 25.0
     n_sims: int = 2
     slots_per_sim: int = 32
+    emission_model: str = "sumo"
     reward: RewardSection = field(default_factory=RewardSection)
 
     def validate(self, path: str) -> None:
@@ -74,6 +77,8 @@ class EnvSection:
         _check(self.warmup >= 0, f"{path}.warmup", self.warmup, "must be >= 0")
         _check(self.n_sims >= 1, f"{path}.n_sims", self.n_sims, "must be >= 1")
         _check(self.slots_per_sim >= 1, f"{path}.slots_per_sim", self.slots_per_sim, "must be >= 1")
+        _check(self.emission_model in EMISSION_MODEL_NAMES, f"{path}.emission_model", self.emission_model,
+               f"allowed: {list(EMISSION_MODEL_NAMES)}")  # fmt: skip
         self.reward.validate(f"{path}.reward")
 
 

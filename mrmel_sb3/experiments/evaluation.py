@@ -18,6 +18,8 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
+from mrmel_sb3.ecodriving.emissions import EMISSION_MODEL_NAMES
+
 CONTROLLERS = ("baseline", "idm", "glosa", "model")
 ROW_FIELDS = (
     "method", "city", "penetration", "scenario", "scenario_index", "seed", "co2_per_vehicle", "throughput",
@@ -41,6 +43,7 @@ class EvalTask:
     :param model_path: saved model (``.zip``) for ``controller="model"``
     :param experts: expert names the model was trained with, in order
     :param gating: gating the model was trained with
+    :param emission_model: emission model name (``sumo`` or ``neuralmoves``)
     """
 
     method: str
@@ -55,12 +58,17 @@ class EvalTask:
     model_path: str | None = None
     experts: tuple[str, ...] = ()
     gating: str = "hard"
+    emission_model: str = "sumo"
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
             raise ValueError(f"EvalTask: controller={self.controller!r} is invalid; allowed: {list(CONTROLLERS)}")
         if self.controller == "model" and not self.model_path:
             raise ValueError("EvalTask: controller='model' needs model_path")
+        if self.emission_model not in EMISSION_MODEL_NAMES:
+            raise ValueError(
+                f"EvalTask: emission_model={self.emission_model!r} is invalid; allowed: {list(EMISSION_MODEL_NAMES)}"
+            )
 
 
 @functools.lru_cache(maxsize=4)
@@ -103,6 +111,7 @@ def run_task(task: EvalTask) -> dict[str, Any]:
         seed=task.seed,
         horizon=task.horizon,
         warmup=task.warmup,
+        emission_model=task.emission_model,
     )
     return {
         "method": task.method,
@@ -209,6 +218,7 @@ def make_tasks(
     model_path: str | None = None,
     experts: Sequence[str] = (),
     gating: str = "hard",
+    emission_model: str = "sumo",
 ) -> list[EvalTask]:
     """The scenario × penetration × seed product (the baseline runs once per scenario and seed).
 
@@ -223,10 +233,12 @@ def make_tasks(
     :param model_path: model for ``controller="model"``
     :param experts: the model's expert names
     :param gating: the model's gating
+    :param emission_model: emission model name (``sumo`` or ``neuralmoves``)
     """
     pens = [0.0] if controller == "baseline" else list(penetrations)
+    rest = (model_path, tuple(experts), gating, emission_model)
     return [
-        EvalTask(method, city, i, ctx.to_dict(), p, s, horizon, warmup, controller, model_path, tuple(experts), gating)
+        EvalTask(method, city, i, ctx.to_dict(), p, s, horizon, warmup, controller, *rest)
         for i, ctx in enumerate(scenarios)
         for p in pens
         for s in seeds

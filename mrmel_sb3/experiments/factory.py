@@ -120,6 +120,7 @@ def make_env(cfg: ExperimentConfig, scenarios: Any, seed: int, n_sims: int | Non
         horizon=cfg.env.horizon,
         warmup=cfg.env.warmup,
         seed=seed,
+        emission_model=cfg.env.emission_model,
         reward_config=RewardConfig(w_emission=r.w_emission, w_stop=r.w_stop, w_accel=r.w_accel, p_shared=r.p_shared),
     )
 

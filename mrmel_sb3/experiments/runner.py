@@ -85,7 +85,7 @@ class HeldOutEvalCallback(BaseCallback):
         """Run the evaluation now and log it; returns the logged values."""
         cfg = self.cfg
         common = dict(city=self.city, seeds=[0], horizon=cfg.env.horizon, warmup=cfg.env.warmup,
-                      penetrations=cfg.env.penetration)  # fmt: skip
+                      penetrations=cfg.env.penetration, emission_model=cfg.env.emission_model)  # fmt: skip
         workers = max(1, min(cfg.env.n_sims, len(self.scenarios)))
         if self._baseline is None:
             rows = run_tasks(make_tasks(self.scenarios, method="idm", controller="baseline", **common),
@@ -308,9 +308,10 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
         if not 0.0 <= p <= 1.0:
             raise ValueError(f"--penetration={p} is invalid; must be in [0, 1]")
     horizon = args.horizon if args.horizon is not None else env_cfg.horizon
+    emission_model = getattr(args, "emission_model", None) or env_cfg.emission_model
     tasks = make_tasks(scenarios, method=method, city=city, controller=controller, penetrations=pens, seeds=seeds,
                        horizon=horizon, warmup=env_cfg.warmup, model_path=model_path, experts=experts,
-                       gating=gating)  # fmt: skip
+                       gating=gating, emission_model=emission_model)  # fmt: skip
     rows = run_tasks(tasks, backend=args.backend, workers=args.workers, ray_address=args.ray_address)
     return write_rows(rows, args.out)
 
@@ -391,7 +392,7 @@ def _evaluate_method(cfg: ExperimentConfig, run_dir: Path | None, out_csv: Path,
     """Evaluate one method on its config's held-out scenarios (the baseline for ``idm``)."""
     _, test_set, city = factory.scenario_sets(cfg.env)
     common = dict(city=city, penetrations=cfg.evaluate.penetration, seeds=cfg.evaluate.seeds, horizon=cfg.env.horizon,
-                  warmup=cfg.env.warmup)  # fmt: skip
+                  warmup=cfg.env.warmup, emission_model=cfg.env.emission_model)  # fmt: skip
     if cfg.trains:
         assert run_dir is not None
         tasks = make_tasks(test_set, method=cfg.method, controller="model", model_path=str(RunPaths(run_dir).model),
