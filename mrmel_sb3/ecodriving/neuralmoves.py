@@ -181,7 +181,7 @@ def _codes(values: np.ndarray, table: Mapping[str, Any], what: str) -> tuple[np.
     """Unique values (mapped through ``table``) and each entry's position among them."""
     unique, inverse = np.unique(np.asarray(values, dtype=object).astype(str), return_inverse=True)
     mapped = []
-    for value in unique:  # a few distinct names per step, not one per vehicle
+    for value in map(str, unique):  # a few distinct names per step, not one per vehicle
         if value not in table:
             raise ValueError(f"NeuralMOVES: {what}={value!r} is invalid; allowed: {sorted(table)}")
         mapped.append(table[value])
