@@ -31,7 +31,7 @@ How IntersectionZoo uses the networks (its ``code/sumo/physical_models.py``), an
 - **idling floor**: IntersectionZoo takes ``max(network, idling rate)`` with the idling rate from
   ``idling_consumption.csv``, a table that is in no copy available to us. We derive the floor from the
   network itself: its output at speed 0, acceleration 0, grade 0 for the same vehicle and weather,
-  clipped at 0 g/s (:meth:`NeuralMOVESEmissionModel.idling_rate`). The networks fit idling poorly
+  clipped at 0 g/s (:meth:`NeuralMOVESEmissionModel.idling_rates`). The networks fit idling poorly
   (about 0.0–0.3 g/s for 2009–2019 gasoline cars at 20 °C, negative for some buses), so a stop costs
   less than in MOVES; the final rate is never negative;
 - **output**: g/s of CO2; the grams of a step are ``rate × step_length`` (IntersectionZoo multiplies by
@@ -113,6 +113,14 @@ class NeuralMOVESWeights:
         hidden = np.tanh(x @ self.layer1_weight[index].T + self.layer1_bias[index])
         return hidden @ self.layer2_weight[index] + self.layer2_bias[index]
 
+    def rate_all(self, x: np.ndarray) -> np.ndarray:
+        """Raw output of every network (g/s, unfloored) for one input ``x`` of shape ``(5,)``, shape ``(G,)``.
+
+        :param x: already rounded input (speed, acceleration, grade, temperature °F, humidity %)
+        """
+        hidden = np.tanh(self.layer1_weight @ x + self.layer1_bias)
+        return np.einsum("gi,gi->g", hidden, self.layer2_weight) + self.layer2_bias
+
 
 @functools.lru_cache(maxsize=4)
 def load_weights(path: str | None = None) -> NeuralMOVESWeights:
@@ -177,15 +185,12 @@ def moves_inputs(
     )
 
 
-def _codes(values: np.ndarray, table: Mapping[str, Any], what: str) -> tuple[np.ndarray, np.ndarray]:
-    """Unique values (mapped through ``table``) and each entry's position among them."""
-    unique, inverse = np.unique(np.asarray(values, dtype=object).astype(str), return_inverse=True)
-    mapped = []
-    for value in map(str, unique):  # a few distinct names per step, not one per vehicle
-        if value not in table:
-            raise ValueError(f"NeuralMOVES: {what}={value!r} is invalid; allowed: {sorted(table)}")
-        mapped.append(table[value])
-    return np.asarray(mapped), inverse.reshape(-1)
+def _codes(values: np.ndarray, table: Mapping[str, int], what: str) -> np.ndarray:
+    """``table[value]`` of every entry (a dict look-up each, in C through ``map``)."""
+    try:
+        return np.fromiter(map(table.__getitem__, values), dtype=np.int64, count=len(values))
+    except KeyError as err:
+        raise ValueError(f"NeuralMOVES: {what}={str(err.args[0])!r} is invalid; allowed: {sorted(table)}") from None
 
 
 class NeuralMOVESEmissionModel(EmissionModel):
@@ -222,7 +227,7 @@ class NeuralMOVESEmissionModel(EmissionModel):
         self.weights_file = None if weights_file is None else str(weights_file)
         self._weights: NeuralMOVESWeights | None = None
         self._table: np.ndarray | None = None
-        self._floors: dict[tuple[int, float, float], float] = {}
+        self._floors: dict[tuple[float, float], np.ndarray] = {}
 
     @property
     def weights(self) -> NeuralMOVESWeights:
@@ -241,6 +246,14 @@ class NeuralMOVESEmissionModel(EmissionModel):
             table = np.full((len(self._fuels), self._years[1] - self._years[0] + 1, len(self._types)), -1, np.int64)
             for i, (fuel, year, st) in enumerate(w.keys):
                 table[self._fuels.index(fuel), year - self._years[0], self._types.index(st)] = i
+            self._fuel_codes = {name: self._fuels.index(moves) for name, moves in MOVES_FUELS.items()}
+            self._fuel_codes["electric"] = -1
+            missing = sorted(set(self.source_types.values()) - set(self._types))
+            if missing:
+                raise ValueError(
+                    f"NeuralMOVESEmissionModel: source_types {missing} have no network; allowed: {self._types}"
+                )
+            self._type_codes = {name: self._types.index(st) for name, st in self.source_types.items()}
             self._table = table
         return self._table
 
@@ -252,32 +265,26 @@ class NeuralMOVESEmissionModel(EmissionModel):
         :param age: vehicle age (years)
         """
         table = self._network_table()
-        fuel_names = {name: self._fuels.index(moves) for name, moves in MOVES_FUELS.items()}
-        fuel_names["electric"] = -1
-        fuel_of, fuel_inv = _codes(fuel, fuel_names, "fuel")
-        type_of, type_inv = _codes(vehicle_class, self.source_types, "vehicle_class")
-        missing = sorted(set(type_of.tolist()) - set(self._types))
-        if missing:
-            raise ValueError(f"NeuralMOVES: source type(s) {missing} have no network; allowed: {self._types}")
-        fuel_code = fuel_of[fuel_inv]
-        type_code = np.searchsorted(self._types, type_of)[type_inv]
+        fuel_code = _codes(fuel, self._fuel_codes, "fuel")
+        type_code = _codes(vehicle_class, self._type_codes, "vehicle_class")
         year_code = np.clip(model_year(age) - self._years[0], 0, table.shape[1] - 1)
         index = table[np.maximum(fuel_code, 0), year_code, type_code]
         return np.where(fuel_code < 0, -1, index)
 
-    def idling_rate(self, index: int, temperature_f: float, humidity: float) -> float:
-        """The floor of one network (g/s): its own output at speed 0, acceleration 0, grade 0, clipped at 0.
+    def idling_rates(self, temperature_f: float, humidity: float) -> np.ndarray:
+        """The floor of every network (g/s): its own output at speed 0, acceleration 0, grade 0, clipped at 0.
 
-        :param index: network position
+        One extra entry at the end (0) serves index ``-1`` (electric vehicles). Cached per condition.
+
         :param temperature_f: rounded temperature (°F)
         :param humidity: rounded relative humidity (%)
         """
-        key = (int(index), float(temperature_f), float(humidity))
-        floor = self._floors.get(key)
-        if floor is None:
-            x = np.array([[0.0, 0.0, 0.0, temperature_f, humidity]])
-            floor = self._floors[key] = max(float(self.weights.rate(index, x)[0]), 0.0)
-        return floor
+        key = (float(temperature_f), float(humidity))
+        floors = self._floors.get(key)
+        if floors is None:
+            raw = self.weights.rate_all(np.array([0.0, 0.0, 0.0, key[0], key[1]]))
+            floors = self._floors[key] = np.append(np.maximum(raw, 0.0), 0.0)
+        return floors
 
     def rate(self, inputs: EmissionInputs) -> np.ndarray:
         """CO2 rate of each vehicle (g/s), 0 for electric vehicles.
@@ -295,27 +302,23 @@ class NeuralMOVESEmissionModel(EmissionModel):
         weights = self.weights
         order = np.argsort(index, kind="stable")
         sorted_index = index[order]
-        starts = np.flatnonzero(np.r_[True, sorted_index[1:] != sorted_index[:-1]])
-        for start, stop in zip(starts, np.r_[starts[1:], n]):
-            net = int(sorted_index[start])
-            if net < 0:
-                continue  # electric: zero tailpipe CO2
-            rows = order[start:stop]
-            group = x[rows]
-            value = weights.rate(net, group)
-            if self.idling_floor:
-                value = np.maximum(value, self._group_floor(net, group))
-            rates[rows] = value
+        bounds = np.flatnonzero(sorted_index[1:] != sorted_index[:-1]) + 1
+        for rows in np.split(order, bounds):  # one batch per network, a handful per scenario
+            net = int(index[rows[0]])
+            if net >= 0:  # electric vehicles (-1) keep 0 tailpipe CO2
+                rates[rows] = weights.rate(net, x[rows])
+        if self.idling_floor:
+            rates = np.maximum(rates, self._floors_of(index, x))
         return np.maximum(rates, 0.0)
 
-    def _group_floor(self, net: int, group: np.ndarray) -> np.ndarray | float:
-        # weather is scenario-wide: usually one condition per group, so one cached look-up
-        temp, hum = group[:, 3], group[:, 4]
-        if temp.min() == temp.max() and hum.min() == hum.max():
-            return self.idling_rate(net, temp[0], hum[0])
-        cond, inverse = np.unique(group[:, 3:5], axis=0, return_inverse=True)
-        floors = np.array([self.idling_rate(net, t, h) for t, h in cond])
-        return floors[inverse.reshape(-1)]
+    def _floors_of(self, index: np.ndarray, x: np.ndarray) -> np.ndarray:
+        # weather is scenario-wide: usually one condition for all vehicles, so one cached table
+        temp, hum = x[:, 3], x[:, 4]
+        if (temp == temp[0]).all() and (hum == hum[0]).all():
+            return self.idling_rates(temp[0], hum[0])[index]
+        cond, inverse = np.unique(x[:, 3:5], axis=0, return_inverse=True)
+        tables = np.stack([self.idling_rates(t, h) for t, h in cond])
+        return tables[inverse.reshape(-1), index]
 
     def __call__(self, inputs: EmissionInputs) -> np.ndarray:
         return self.rate(inputs) * float(inputs.step_length)
