@@ -34,7 +34,7 @@ def pick_scenarios(dataset: str, n: int) -> ScenarioSet:
     :param dataset: IntersectionZoo city folder or one intersection folder
     :param n: number of intersections
     """
-    full = ScenarioSet.from_intersectionzoo(dataset)
+    full = ScenarioSet.from_intersectionzoo(dataset, skip_unsupported=True)
     if n < 1:
         raise ValueError(f"--n-scenarios={n} is invalid; must be >= 1")
     picks = sorted(set(np.linspace(0, len(full) - 1, min(n, len(full))).round().astype(int).tolist()))
