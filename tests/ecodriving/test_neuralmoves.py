@@ -175,3 +175,15 @@ def test_runs_in_a_real_simulation(tiny_built_scenario):
     assert moves.throughput == sumo.throughput > 0  # the emission model does not change the traffic
     assert math.isfinite(moves.co2_per_vehicle) and moves.co2_per_vehicle > 0
     assert moves.co2_per_vehicle != sumo.co2_per_vehicle
+
+
+def test_selected_by_name_in_cli_and_eval_tasks():
+    from mrmel_sb3.cli import _parser
+    from mrmel_sb3.experiments.evaluation import EvalTask
+
+    args = _parser().parse_args(["evaluate", "glosa", "--emission-model", "neuralmoves", "--out", "x.csv"])
+    assert args.emission_model == "neuralmoves"
+    task = EvalTask("glosa", "c", 0, {}, 0.3, 0, 100.0, 25.0, "glosa", emission_model="neuralmoves")
+    assert task.emission_model == "neuralmoves"
+    with pytest.raises(ValueError, match=r"emission_model='moves' is invalid; allowed: \['sumo', 'neuralmoves'\]"):
+        EvalTask("glosa", "c", 0, {}, 0.3, 0, 100.0, 25.0, "glosa", emission_model="moves")
