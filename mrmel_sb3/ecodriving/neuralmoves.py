@@ -172,7 +172,7 @@ def moves_inputs(
         raise ValueError(f"NeuralMOVES: grade_unit={grade_unit!r} is invalid; allowed: {list(GRADE_UNITS)}")
     grade = np.asarray(grade, dtype=np.float64)
     scaled = np.degrees(np.arctan(grade)) if grade_unit == "degree" else 100.0 * grade
-    # numpy rounds halves to even, as Python's round() in IntersectionZoo does
+    # as Python's round() in IntersectionZoo, up to float ties (halves to even; rint(10x)/10 vs decimal)
     return np.stack(
         [
             np.round(np.asarray(speed, dtype=np.float64), 1),
