@@ -184,10 +184,13 @@ def aggregate_benefit(method: dict[Key, tuple[float, float]], baseline: dict[Key
 
 def _check_settings(method: str, rows: Sequence[Row], base_rows: Sequence[Row]) -> None:
     """Refuse a comparison of rows evaluated with different settings (horizon, slots, scenario source...)."""
-    from mrmel_sb3.experiments.evaluation import SETTINGS_FIELDS
+    from mrmel_sb3.experiments.evaluation import SETTINGS_FIELDS, _setting
 
     def settings(rs: Sequence[Row]) -> set[tuple[str, ...]]:
-        return {tuple(str(r.get(f, "")) for f in SETTINGS_FIELDS) for r in rs}
+        # rows of CSVs written before a setting was recorded read "" there; "sumo" was the only emission model
+        return {
+            tuple(_setting(r.get(f) or ("sumo" if f == "emission_model" else "")) for f in SETTINGS_FIELDS) for r in rs
+        }
 
     mine, theirs = settings(rows), settings(base_rows)
     if len(mine) > 1 or mine != theirs:

@@ -24,16 +24,26 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
+from mrmel_sb3.ecodriving.emissions import EMISSION_MODEL_NAMES
+
 CONTROLLERS = ("baseline", "sumo", "idm", "glosa", "model")
 #: Slots per simulation in evaluation when a config does not say (training and evaluation use the same).
 DEFAULT_EVAL_SLOTS = 256
 #: Row columns that must be equal for rows to be compared (see :func:`settings_hash`).
-SETTINGS_FIELDS = ("horizon", "warmup", "step_length", "n_slots", "scenario_source")
+SETTINGS_FIELDS = ("horizon", "warmup", "step_length", "n_slots", "scenario_source", "emission_model")
 ROW_FIELDS = (
     "method", "city", "penetration", "scenario", "scenario_index", "seed", "model_seed", "co2_per_vehicle",
     "throughput", "travel_time", "stops_per_vehicle", "vehicles", "teleports", "collisions", "colliding_vehicles",
     "sentinel_readings", "uncontrolled_av_share", "latitude", "longitude", *SETTINGS_FIELDS, "settings_hash",
 )  # fmt: skip
+
+
+def _setting(value: Any) -> str:
+    """A setting as text that is the same whether it came from a task (float) or a CSV (str)."""
+    try:
+        return f"{float(value):g}"
+    except (TypeError, ValueError):
+        return str(value)
 
 
 def settings_hash(row: dict[str, Any]) -> str:
@@ -43,7 +53,7 @@ def settings_hash(row: dict[str, Any]) -> str:
     """
     import hashlib
 
-    text = "|".join(f"{k}={float(row[k]):g}" if k != "scenario_source" else f"{k}={row[k]}" for k in SETTINGS_FIELDS)
+    text = "|".join(f"{k}={_setting(row.get(k, ''))}" for k in SETTINGS_FIELDS)
     return hashlib.sha256(text.encode()).hexdigest()[:10]
 
 
@@ -67,6 +77,7 @@ class EvalTask:
     :param step_length: SUMO step (s)
     :param scenario_source: where the scenarios come from (dataset or profile name), written in the row
     :param model_seed: training seed of the model (rows of independently trained models differ here)
+    :param emission_model: emission model name (``sumo`` or ``neuralmoves``)
     """
 
     method: str
@@ -85,12 +96,17 @@ class EvalTask:
     step_length: float = 0.5
     scenario_source: str = ""
     model_seed: int = 0
+    emission_model: str = "sumo"
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
             raise ValueError(f"EvalTask: controller={self.controller!r} is invalid; allowed: {list(CONTROLLERS)}")
         if self.controller == "model" and not self.model_path:
             raise ValueError("EvalTask: controller='model' needs model_path")
+        if self.emission_model not in EMISSION_MODEL_NAMES:
+            raise ValueError(
+                f"EvalTask: emission_model={self.emission_model!r} is invalid; allowed: {list(EMISSION_MODEL_NAMES)}"
+            )
 
 
 @functools.lru_cache(maxsize=4)
@@ -135,6 +151,7 @@ def run_task(task: EvalTask) -> dict[str, Any]:
         warmup=task.warmup,
         step_length=task.step_length,
         n_slots=task.n_slots,
+        emission_model=task.emission_model,
     )
     row = {
         "method": task.method,
@@ -161,6 +178,7 @@ def run_task(task: EvalTask) -> dict[str, Any]:
         "step_length": task.step_length,
         "n_slots": task.n_slots,
         "scenario_source": task.scenario_source or task.city,
+        "emission_model": task.emission_model,
     }
     row["settings_hash"] = settings_hash(row)
     return row
@@ -266,6 +284,7 @@ def make_tasks(
     step_length: float = 0.5,
     scenario_source: str = "",
     model_seed: int = 0,
+    emission_model: str = "sumo",
 ) -> list[EvalTask]:
     """The scenario × penetration × seed product (the baseline runs once per scenario and seed).
 
@@ -284,6 +303,7 @@ def make_tasks(
     :param step_length: SUMO step (s)
     :param scenario_source: dataset or profile name written in the rows (default: ``city``)
     :param model_seed: training seed of the model
+    :param emission_model: emission model name (``sumo`` or ``neuralmoves``)
     """
     pens = [0.0] if controller == "baseline" else list(penetrations)
     return [
@@ -300,10 +320,11 @@ def make_tasks(
             model_path,
             tuple(experts),
             gating,
-            n_slots,
-            step_length,
-            scenario_source or city,
-            model_seed,
+            n_slots=n_slots,
+            step_length=step_length,
+            scenario_source=scenario_source or city,
+            model_seed=model_seed,
+            emission_model=emission_model,
         )
         for i, ctx in enumerate(scenarios)
         for p in pens

@@ -95,7 +95,7 @@ class HeldOutEvalCallback(BaseCallback):
         cfg = self.cfg
         common: dict[str, Any] = dict(city=self.city, seeds=[0], horizon=cfg.env.horizon, warmup=cfg.env.warmup,
                       penetrations=cfg.env.penetration, n_slots=cfg.env.slots_per_sim,
-                      scenario_source=_source(cfg.env))  # fmt: skip
+                      scenario_source=_source(cfg.env), emission_model=cfg.env.emission_model)  # fmt: skip
         workers = max(1, min(cfg.env.n_sims, len(self.scenarios)))
         if self._baseline is None:
             rows = run_tasks(make_tasks(self.scenarios, method="idm", controller="baseline", **common),
@@ -363,9 +363,10 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
         if not 0.0 <= p <= 1.0:
             raise ValueError(f"--penetration={p} is invalid; must be in [0, 1]")
     horizon = args.horizon if args.horizon is not None else env_cfg.horizon
+    emission_model = getattr(args, "emission_model", None) or env_cfg.emission_model
     tasks = make_tasks(scenarios, method=method, city=city, controller=controller, penetrations=pens, seeds=seeds,
                        horizon=horizon, warmup=env_cfg.warmup, model_path=model_path, experts=experts,
-                       gating=gating, n_slots=env_cfg.slots_per_sim, scenario_source=_source(env_cfg))  # fmt: skip
+                       gating=gating, n_slots=env_cfg.slots_per_sim, scenario_source=_source(env_cfg), emission_model=emission_model)  # fmt: skip
     rows = run_tasks(tasks, backend=args.backend, workers=args.workers, ray_address=args.ray_address)
     return write_rows(rows, args.out)
 
@@ -432,7 +433,17 @@ REPRODUCE_SETTINGS: tuple[str, ...] = (
 )
 REPRODUCE_BUDGET = 300_000
 #: Table order (the paper's).
-METHOD_ORDER = ("sumo", "glosa", "multitask", "mrtl", "rrl_idm", "rrl_const_acc", "rrl_const_dec", "mrmel", "mrmel_soft")
+METHOD_ORDER = (
+    "sumo",
+    "glosa",
+    "multitask",
+    "mrtl",
+    "rrl_idm",
+    "rrl_const_acc",
+    "rrl_const_dec",
+    "mrmel",
+    "mrmel_soft",
+)
 
 
 def default_configs_dir() -> Path:
@@ -444,7 +455,8 @@ def _evaluate_method(cfg: ExperimentConfig, run_dir: Path | None, out_csv: Path,
     """Evaluate one method on its config's held-out scenarios (the baseline for ``idm``)."""
     _, test_set, city = factory.scenario_sets(cfg.env)
     common: dict[str, Any] = dict(city=city, penetrations=cfg.evaluate.penetration, seeds=cfg.evaluate.seeds, horizon=cfg.env.horizon,
-                  warmup=cfg.env.warmup, n_slots=cfg.env.slots_per_sim, scenario_source=_source(cfg.env))  # fmt: skip
+                  warmup=cfg.env.warmup, n_slots=cfg.env.slots_per_sim, scenario_source=_source(cfg.env),
+                  emission_model=cfg.env.emission_model)  # fmt: skip
     if cfg.trains:
         assert run_dir is not None
         tasks = make_tasks(test_set, method=cfg.method, controller="model", model_path=str(RunPaths(run_dir).model),
