@@ -129,7 +129,7 @@ class ActiveDecisionBudget(BaseCallback):
 
     def _active_count(self) -> int:
         obs = self.model._last_obs  # the observation the actions of this step were taken on
-        flags = obs[self.active_key] if self.active_key is not None else obs[:, self.active_index]  # type: ignore[index, call-overload]
+        flags = obs[self.active_key] if self.active_key is not None else obs[:, self.active_index]  # type: ignore[index]
         return int((flags > 0.5).sum())
 
     def _on_step(self) -> bool:

@@ -45,7 +45,7 @@ class ActiveVecNormalize(VecNormalize):
         self.active_index = int(active_index)
         self._active = np.zeros(self.num_envs, dtype=bool)
 
-    def _active_of(self, obs: np.ndarray) -> np.ndarray:
+    def _active_of(self, obs: Any) -> np.ndarray:
         return np.asarray(obs)[:, self.active_index] > 0.5
 
     def normalize_obs(self, obs: Any) -> Any:
@@ -53,14 +53,14 @@ class ActiveVecNormalize(VecNormalize):
 
         :param obs: raw observation(s)
         """
-        out = super().normalize_obs(obs)
+        out: Any = super().normalize_obs(obs)
         if self.norm_obs:
             raw = np.asarray(obs)
             out[..., self.active_index] = raw[..., self.active_index]
         return out
 
     def reset(self) -> Any:
-        obs = self.venv.reset()
+        obs: Any = self.venv.reset()
         self.old_obs = obs
         self.returns = np.zeros(self.num_envs)
         self._active = self._active_of(obs)
@@ -69,6 +69,7 @@ class ActiveVecNormalize(VecNormalize):
         return self.normalize_obs(obs)
 
     def step_wait(self) -> VecEnvStepReturn:
+        obs: Any
         obs, rewards, dones, infos = self.venv.step_wait()
         self.old_obs = obs
         self.old_reward = rewards
