@@ -50,9 +50,11 @@ def main() -> None:
     csv_path = write_rows(rows, out / "rows.csv")
     results = compare(read_rows([csv_path]))
     write_table(results, out)
-    lines = [f"{len(tasks)} episodes in {minutes:.1f} min ({args.workers} workers), {args.n_tasks} tasks, seeds {args.seeds}"]
+    lines = [
+        f"{len(tasks)} episodes in {minutes:.1f} min ({args.workers} workers), {args.n_tasks} tasks, seeds {args.seeds}"
+    ]
     for method in ("idm", "sumo", "glosa"):
-        for pen in ([0.0] if method == "idm" else [0.3, 1.0]):
+        for pen in [0.0] if method == "idm" else [0.3, 1.0]:
             sel = [r for r in rows if r["method"] == method and float(r["penetration"]) == pen]
             col = np.mean([float(r["collisions"]) for r in sel])
             tel = np.mean([float(r["teleports"]) for r in sel])
