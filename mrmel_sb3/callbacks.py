@@ -136,6 +136,8 @@ class ActiveDecisionBudget(BaseCallback):
         if self._fresh_rollout:
             self._fresh_rollout = False
             if self.budget is not None and self.decisions >= self.budget:
+                # this step is not trained on: keep SB3's count equal to the steps trained on (checkpoints)
+                self.model.num_timesteps -= self.training_env.num_envs
                 return False
         n = self._active_count()
         self.model.av_decisions = self.decisions + n  # type: ignore[attr-defined]

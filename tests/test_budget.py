@@ -56,7 +56,7 @@ def test_counts_active_decisions_and_stops_at_a_rollout_boundary():
     assert model.av_decisions >= 50
     # it stopped at the first rollout after the budget: the last full rollout crossed it
     per_rollout = 12 * 3
-    assert model.num_timesteps % per_rollout == 3  # one step of the rollout that was not trained on
+    assert model.num_timesteps % per_rollout == 0  # the step that stopped it is not counted as trained on
     assert model.av_decisions - 50 < per_rollout
 
 

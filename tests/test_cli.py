@@ -122,7 +122,9 @@ def test_train_writes_model_checkpoints_and_tensorboard(run: Path) -> None:
     from stable_baselines3 import PPO
 
     assert (run / "model.zip").is_file() and (run / "config.yaml").is_file()
-    assert PPO.load(run / "model.zip", device="cpu").num_timesteps == BUDGET
+    model = PPO.load(run / "model.zip", device="cpu")
+    # the budget counts AV decisions; training stops at the first rollout boundary after it is spent
+    assert BUDGET <= model.av_decisions < BUDGET + ROLLOUT and model.num_timesteps % ROLLOUT == 0
     latest = (run / "checkpoints" / "latest").read_text().strip()
     assert (run / "checkpoints" / latest / "model.zip").is_file()
     assert (run / "checkpoints" / latest / "vecnormalize.pkl").is_file()
@@ -132,7 +134,8 @@ def test_train_writes_model_checkpoints_and_tensorboard(run: Path) -> None:
         assert f"mrmel/expert_share/{name}" in tags
     assert "eval/emission_benefit_pct" in tags and "eval/throughput_benefit_pct" in tags
     assert [value for _, value in tags["env/faults"]] == [0.0, 0.0]  # no SUMO fault in a healthy run
-    assert [step for step, _ in tags["mrmel/expert_share/glosa"]] == [ROLLOUT, 2 * ROLLOUT]
+    steps = [step for step, _ in tags["mrmel/expert_share/glosa"]]
+    assert steps == list(range(ROLLOUT, model.num_timesteps + 1, ROLLOUT))
 
 
 def test_resume_extends_the_run_and_continues_its_log(
@@ -144,13 +147,17 @@ def test_resume_extends_the_run_and_continues_its_log(
 
     copy = tmp_path / "run"
     shutil.copytree(run, copy)
+    first = PPO.load(run / "model.zip", device="cpu")
     total = 2 * BUDGET
     assert cli("train", CONFIG, "--out", copy, *sets([*TINY, f"train.av_decisions={total}"]),
                "--resume", "--no-progress") == 0  # fmt: skip
-    # PPO collects whole rollouts: the budget rounds up to a multiple of n_steps × n_envs.
-    expected = -(-total // ROLLOUT) * ROLLOUT
-    assert f"resuming mrmel from step_{BUDGET:012d} at {BUDGET} timesteps" in capsys.readouterr().out
-    assert PPO.load(copy / "model.zip", device="cpu").num_timesteps == expected
+    assert (
+        f"resuming mrmel from step_{first.num_timesteps:012d} at {first.av_decisions} AV decisions"
+        in capsys.readouterr().out
+    )
+    model = PPO.load(copy / "model.zip", device="cpu")
+    expected = model.num_timesteps  # whole rollouts: the budget rounds up to the rollout that spends it
+    assert expected % ROLLOUT == 0 and total <= model.av_decisions < total + ROLLOUT
     assert json.loads((copy / "done.json").read_text())["num_timesteps"] == expected
     assert (copy / "checkpoints" / "latest").read_text().strip() == f"step_{expected:012d}"
     # The same TensorBoard run folder, its steps continuing after the first run's (not restarting at 0).
