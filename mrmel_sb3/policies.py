@@ -14,6 +14,7 @@ layers × 256 (:data:`PAPER_POLICY_KWARGS`) and a learning rate of 1e-4 (:data:`
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -72,6 +73,7 @@ class MRMELActorCriticBase(ActorCriticPolicy):
         expert_entropy_weight: float,
         expert_mask_key: str | None,
         nominal_key: str,
+        expert_prior: Sequence[float] | None = None,
     ) -> tuple[type[BaseFeaturesExtractor], MRMELDistribution]:
         """Check the arguments and read d, K and the gating from the action space (before SB3's ``__init__``).
 
@@ -96,6 +98,7 @@ class MRMELActorCriticBase(ActorCriticPolicy):
         self.residual_entropy_weight = residual_entropy_weight
         self.expert_entropy_weight = expert_entropy_weight
         self.nominal_key = nominal_key
+        self.expert_prior = self._check_prior(expert_prior)
         self.expert_mask_key = self._resolve_mask_key(observation_space, expert_mask_key)
         if self.gating == "soft":
             self._check_nominal_space(observation_space)
@@ -106,6 +109,18 @@ class MRMELActorCriticBase(ActorCriticPolicy):
         self._entropy_sums = np.zeros(2)  # residual, expert: summed minibatch means since the last read
         self._entropy_batches = 0
         return features_extractor_class, mrmel_dist
+
+    def _check_prior(self, prior: Sequence[float] | None) -> list[float] | None:
+        if prior is None:
+            return None
+        values = [float(p) for p in prior]
+        if len(values) != self.n_experts or not all(np.isfinite(values)) or min(values) <= 0:
+            raise ValueError(
+                f"{type(self).__name__}: expert_prior={list(prior)!r} is invalid; need {self.n_experts} positive "
+                "numbers, one per expert in the pool's order"
+            )
+        total = sum(values)
+        return [v / total for v in values]
 
     def _resolve_mask_key(self, observation_space: spaces.Space, key: str | None) -> str | None:
         if key is None:
@@ -149,6 +164,10 @@ class MRMELActorCriticBase(ActorCriticPolicy):
         super()._build(lr_schedule)
         # Only the residual has a std: keep d entries and rebuild the optimiser over the new parameter.
         self.log_std = nn.Parameter(self.log_std.data[: self.residual_dim].clone(), requires_grad=True)
+        if self.expert_prior is not None:
+            # the gate starts at the prior: the head's weights are ~0 (gain 0.01), its bias sets the logits
+            bias = self.action_net.bias.data
+            bias[self.residual_dim :] = th.log(th.as_tensor(self.expert_prior, dtype=bias.dtype))
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -160,6 +179,7 @@ class MRMELActorCriticBase(ActorCriticPolicy):
             expert_entropy_weight=self.expert_entropy_weight,
             expert_mask_key=self.expert_mask_key,
             nominal_key=self.nominal_key,
+            expert_prior=self.expert_prior,
         )
         return data
 
@@ -231,6 +251,9 @@ class MRMELPolicy(MRMELActorCriticBase):
     :param expert_mask_key: Dict-observation key holding K availability bits (1 = may be chosen); masked
         experts get zero probability. ``"auto"`` uses ``"expert_mask"`` when present; ``None`` disables.
     :param nominal_key: Dict-observation key holding the K×d nominal actions (needed for soft gating)
+    :param expert_prior: initial expert-choice probabilities (K positive numbers in the pool's order,
+        normalised): the gate starts there instead of uniform. A uniform gate re-drawn every step mixes
+        every expert, and its argmax (deterministic evaluation) is an arbitrary expert per state
     :param n_critics: refused; off-policy algorithms (DDPG) pass it, and MRMEL is on-policy
     """
 
@@ -257,6 +280,7 @@ class MRMELPolicy(MRMELActorCriticBase):
         expert_entropy_weight: float = 1.0,
         expert_mask_key: str | None = "auto",
         nominal_key: str = NOMINAL_KEY,
+        expert_prior: Sequence[float] | None = None,
         n_critics: int | None = None,
     ) -> None:
         if n_critics is not None:  # DDPG passes it: refuse with the on-policy message, not a TypeError
@@ -271,6 +295,7 @@ class MRMELPolicy(MRMELActorCriticBase):
             expert_entropy_weight,
             expert_mask_key,
             nominal_key,
+            expert_prior,
         )
         super().__init__(
             observation_space,

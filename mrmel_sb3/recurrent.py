@@ -15,6 +15,7 @@ options (``lstm_hidden_size``, ``n_lstm_layers``, ``shared_lstm``, ``enable_crit
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, cast
 
 import torch as th
@@ -88,6 +89,7 @@ class MRMELLstmPolicy(MRMELActorCriticBase, RecurrentActorCriticPolicy):
         expert_entropy_weight: float = 1.0,
         expert_mask_key: str | None = "auto",
         nominal_key: str = NOMINAL_KEY,
+        expert_prior: Sequence[float] | None = None,
     ) -> None:
         features_extractor_class, mrmel_dist = self._setup_mrmel(
             observation_space,
@@ -99,6 +101,7 @@ class MRMELLstmPolicy(MRMELActorCriticBase, RecurrentActorCriticPolicy):
             expert_entropy_weight,
             expert_mask_key,
             nominal_key,
+            expert_prior,
         )
         super().__init__(
             observation_space,

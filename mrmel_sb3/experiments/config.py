@@ -105,9 +105,13 @@ class PolicySection:
     log_std_init: float = 0.0
     residual_entropy_weight: float = 1.0
     expert_entropy_weight: float = 1.0
+    expert_prior: list[float] | None = None
 
     def validate(self, path: str) -> None:
         _check(all(n >= 1 for n in self.net_arch), f"{path}.net_arch", self.net_arch, "layer sizes must be >= 1")
+        if self.expert_prior is not None:
+            _check(all(p > 0 for p in self.expert_prior), f"{path}.expert_prior", self.expert_prior,
+                   "initial expert probabilities must be > 0 (one per expert, in the order of experts)")  # fmt: skip
         _check(self.activation in ACTIVATIONS, f"{path}.activation", self.activation, f"allowed: {list(ACTIVATIONS)}")
         for name in ("residual_entropy_weight", "expert_entropy_weight"):
             _check(getattr(self, name) >= 0, f"{path}.{name}", getattr(self, name), "must be >= 0")
@@ -210,6 +214,10 @@ class ExperimentConfig:
             for i, name in enumerate(self.experts):
                 _check(name in EXPERT_NAMES, f"{p}experts[{i}]", name, f"allowed: {list(EXPERT_NAMES)}")
             _check(len(set(self.experts)) == len(self.experts), f"{p}experts", self.experts, "names must be unique")
+            prior = self.policy.expert_prior
+            if prior is not None:
+                _check(len(prior) == len(self.experts), f"{p}policy.expert_prior", prior,
+                       f"needs {len(self.experts)} values, one per expert of {self.experts}")  # fmt: skip
         self.env.validate(f"{p}env")
         self.policy.validate(f"{p}policy")
         self.ppo.validate(f"{p}ppo")

@@ -182,6 +182,7 @@ def make_model(cfg: ExperimentConfig, env: Any, tensorboard_log: str | None, see
             "log_std_init": p.log_std_init,
             "residual_entropy_weight": p.residual_entropy_weight,
             "expert_entropy_weight": p.expert_entropy_weight,
+            "expert_prior": p.expert_prior,
         },
         tensorboard_log=tensorboard_log,
         seed=seed,
