@@ -23,6 +23,7 @@ env:
     p_shared: 0.2              # probability per vehicle and step of the fleet reward
     speed_term: deficit        # v - v_lim (sums to a travel-time cost); 'speed' is the paper's literal v
     fleet: lane                # IntersectionZoo: mean over the vehicle's lane, humans included; 'simulation': over all AVs
+    stop_penalty: event        # s = 1 when a vehicle comes to a stop ("penalty for vehicle stops"); 'step': every stopped step
 policy:
   net_arch: [256, 256, 256, 256]   # actor and critic (the paper)
   activation: tanh

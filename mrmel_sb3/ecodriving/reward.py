@@ -8,7 +8,8 @@ Per vehicle and step (the MRMEL paper's form and weights, eco-driving CMDP):
 
 with ``v`` the speed in m/s, ``v_lim`` the speed limit of the vehicle's lane, ``e`` the CO2 emitted during
 the step in grams, ``e_0 = 10 g`` (so the paper's ``w_e = 30`` makes idling, ~0.3 g per 0.5 s step, cost
-~1 and a hard acceleration, ~3 g, cost ~9), ``s = 1`` when ``v < stop_speed`` (1 m/s) and 0 otherwise,
+~1 and a hard acceleration, ~3 g, cost ~9), ``s = 1`` at the step a vehicle comes to a stop (its speed
+falls below ``stop_speed``, 1 m/s; ``stop_penalty="step"``: at every step below it) and 0 otherwise,
 ``|a|`` the magnitude of the realised acceleration in m/s², and ``R = 15``. Paper weights:
 ``w_v = 1, w_e = 30, w_s = 15, w_a = 10``.
 
@@ -16,8 +17,11 @@ Why ``v - v_lim`` and not the paper's ``v`` (``speed_term="speed"`` keeps the pa
 trip of length ``L`` and travel time ``T``, ``Σ v·dt = L`` whatever the speed, so a speed reward does not
 pay for arriving sooner, and a controller that crawls at 30 % of the limit out-scored human driving
 (measured). ``Σ (v - v_lim)·dt = L - v_lim·T`` is, up to the route constant ``L``, a travel-time cost:
-the return then tracks the paper's objective, emissions plus travel time (its Eq. for π*), and ranks fixed
-controllers like that objective does (``tests/ecodriving/test_reward_ranking.py``).
+the return then tracks the paper's objective, emissions plus travel time (its Eq. for π*). The stop
+penalty counts stops (events), as the paper's "penalty for vehicle stops": charged for every stopped step
+it outweighed the travel time (measured on 8 real intersections: GLOSA took 11 s longer in the control
+region than SUMO's driver for the same CO2, yet out-scored it). With both, the return ranks fixed
+controllers like the objective does (``tests/ecodriving/test_reward_ranking.py``).
 
 Fleet reward (IntersectionZoo's ``fleet_reward_ratio``, the paper's p = 0.2), ``fleet="lane"``: per
 vehicle and step, with probability ``p_shared`` the vehicle's reward is the mean reward of every vehicle on
@@ -33,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 SPEED_TERMS = ("deficit", "speed")
+STOP_PENALTIES = ("event", "step")
 FLEET_MODES = ("lane", "simulation")
 
 
@@ -52,6 +57,9 @@ class RewardConfig:
         paper's literal ``w_v v``
     :param fleet: ``"lane"``: the mean over the vehicle's lane, humans included (IntersectionZoo);
         ``"simulation"``: one draw per step, the mean over all AVs
+    :param stop_penalty: ``"event"``: ``s = 1`` at the step a vehicle comes to a stop (its speed falls
+        below ``stop_speed``), the paper's "penalty for vehicle stops"; ``"step"``: ``s = 1`` at every
+        step spent below ``stop_speed``
     """
 
     w_speed: float = 1.0
@@ -64,6 +72,7 @@ class RewardConfig:
     p_shared: float = 0.2
     speed_term: str = "deficit"
     fleet: str = "lane"
+    stop_penalty: str = "event"
 
     def __post_init__(self) -> None:
         for name in ("w_speed", "w_emission", "w_stop", "w_accel", "stop_speed"):
@@ -80,6 +89,10 @@ class RewardConfig:
             raise ValueError(
                 f"RewardConfig: speed_term={self.speed_term!r} is invalid; allowed {', '.join(SPEED_TERMS)}"
             )
+        if self.stop_penalty not in STOP_PENALTIES:
+            raise ValueError(
+                f"RewardConfig: stop_penalty={self.stop_penalty!r} is invalid; allowed {', '.join(STOP_PENALTIES)}"
+            )
         if self.fleet not in FLEET_MODES:
             raise ValueError(f"RewardConfig: fleet={self.fleet!r} is invalid; allowed {', '.join(FLEET_MODES)}")
 
@@ -90,6 +103,7 @@ def individual_reward(
     emission_g: np.ndarray,
     acceleration: np.ndarray,
     speed_limit: np.ndarray | float = 0.0,
+    prev_speed: np.ndarray | None = None,
 ) -> np.ndarray:
     """Each vehicle's own reward (vectorised).
 
@@ -98,10 +112,14 @@ def individual_reward(
     :param emission_g: CO2 in grams emitted during the step
     :param acceleration: realised accelerations in m/s²
     :param speed_limit: speed limits of the vehicles' lanes in m/s (used by ``speed_term="deficit"``)
+    :param prev_speed: speeds one step earlier (``stop_penalty="event"``; ``None``: no stop event)
     :return: float64 rewards, same shape as ``speed``
     """
     speed = np.asarray(speed, dtype=np.float64)
-    stopped = (speed < config.stop_speed).astype(np.float64)
+    stopped = speed < config.stop_speed
+    if config.stop_penalty == "event":
+        stopped = stopped & (np.asarray(prev_speed) >= config.stop_speed) if prev_speed is not None else stopped & False
+    stopped = stopped.astype(np.float64)
     speed_term = speed - np.asarray(speed_limit, dtype=np.float64) if config.speed_term == "deficit" else speed
     total = (
         config.w_speed * speed_term

@@ -785,8 +785,9 @@ class SlotSimulation:
         assert state is not None
         idx = state.idx_of_row[self.slots.slot_row[stay]]
         lanes_stay = state.lanes[idx]
+        prev = state.speed - state.accel * self.step_length  # the speed one step earlier (stop events)
         own_stay = individual_reward(
-            cfg, state.speed[idx], self._emission[idx], state.accel[idx], self._speed_limit(lanes_stay)
+            cfg, state.speed[idx], self._emission[idx], state.accel[idx], self._speed_limit(lanes_stay), prev[idx]
         )
         # a leaving vehicle: its last speed on its last lane, no more emission or acceleration
         lanes_left = last_lane[left]
@@ -797,7 +798,9 @@ class SlotSimulation:
             shared, _ = share_rewards(cfg, own, self._rng)
             return shared
         # IntersectionZoo's fleet reward: the mean over the vehicle's lane, humans included
-        everyone = individual_reward(cfg, state.speed, self._emission, state.accel, self._speed_limit(state.lanes))
+        everyone = individual_reward(
+            cfg, state.speed, self._emission, state.accel, self._speed_limit(state.lanes), prev
+        )
         return share_rewards_by_lane(
             cfg,
             own,

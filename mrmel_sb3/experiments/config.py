@@ -45,9 +45,13 @@ class RewardSection:
     p_shared: float = 0.2
     speed_term: str = "deficit"
     fleet: str = "lane"
+    stop_penalty: str = "event"
 
     def validate(self, path: str) -> None:
-        from mrmel_sb3.ecodriving.reward import FLEET_MODES, SPEED_TERMS
+        from mrmel_sb3.ecodriving.reward import FLEET_MODES, SPEED_TERMS, STOP_PENALTIES
+
+        _check(self.stop_penalty in STOP_PENALTIES, f"{path}.stop_penalty", self.stop_penalty,
+               f"allowed: {list(STOP_PENALTIES)}")  # fmt: skip
 
         for name in ("w_emission", "w_stop", "w_accel"):
             _check(getattr(self, name) >= 0, f"{path}.{name}", getattr(self, name), "must be >= 0")

@@ -123,6 +123,7 @@ def make_env(cfg: ExperimentConfig, scenarios: Any, seed: int, n_sims: int | Non
             p_shared=r.p_shared,
             speed_term=r.speed_term,
             fleet=r.fleet,
+            stop_penalty=r.stop_penalty,
         ),
     )
 

@@ -5,7 +5,8 @@ return pays for speed, ``Σ v·dt``, pays the route length whatever the speed, s
 driving; the default ``v - v_lim`` makes the return a travel-time cost. Five fixed controllers drive every
 AV (100 % penetration) on 8 real intersections: SUMO's own driver with the AV vehicle type ("human-like"),
 GLOSA, and cruising at 60 %, 30 % and 15 % of the speed limit. Their order by mean per-vehicle return must
-be their order by mean per-vehicle (CO2 in g + travel time in s).
+be their order by mean per-vehicle (CO2 in g + time in s), both measured over the control region where
+the return is earned.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from mrmel_sb3.ecodriving.reward import RewardConfig
 from mrmel_sb3.ecodriving.scenarios import ScenarioSet
 from mrmel_sb3.ecodriving.simulation import SlotSimulation
 
-HORIZON = 300.0
+HORIZON = 1000.0  # the task's: crawlers at 15 % of the limit must finish too
 N_INTERSECTIONS = 8
 
 
@@ -36,9 +37,16 @@ def cruise(fraction: float, layout: ObservationLayout):
 
 
 def run(task, controller, reward: RewardConfig) -> tuple[float, float]:
-    """(mean per-vehicle return, mean per-vehicle CO2 g + travel time s) of one episode."""
+    """(mean per-vehicle return, mean per-vehicle CO2 g + time s) of one episode, both over the control region.
+
+    The return is earned while an AV is controlled (approach, junction, exit), so the objective is measured
+    there too: per completed vehicle, the CO2 emitted and the time spent in the control region.
+    """
     sim = SlotSimulation([task], n_slots=256, horizon=HORIZON, seed=0, auto_restart=False, reward_config=reward)
     returns: list[float] = []
+    co2: dict[int, float] = {}
+    time: dict[int, float] = {}
+    arrived: set[int] = set()
     try:
         obs = sim.reset(episode_seed=0)
         while not sim.finished:
@@ -47,10 +55,16 @@ def run(task, controller, reward: RewardConfig) -> tuple[float, float]:
                 info = infos[k]
                 if "episode" in info and "TimeLimit.truncated" not in info:
                     returns.append(info["episode"]["r"])
-        m = sim.metrics()
+            arrived.update(sim._arrived_rows)
+            state = sim.state
+            region = sim.tables.lane_controlled[np.maximum(state.lanes, 0)] & (state.lanes >= 0)
+            for row, e in zip(state.rows[region].tolist(), sim._emission[region].tolist()):
+                co2[row] = co2.get(row, 0.0) + e
+                time[row] = time.get(row, 0.0) + sim.step_length
     finally:
         sim.close()
-    return float(np.mean(returns)), m.co2_total_per_vehicle + m.travel_time
+    done = [r for r in time if r in arrived]
+    return float(np.mean(returns)), float(np.mean([co2[r] + time[r] for r in done]))
 
 
 def rankings(reward: RewardConfig) -> tuple[list[str], list[str], dict]:
@@ -77,5 +91,14 @@ def rankings(reward: RewardConfig) -> tuple[list[str], list[str], dict]:
 
 def test_default_reward_ranks_controllers_like_the_objective():
     by_return, by_objective, mean = rankings(RewardConfig())
+    assert all(np.isfinite(v).all() for v in mean.values()), mean
     assert by_return == by_objective, {n: (round(r, 1), round(j, 1)) for n, (r, j) in mean.items()}
     assert by_objective[-1] == "cruise15"
+
+
+def test_the_literal_speed_reward_misranks_them():
+    """The paper's literal ``v`` with a per-step stop penalty prefers GLOSA to human-like driving although
+    GLOSA takes longer for the same CO2 (measured: 11 s more in the control region, 1 g less): why the
+    default is ``v - v_lim`` with stop events."""
+    by_return, by_objective, _ = rankings(RewardConfig(speed_term="speed", stop_penalty="step"))
+    assert by_return != by_objective
