@@ -33,12 +33,20 @@ def test_every_paper_method_has_a_valid_config() -> None:
     # The paper's numbers are shown, not hidden in defaults.
     raw = yaml.safe_load((CONFIGS / "mrmel.yaml").read_text())
     assert raw["ppo"]["learning_rate"] == pytest.approx(1e-4) and raw["policy"]["net_arch"] == [256] * 4
-    assert raw["env"]["reward"] == {"w_emission": 30.0, "w_stop": 15.0, "w_accel": 10.0, "p_shared": 0.2}
+    assert raw["env"]["reward"] == {
+        "w_emission": 30.0, "w_stop": 15.0, "w_accel": 10.0, "p_shared": 0.2, "speed_term": "deficit", "fleet": "lane"
+    }  # fmt: skip
+    # The configs run on the built-in real dataset, not on a synthetic profile.
+    assert raw["env"]["dataset"] == "salt-lake-city" and raw["env"]["profile"] is None
+    assert found["mrmel"].env.dataset == "salt-lake-city" and found["mrmel"].env.profile is None
+    assert found["sumo"].controller == "sumo" and not found["sumo"].trains
 
 
 def test_overrides_apply_with_yaml_values() -> None:
     cfg = load_config(CONFIGS / "mrmel.yaml", ["ppo.learning_rate=3e-4", "env.penetration=[1.0]", "train.seed=7"])
     assert cfg.ppo.learning_rate == pytest.approx(3e-4) and cfg.env.penetration == [1.0] and cfg.train.seed == 7
+    synthetic = load_config(CONFIGS / "mrmel.yaml", ["env.dataset=null", "env.profile=salt-lake-city"])
+    assert synthetic.env.dataset is None and synthetic.env.profile == "salt-lake-city"
 
 
 @pytest.mark.parametrize(
@@ -52,7 +60,9 @@ def test_overrides_apply_with_yaml_values() -> None:
         (["ppo.n_steps=abc"], r"ppo\.n_steps='abc' is invalid; expected an integer"),
         (["gating=medium"], r"gating='medium' is invalid"),
         (["env.horizon=10"], r"env\.horizon=10\.0 is invalid; must exceed env\.warmup"),
-        (["env.dataset=some/folder"], r"env\.profile='salt-lake-city' is invalid; give exactly one"),
+        (["env.profile=salt-lake-city"], r"env\.profile='salt-lake-city' is invalid; give exactly one"),
+        (["env.dataset=null"], r"env\.profile=None is invalid; give exactly one"),
+        (["train.total_timesteps=5"], r"train\.total_timesteps was renamed train\.av_decisions"),
         (["train"], r"--set 'train' is invalid; use key\.path=value"),
         (["ppo.normalize_reward=maybe"], r"expected true or false"),
     ],
