@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import math
 from pathlib import Path
 
 import pytest
@@ -32,7 +33,11 @@ def test_ratio_of_sums_not_mean_of_percentages(tmp_path: Path) -> None:
     # (400 - 320) / 400 = 20 %, whereas the mean of per-scenario percentages would be 30 %.
     assert b.emission == pytest.approx(20.0)
     assert b.throughput == pytest.approx(100.0 * (31 - 30) / 30)
-    assert b.n_scenarios == 2 and b.n_seeds == 1 and b.emission_ci == 0.0
+    # One replicate: no interval (NaN), printed as n/a rather than a misleading ± 0.
+    assert b.n_scenarios == 2 and b.n_seeds == 1 and b.n_zeroed == 0
+    assert math.isnan(b.emission_ci) and math.isnan(b.throughput_ci)
+    _, body = table(result)
+    assert body == [["mrmel", "20.00 ± n/a", f"{100 / 30:.2f} ± n/a"]]
 
 
 def test_throughput_rule_gives_no_emission_credit(tmp_path: Path) -> None:
@@ -45,6 +50,45 @@ def test_throughput_rule_gives_no_emission_credit(tmp_path: Path) -> None:
     b = compare(read_rows([write_csv(tmp_path / "a.csv", rows)]))[("glosa", "slc", 1.0)]
     assert b.emission == pytest.approx(100.0 * (300 - 290) / 300)
     assert b.throughput == pytest.approx(100.0 * (29 - 30) / 30)
+    assert b.n_zeroed == 1
+
+
+def test_episodes_averaged_before_throughput_rule(tmp_path: Path) -> None:
+    # Two model seeds on s0: one loses throughput (9 < 10), the other gains (12). Their mean (10.5) does not
+    # lose throughput, so the scenario keeps its emission credit; scoring each episode alone would zero one.
+    rows = [
+        ("idm", "slc", 0.0, "s0", 0, 100.0, 10, 0),
+        ("m", "slc", 1.0, "s0", 0, 80.0, 9, 0),
+        ("m", "slc", 1.0, "s0", 0, 60.0, 12, 1),
+    ]
+    path = tmp_path / "a.csv"
+    with path.open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow([*COLUMNS, "model_seed"])
+        writer.writerows(rows)
+    b = compare(read_rows([path]))[("m", "slc", 1.0)]
+    assert b.emission == pytest.approx(30.0) and b.n_zeroed == 0
+    assert b.throughput == pytest.approx(5.0)
+    # (model seed, traffic seed) pairs are the replicates: model seed 0 alone is zeroed (0 %), model seed 1 gives 40 %.
+    assert b.n_seeds == 2 and b.n_scenarios == 1
+    assert b.emission_ci == pytest.approx(12.706 * math.sqrt(800.0) / math.sqrt(2), rel=1e-3)
+
+
+def test_every_scenario_zeroed_is_labelled(tmp_path: Path) -> None:
+    rows = [("idm", "slc", 0.0, "s0", 0, 100.0, 10), ("m", "slc", 1.0, "s0", 0, 50.0, 9)]
+    results = compare(read_rows([write_csv(tmp_path / "a.csv", rows)]))
+    assert results[("m", "slc", 1.0)].n_zeroed == 1 and results[("m", "slc", 1.0)].emission == 0.0
+    assert table(results)[1][0][1] == "0.00 (throughput rule)"
+
+
+def test_rows_with_other_settings_are_refused(tmp_path: Path) -> None:
+    path = tmp_path / "a.csv"
+    with path.open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow([*COLUMNS, "horizon"])
+        writer.writerows([("idm", "slc", 0.0, "s0", 0, 100.0, 10, 100), ("m", "slc", 1.0, "s0", 0, 90.0, 10, 300)])
+    with pytest.raises(ValueError, match=r"'m' rows were evaluated with other settings than the baseline's \(horizon=300"):
+        compare(read_rows([path]))
 
 
 def test_confidence_interval_over_seeds_and_episode_mean(tmp_path: Path) -> None:
@@ -82,7 +126,10 @@ def test_table_layout_and_files(tmp_path: Path) -> None:
     ("rows", "match"),
     [
         ([("m", "slc", 1.0, "s0", 0, 1.0, 1)], "no rows of the baseline"),
-        ([("idm", "slc", 0.0, "s0", 0, 1.0, 1), ("m", "slc", 1.0, "s9", 0, 1.0, 1)], "share no"),
+        (
+            [("idm", "slc", 0.0, "s0", 0, 1.0, 1), ("m", "slc", 1.0, "s9", 0, 1.0, 1)],
+            r"no rows for 1 \(scenario, seed\) pairs of the method, e.g. \('s9', 0\)",
+        ),
         (
             [
                 ("idm", "slc", 0.0, "s0", 0, 1.0, 1),
