@@ -87,7 +87,9 @@ def test_rows_with_other_settings_are_refused(tmp_path: Path) -> None:
         writer = csv.writer(fh)
         writer.writerow([*COLUMNS, "horizon"])
         writer.writerows([("idm", "slc", 0.0, "s0", 0, 100.0, 10, 100), ("m", "slc", 1.0, "s0", 0, 90.0, 10, 300)])
-    with pytest.raises(ValueError, match=r"'m' rows were evaluated with other settings than the baseline's \(horizon=300"):
+    with pytest.raises(
+        ValueError, match=r"'m' rows were evaluated with other settings than the baseline's \(horizon=300"
+    ):
         compare(read_rows([path]))
 
 
