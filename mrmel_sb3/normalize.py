@@ -22,6 +22,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
@@ -29,14 +30,27 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 class ActiveVecNormalize(VecNormalize):
     """:class:`VecNormalize` whose statistics only see active slots (see the module docstring).
 
-    :param venv: the env to wrap (flat ``Box`` observations with an ``active`` column)
-    :param active_index: column of the ``active`` flag in the observation
+    :param venv: the env to wrap (flat ``Box`` observations with an ``active`` column, or a ``Dict`` whose
+        ``active_key`` entry is such a Box, as :class:`~mrmel_sb3.vec_env.MRMELVecEnv` gives with soft gating)
+    :param active_index: column of the ``active`` flag in the observation (in ``observation[active_key]``)
+    :param active_key: Dict observations only: the key whose Box holds the flag
     :param kwargs: options of :class:`VecNormalize` (``norm_obs``, ``norm_reward``, ``gamma``...)
     """
 
-    def __init__(self, venv: VecEnv, active_index: int, **kwargs: Any) -> None:
+    def __init__(self, venv: VecEnv, active_index: int, active_key: str = "observation", **kwargs: Any) -> None:
         super().__init__(venv, **kwargs)
-        shape = self.observation_space.shape
+        space = self.observation_space
+        if isinstance(space, spaces.Dict):
+            if active_key not in space.spaces:
+                raise ValueError(
+                    f"ActiveVecNormalize: active_key={active_key!r} is not a key of {list(space.spaces)}; name the "
+                    "Dict key that holds the active flag"
+                )
+            space = space.spaces[active_key]
+            self.active_key: str | None = active_key
+        else:
+            self.active_key = None
+        shape = space.shape
         if shape is None or len(shape) != 1 or not -shape[0] <= int(active_index) < shape[0]:
             raise ValueError(
                 f"ActiveVecNormalize: active_index={active_index!r} is invalid; need a column of a flat observation "
@@ -45,8 +59,18 @@ class ActiveVecNormalize(VecNormalize):
         self.active_index = int(active_index)
         self._active = np.zeros(self.num_envs, dtype=bool)
 
+    def _flags(self, obs: Any) -> np.ndarray:
+        return np.asarray(obs if self.active_key is None else obs[self.active_key])
+
     def _active_of(self, obs: Any) -> np.ndarray:
-        return np.asarray(obs)[:, self.active_index] > 0.5
+        return self._flags(obs)[:, self.active_index] > 0.5
+
+    def _update_obs_rms(self, obs: Any, rows: np.ndarray) -> None:
+        if isinstance(obs, dict) and isinstance(self.obs_rms, dict):
+            for key, rms in self.obs_rms.items():
+                rms.update(obs[key][rows])
+        else:
+            self.obs_rms.update(obs[rows])
 
     def normalize_obs(self, obs: Any) -> Any:
         """Normalise an observation batch (or one observation) but keep the ``active`` column as it is.
@@ -55,8 +79,9 @@ class ActiveVecNormalize(VecNormalize):
         """
         out: Any = super().normalize_obs(obs)
         if self.norm_obs:
-            raw = np.asarray(obs)
-            out[..., self.active_index] = raw[..., self.active_index]
+            raw = self._flags(obs)
+            target = out if self.active_key is None else out[self.active_key]
+            target[..., self.active_index] = raw[..., self.active_index]
         return out
 
     def reset(self) -> Any:
@@ -65,7 +90,7 @@ class ActiveVecNormalize(VecNormalize):
         self.returns = np.zeros(self.num_envs)
         self._active = self._active_of(obs)
         if self.training and self.norm_obs and self._active.any():
-            self.obs_rms.update(obs[self._active])
+            self._update_obs_rms(obs, self._active)
         return self.normalize_obs(obs)
 
     def step_wait(self) -> VecEnvStepReturn:
@@ -76,7 +101,7 @@ class ActiveVecNormalize(VecNormalize):
         acted = self._active  # slots whose reward this is: active when the action was taken
         now = self._active_of(obs)
         if self.training and self.norm_obs and now.any():
-            self.obs_rms.update(obs[now])
+            self._update_obs_rms(obs, now)
         normalized = self.normalize_obs(obs)
         if self.training:
             self.returns = self.returns * self.gamma + rewards
@@ -94,3 +119,5 @@ class ActiveVecNormalize(VecNormalize):
         super().__setstate__(state)
         if "_active" not in state:  # pickled before the first step
             self._active = np.zeros(getattr(self, "num_envs", 0), dtype=bool)
+        if "active_key" not in state:  # pickled before Dict observations were supported: flat observations
+            self.active_key = None

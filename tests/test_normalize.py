@@ -91,3 +91,31 @@ def test_save_load_roundtrip(tmp_path):
     loaded = VecNormalize.load(str(tmp_path / "vn.pkl"), SlotsEnv(6, 2))
     assert isinstance(loaded, ActiveVecNormalize) and loaded.active_index == 2
     assert loaded.ret_rms.mean == pytest.approx(env.ret_rms.mean)
+
+
+class DictSlotsEnv(SlotsEnv):
+    """:class:`SlotsEnv` observed as MRMELVecEnv observes with soft gating: ``{"observation", "nominal"}``."""
+
+    def __init__(self, n: int = 10, n_active: int = 2) -> None:
+        super().__init__(n, n_active)
+        self.observation_space = spaces.Dict(
+            {"observation": self.observation_space, "nominal": spaces.Box(-np.inf, np.inf, (2,), np.float32)}
+        )
+
+    def _obs(self):
+        flat = super()._obs()
+        return {"observation": flat, "nominal": flat[:, :2] * 2.0}
+
+
+def test_dict_observations_use_the_active_key():
+    # soft gating appends the experts' nominal actions: the observation becomes a Dict
+    env = ActiveVecNormalize(DictSlotsEnv(10, 3), active_index=2, norm_obs=True, gamma=0.9)
+    obs = env.reset()
+    for _ in range(300):
+        obs, *_ = env.step(np.zeros((10, 1), dtype=np.float32))
+    np.testing.assert_array_equal(obs["observation"][:, 2], [1, 1, 1, 0, 0, 0, 0, 0, 0, 0])
+    assert env.obs_rms["observation"].mean[0] == pytest.approx(5.0, abs=0.3)  # active rows only
+    assert env.obs_rms["nominal"].mean[0] == pytest.approx(10.0, abs=0.6)
+    assert env.ret_rms.mean == pytest.approx(10.0, rel=0.1)
+    with pytest.raises(ValueError, match=r"active_key='obs' is not a key of \['nominal', 'observation'\]"):
+        ActiveVecNormalize(DictSlotsEnv(4, 1), active_index=2, active_key="obs")
