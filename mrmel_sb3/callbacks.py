@@ -6,6 +6,7 @@ import warnings
 
 from stable_baselines3.common.callbacks import BaseCallback
 
+from mrmel_sb3.mixer import OBS_KEY
 from mrmel_sb3.policies import MRMELActorCriticBase
 from mrmel_sb3.vec_env import MRMELVecEnv, find_mrmel_wrapper
 
@@ -83,7 +84,8 @@ class ActiveDecisionBudget(BaseCallback):
     every collected rollout is trained on (use ``model.learn(total_timesteps=<large>, callback=...)``).
 
     :param budget: decisions to train on (``None``: count only, never stop)
-    :param active_index: column of the ``active`` flag in a flat observation
+    :param active_index: column of the ``active`` flag in a flat observation (in its ``"observation"`` entry
+        when :class:`~mrmel_sb3.vec_env.MRMELVecEnv` makes it a Dict, as with soft gating)
     :param active_key: key of the flag in a Dict observation (instead of ``active_index``)
     :param progress_bar: show a tqdm bar in decisions
     :param verbose: verbosity level
@@ -129,7 +131,12 @@ class ActiveDecisionBudget(BaseCallback):
 
     def _active_count(self) -> int:
         obs = self.model._last_obs  # the observation the actions of this step were taken on
-        flags = obs[self.active_key] if self.active_key is not None else obs[:, self.active_index]  # type: ignore[index]
+        if self.active_key is not None:
+            flags = obs[self.active_key]  # type: ignore[index]
+        elif isinstance(obs, dict):  # MRMELVecEnv appended entries (soft gating): the task's observation is inside
+            flags = obs[OBS_KEY][:, self.active_index]
+        else:
+            flags = obs[:, self.active_index]  # type: ignore[index]
         return int((flags > 0.5).sum())
 
     def _on_step(self) -> bool:

@@ -19,10 +19,10 @@ from mrmel_sb3 import (
 )
 
 
-def _model() -> PPO:
+def _model(gating: str = "hard") -> PPO:
     venv = DummyVecEnv([lambda i=i: ActiveFlagEnv(episode_length=4, offset=i) for i in range(3)])
     venv.seed(0)
-    env = MRMELVecEnv(venv, [ConstantExpert(0.5, name="half"), ZeroExpert()], active_key=2)
+    env = MRMELVecEnv(venv, [ConstantExpert(0.5, name="half"), ZeroExpert()], gating=gating, active_key=2)
     return PPO(MRMELPolicy, env, n_steps=12, batch_size=6, n_epochs=1, seed=0, device="cpu",
                policy_kwargs={"net_arch": [8]}, rollout_buffer_class=ActiveAgentRolloutBuffer,
                rollout_buffer_kwargs={"active_index": 2})  # fmt: skip
@@ -37,15 +37,17 @@ class CountActive(BaseCallback):
         self.rollouts = 0
 
     def _on_step(self) -> bool:
-        self.active += int((self.model._last_obs[:, 2] > 0.5).sum())
+        obs = self.model._last_obs
+        self.active += int(((obs["observation"] if isinstance(obs, dict) else obs)[:, 2] > 0.5).sum())
         return True
 
     def _on_rollout_end(self) -> None:
         self.rollouts += 1
 
 
-def test_counts_active_decisions_and_stops_at_a_rollout_boundary():
-    model = _model()
+@pytest.mark.parametrize("gating", ["hard", "soft"])  # soft gating: Dict observations (nominal actions appended)
+def test_counts_active_decisions_and_stops_at_a_rollout_boundary(gating):
+    model = _model(gating)
     budget = ActiveDecisionBudget(50, active_index=2)
     count = CountActive()
     model.learn(10**9, callback=[count, budget])
