@@ -15,6 +15,7 @@ class TimeSpaceRecorder:
     """Trajectories of the vehicles entering the stop line of one approach.
 
     :param approach: approach name (``"A"``..``"D"``); ``None`` picks the approach with the most demand
+        among those with inflow (a single-approach task's own approach)
     :param keep_after: metres recorded past the stop line
     """
 
@@ -29,7 +30,8 @@ class TimeSpaceRecorder:
     def _setup(self, sim: Any) -> None:
         context = sim.context
         if self.approach is None:
-            self.approach = max(context.approaches, key=lambda a: a.flow).name
+            # a single-approach task (IntersectionZoo) has inflow on its approach only: the others stay empty
+            self.approach = max(context.inflow_approaches, key=lambda a: a.flow).name
         context.approach(self.approach)  # a one-line error for an unknown approach
         edges = tuple(sim.built.approach_edges.get(self.approach, (f"{self.approach}2TL",)))
         self._edges = edges
