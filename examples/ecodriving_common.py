@@ -4,8 +4,10 @@ Each example is one method of the paper written with the Python API; this module
 share, so every script shows only what makes its method different (its experts and gating):
 
 - :func:`parse_args`: the common flags (``--timesteps``, ``--seed``, ``--horizon``, ``--out``, ``--paper``, ...);
-- :func:`scenario_split`: held-out scenarios from the Salt Lake City profile;
-- :func:`train`: ``EcoDrivingVecEnv`` → ``MRMELVecEnv`` → ``VecNormalize`` → ``PPO(MRMELPolicy)``;
+- :func:`scenario_split`: training and held-out tasks of the built-in Salt Lake City dataset (IntersectionZoo's
+  single-approach tasks; held-out tasks come from other intersections);
+- :func:`train`: ``EcoDrivingVecEnv`` → ``MRMELVecEnv`` → ``ActiveVecNormalize`` → ``PPO(MRMELPolicy)``, with a
+  budget in AV decisions (:class:`~mrmel_sb3.ActiveDecisionBudget`);
 - :func:`evaluate` and :func:`print_result`: episodes on held-out scenarios against the all-human
   baseline, with the emission and throughput benefit computed as IntersectionZoo does.
 
@@ -25,12 +27,13 @@ from typing import Any
 
 import numpy as np
 from stable_baselines3 import PPO
-from stable_baselines3.common.vec_env import VecNormalize
 
 from mrmel_sb3 import (
     PAPER_POLICY_KWARGS,
     PAPER_PPO_KWARGS,
     ActiveAgentRolloutBuffer,
+    ActiveDecisionBudget,
+    ActiveVecNormalize,
     ExpertUsageCallback,
     MRMELController,
     MRMELPolicy,
@@ -41,7 +44,9 @@ from mrmel_sb3.ecodriving.scenarios import ScenarioSet
 from mrmel_sb3.ecodriving.vec_env import EcoDrivingVecEnv
 from mrmel_sb3.experiments.compare import aggregate_benefit
 
-PROFILE = "salt-lake-city"
+DATASET = "salt-lake-city"
+#: AV penetrations of the training tasks (the penetration is a context feature the policy observes).
+TRAIN_PENETRATIONS = (0.3, 1.0)
 #: The examples' small network (``--paper`` uses ``PAPER_POLICY_KWARGS``, 4×256).
 SMALL_POLICY_KWARGS: dict[str, Any] = {"net_arch": {"pi": [64, 64], "vf": [64, 64]}}
 #: The examples' learning rate (``--paper`` uses ``PAPER_PPO_KWARGS``, 1e-4, which needs a long budget).
@@ -69,7 +74,9 @@ def parse_args(description: str, argv: Sequence[str] | None, train: bool = True)
     p.add_argument("--n-test", type=int, default=2, help="held-out scenarios for the evaluation")
     p.add_argument("--eval-penetration", type=float, default=1.0, help="AV penetration of the evaluation episodes")
     if train:
-        p.add_argument("--timesteps", type=int, default=65536, help="training budget (AV decisions)")
+        p.add_argument(
+            "--timesteps", type=int, default=65536, help="training budget in AV decisions (slot-steps with an AV)"
+        )
         p.add_argument("--out", default="runs/examples", help="folder for TensorBoard logs and the model")
         p.add_argument("--paper", action="store_true", help="the paper's 4x256 networks and learning rate 1e-4")
         p.add_argument("--n-sims", type=int, default=2, help="SUMO simulations (worker processes)")
@@ -83,13 +90,15 @@ def parse_args(description: str, argv: Sequence[str] | None, train: bool = True)
 
 
 def scenario_split(args: argparse.Namespace) -> tuple[ScenarioSet, ScenarioSet]:
-    """Disjoint train and held-out test scenarios sampled from the Salt Lake City profile.
+    """Training tasks from the dataset's train split, each at every penetration of :data:`TRAIN_PENETRATIONS`,
+    and held-out tasks from its test split (other intersections).
 
     :param args: parsed arguments (``n_train``, ``n_test``, ``seed``)
     """
-    total = args.n_train + args.n_test
-    scenarios = ScenarioSet.from_profile(PROFILE, total, seed=args.seed)
-    return scenarios.train_test_split(test_fraction=args.n_test / total, seed=args.seed)
+    splits = ScenarioSet.from_intersectionzoo(DATASET).split_by_intersection()
+    train = splits["train"].subsample(args.n_train, seed=args.seed)
+    train = ScenarioSet([ctx.replace(penetration=p) for ctx in train for p in TRAIN_PENETRATIONS])
+    return train, splits["test"].subsample(args.n_test, seed=args.seed)
 
 
 @dataclass
@@ -123,8 +132,8 @@ def train(method: str, make_env: MakeEnv, args: argparse.Namespace) -> Trained:
     try:
         # Experts read the raw (physical) observation: MRMELVecEnv sits directly on the raw env.
         mixed = make_env(raw)
-        # The env scales its own observations; normalising them would also scale the active flag.
-        env = VecNormalize(mixed, norm_obs=False, norm_reward=True)
+        # The env scales its own observations: only rewards are normalised, with statistics from active slots.
+        env = ActiveVecNormalize(mixed, active_index=active, norm_obs=False, norm_reward=True)
         policy_kwargs = PAPER_POLICY_KWARGS if args.paper else SMALL_POLICY_KWARGS
         learning_rate = PAPER_PPO_KWARGS["learning_rate"] if args.paper else SMALL_LEARNING_RATE
         rollout = args.n_steps * env.num_envs
@@ -143,15 +152,16 @@ def train(method: str, make_env: MakeEnv, args: argparse.Namespace) -> Trained:
             device="cpu",
         )
         start = time.perf_counter()
-        # ExpertUsageCallback logs mrmel/expert_share/<name> per rollout (the paper's Figure 4).
-        model.learn(args.timesteps, progress_bar=not args.no_progress, callback=ExpertUsageCallback(),
-                    tb_log_name=method)  # fmt: skip
+        # ExpertUsageCallback logs mrmel/expert_share/<name> per rollout (the paper's Figure 4). The budget
+        # counts AV decisions (empty slots are not decisions) and stops at the rollout that spends it.
+        budget = ActiveDecisionBudget(args.timesteps, active_index=active, progress_bar=not args.no_progress)
+        model.learn(10**12, callback=[ExpertUsageCallback(), budget], tb_log_name=method)
         seconds = time.perf_counter() - start
         model.save(Path(args.out) / f"{method}.zip")
         mixer = mixed.mixer  # the same experts, bounds and gating, to drive simulations outside the VecEnv
     finally:
         raw.close()
-    print(f"trained {method} for {model.num_timesteps} steps in {seconds:.0f} s "
+    print(f"trained {method} for {model.av_decisions} AV decisions ({model.num_timesteps} slot-steps) in {seconds:.0f} s "
           f"(TensorBoard: tensorboard --logdir {Path(args.out) / 'tb'})")  # fmt: skip
     return Trained(model, mixer, active, seconds)
 
@@ -215,8 +225,9 @@ def evaluate(method: str, controller: Any, args: argparse.Namespace) -> Result:
         base = run_controller(ctx, None, seed=args.seed, horizon=args.horizon, penetration=0.0)
         ours = run_controller(ctx, controller, seed=args.seed, horizon=args.horizon, penetration=args.eval_penetration)
         episodes.append((base, ours))
-    baseline = {(b.scenario, b.seed): (b.co2_per_vehicle, float(b.throughput)) for b, _ in episodes}
-    measured = {(m.scenario, m.seed): (m.co2_per_vehicle, float(m.throughput)) for _, m in episodes}
+    # keyed (scenario, model seed, traffic seed), as compare() keys evaluation rows
+    baseline = {(b.scenario, 0, b.seed): (b.co2_per_vehicle, float(b.throughput)) for b, _ in episodes}
+    measured = {(m.scenario, 0, m.seed): (m.co2_per_vehicle, float(m.throughput)) for _, m in episodes}
     benefit = aggregate_benefit(measured, baseline)
     shares = controller.shares() if isinstance(controller, UsageCounter) else {}
     return Result(method, benefit.emission, benefit.throughput, episodes, shares)
@@ -240,7 +251,7 @@ def print_result(result: Result, args: argparse.Namespace) -> None:
     :param result: output of :func:`evaluate`
     :param args: parsed arguments
     """
-    print(f"\n{result.method} on {len(result.episodes)} held-out {PROFILE} scenario(s), "
+    print(f"\n{result.method} on {len(result.episodes)} held-out {DATASET} task(s), "
           f"AV penetration {args.eval_penetration:.0%}, horizon {args.horizon:g} s, seed {args.seed}:")  # fmt: skip
     print(f"  {'scenario':<24} {'CO2 g/veh (human)':>18} {'CO2 g/veh':>10} {'veh (human)':>12} {'veh':>5}")
     for base, ours in result.episodes:

@@ -6,6 +6,7 @@ import atexit
 import importlib
 import math
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -38,7 +39,7 @@ EXAMPLES = {
     "evaluate_glosa": [],
     "evaluate_idm": [],
 }
-#: One held-out scenario, 100 s episodes, one simulation of 4 slots, two rollouts of 32 steps.
+#: One held-out task, 100 s episodes, one simulation of 4 slots, rollouts of 32 steps, 256 AV decisions.
 TINY = ["--seed", "0", "--horizon", "100", "--n-train", "2", "--n-test", "1"]
 TINY_TRAIN = ["--timesteps", "256", "--n-sims", "1", "--slots", "4", "--n-steps", "32", "--no-progress"]
 
@@ -61,7 +62,11 @@ def test_example_runs(name: str, tmp_path: Path, capsys: pytest.CaptureFixture[s
         assert result.expert_shares == {}
         assert ours.n_av_controlled > 0
         return
-    assert f"trained {name.removeprefix('train_')} for 256 steps" in out
+    # the budget counts AV decisions: training stops at the end of the rollout that spends it
+    trained = re.search(rf"trained {name.removeprefix('train_')} for (\d+) AV decisions \((\d+) slot-steps\)", out)
+    assert trained, out
+    decisions, slot_steps = int(trained.group(1)), int(trained.group(2))
+    assert 256 <= decisions < 256 + 32 * 4 and slot_steps % (32 * 4) == 0 and decisions <= slot_steps
     assert (tmp_path / f"{name.removeprefix('train_')}.zip").is_file()
     assert list((tmp_path / "tb").rglob("events.out.tfevents.*"))
     assert list(result.expert_shares) == experts
