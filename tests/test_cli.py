@@ -3,8 +3,9 @@
 The one-line errors on bad input are rows of ``tests/test_bad_input_table.py``; only the one that needs a
 trained run (an existing run folder without ``--resume``) is here.
 
-One tiny MRMEL run is trained once for the module (:func:`run`) and reused. Budget: one simulation of
-4 slots, rollouts of ``N_STEPS × SLOTS = 128`` steps, 100 s episodes, 2 held-out scenarios.
+One tiny MRMEL run is trained once for the module (:func:`run`) and reused, on the built-in Salt Lake City
+dataset (the configs' default). Budget: 256 AV decisions in one simulation of 4 slots, rollouts of
+``N_STEPS × SLOTS = 128`` slot-steps, 100 s episodes, 2 held-out tasks.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ if "MRMEL_SB3_CACHE" not in os.environ:
 
 N_STEPS, SLOTS, N_SIMS = 32, 4, 1
 ROLLOUT = N_STEPS * SLOTS * N_SIMS  # timesteps per PPO rollout
-BUDGET = 2 * ROLLOUT  # N: a whole number of rollouts, so PPO stops exactly there
+BUDGET = 2 * ROLLOUT  # AV decisions; an AV is not in every slot at every step, so training takes more rollouts
 TINY = [
     "env.horizon=100",
     "env.n_train_scenarios=2",
@@ -58,8 +59,10 @@ TINY = [
 ]
 EXPERTS = ("glosa", "idm", "const_acc", "const_dec", "zero")
 ROW_COLUMNS = [
-    "method", "city", "penetration", "scenario", "scenario_index", "seed", "co2_per_vehicle", "throughput",
-    "travel_time", "stops_per_vehicle", "vehicles", "teleports", "collisions", "latitude", "longitude",
+    "method", "city", "penetration", "scenario", "scenario_index", "seed", "model_seed", "co2_per_vehicle",
+    "throughput", "travel_time", "stops_per_vehicle", "vehicles", "teleports", "collisions", "colliding_vehicles",
+    "sentinel_readings", "uncontrolled_av_share", "latitude", "longitude", "horizon", "warmup", "step_length",
+    "n_slots", "scenario_source", "emission_model", "settings_hash",
 ]  # fmt: skip
 EVAL = ["--n-scenarios", "2", "--seeds", "0", "1", "--penetration", "0.5", "--penetration", "1.0", "--horizon", "100"]
 
@@ -118,24 +121,49 @@ def evaluations(run: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str
 
 
 # train ---------------------------------------------------------------------------------------------
+def assert_share_steps(steps: list[int], num_timesteps: int) -> None:
+    """Expert shares are logged at the end of every rollout that had an AV decision (not in one spent in the
+    warm-up, before any AV is in a slot), at SB3's step count, the last at the end of training."""
+    boundaries = list(range(ROLLOUT, num_timesteps + 1, ROLLOUT))
+    assert steps and set(steps) <= set(boundaries) and steps == sorted(set(steps))
+    assert steps[-1] == num_timesteps  # the rollout that spent the budget had decisions
+
+
 def test_train_writes_model_checkpoints_and_tensorboard(run: Path) -> None:
+    import json
+
     from stable_baselines3 import PPO
 
     assert (run / "model.zip").is_file() and (run / "config.yaml").is_file()
     model = PPO.load(run / "model.zip", device="cpu")
     # the budget counts AV decisions; training stops at the first rollout boundary after it is spent
     assert BUDGET <= model.av_decisions < BUDGET + ROLLOUT and model.num_timesteps % ROLLOUT == 0
+    assert model.av_decisions <= model.num_timesteps  # at most one decision per slot-step
+    assert json.loads((run / "done.json").read_text())["av_decisions"] == model.av_decisions
     latest = (run / "checkpoints" / "latest").read_text().strip()
+    assert latest == f"step_{model.num_timesteps:012d}"  # the final checkpoint is named by SB3's step count
     assert (run / "checkpoints" / latest / "model.zip").is_file()
     assert (run / "checkpoints" / latest / "vecnormalize.pkl").is_file()
-    assert len(list((run / "checkpoints").glob("step_*"))) >= 2  # every BUDGET/2 steps and at the end
+    meta = json.loads((run / "checkpoints" / latest / "meta.json").read_text())
+    assert meta == {"num_timesteps": model.num_timesteps, "av_decisions": model.av_decisions}
+    assert len(list((run / "checkpoints").glob("step_*"))) >= 2  # every BUDGET/2 AV decisions and at the end
     tags = scalars(run / "tb")
     for name in EXPERTS:
         assert f"mrmel/expert_share/{name}" in tags
-    assert "eval/emission_benefit_pct" in tags and "eval/throughput_benefit_pct" in tags
-    assert [value for _, value in tags["env/faults"]] == [0.0, 0.0]  # no SUMO fault in a healthy run
-    steps = [step for step, _ in tags["mrmel/expert_share/glosa"]]
-    assert steps == list(range(ROLLOUT, model.num_timesteps + 1, ROLLOUT))
+    assert [step for step, _ in tags["env/faults"]] == list(range(ROLLOUT, model.num_timesteps + 1, ROLLOUT))
+    assert {value for _, value in tags["env/faults"]} == {0.0}  # no SUMO fault in a healthy run
+    assert_share_steps([step for step, _ in tags["mrmel/expert_share/glosa"]], model.num_timesteps)
+    # eval_freq = BUDGET: one held-out evaluation, at the start of the rollout after the budget was spent (the
+    # policy of the last update), logged although training stops in that rollout's first step
+    curve = read_csv(run / "eval_curve.csv")[1]
+    assert [(int(r["av_decisions"]), int(r["timesteps"]), float(r["penetration"])) for r in curve] == [
+        (model.av_decisions, model.num_timesteps, 1.0)
+    ]
+    for name in ("emission_benefit_pct", "throughput_benefit_pct"):
+        assert [step for step, _ in tags[f"eval/{name}"]] == [model.num_timesteps]
+        # one penetration: the overall benefit is that penetration's
+        assert tags[f"eval/{name}"] == tags[f"eval/p1/{name}"]
+        assert tags[f"eval/{name}"][0][1] == pytest.approx(float(curve[0][name]), abs=1e-3)
 
 
 def test_resume_extends_the_run_and_continues_its_log(
@@ -158,13 +186,20 @@ def test_resume_extends_the_run_and_continues_its_log(
     model = PPO.load(copy / "model.zip", device="cpu")
     expected = model.num_timesteps  # whole rollouts: the budget rounds up to the rollout that spends it
     assert expected % ROLLOUT == 0 and total <= model.av_decisions < total + ROLLOUT
-    assert json.loads((copy / "done.json").read_text())["num_timesteps"] == expected
+    assert expected > first.num_timesteps and model.av_decisions > first.av_decisions  # the count continued
+    done = json.loads((copy / "done.json").read_text())
+    assert (done["num_timesteps"], done["av_decisions"]) == (expected, model.av_decisions)
     assert (copy / "checkpoints" / "latest").read_text().strip() == f"step_{expected:012d}"
     # The same TensorBoard run folder, its steps continuing after the first run's (not restarting at 0).
     assert sorted(p.name for p in (copy / "tb").iterdir()) == ["mrmel_1"]
     assert len(list((copy / "tb" / "mrmel_1").glob("events.out.tfevents.*"))) == 2
-    steps = [step for step, _ in scalars(copy / "tb")["mrmel/expert_share/glosa"]]
-    assert steps == list(range(ROLLOUT, expected + 1, ROLLOUT))
+    tags = scalars(copy / "tb")
+    assert [step for step, _ in tags["env/faults"]] == list(range(ROLLOUT, expected + 1, ROLLOUT))
+    steps = [step for step, _ in tags["mrmel/expert_share/glosa"]]
+    assert_share_steps(steps, expected)
+    assert any(step > first.num_timesteps for step in steps)
+    # the resumed run evaluated again once its AV decisions passed the next multiple of eval_freq
+    assert [step for step, _ in tags["eval/emission_benefit_pct"]] == [first.num_timesteps, expected]
 
 
 def test_existing_run_without_resume_is_an_error(capsys: pytest.CaptureFixture[str], run: Path) -> None:
@@ -266,13 +301,14 @@ def test_plot_benefits(evaluations: dict[str, Path], tmp_path: Path, figures: li
     assert_png(out, 5 * 120, 6 * 120)
     (fig,) = figures
     ax = fig.axes[0]
-    # No latitude/longitude in the generated scenarios: a histogram of the per-scenario benefits.
     rows = read_rows([evaluations["run"], evaluations["idm"]])
     expected = per_scenario_benefits([r for r in rows if r["method"] == "idm" or float(r["penetration"]) == 1.0],
                                      "mrmel")  # fmt: skip
-    heights = [patch.get_height() for patch in ax.patches]
-    assert sum(heights) == len(expected) == 2  # every held-out scenario counted once
-    assert ax.get_xlabel() == "emission benefit (%)"
+    # The real intersections have latitude/longitude: a map, one point per held-out task coloured by its benefit.
+    assert len(expected) == 2 and ax.get_xlabel() == "longitude" and ax.get_ylabel() == "latitude"
+    (points,) = ax.collections
+    np.testing.assert_allclose(points.get_offsets(), [[float(r["longitude"]), float(r["latitude"])] for r in expected])
+    np.testing.assert_allclose(points.get_array(), [r["emission_benefit_pct"] for r in expected])
 
 
 @pytest.mark.parametrize("what", ["run", "idm"])

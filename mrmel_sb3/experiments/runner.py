@@ -73,9 +73,20 @@ class HeldOutEvalCallback(BaseCallback):
         self.cfg, self.scenarios, self.city, self.run, self.freq = cfg, scenarios, city, run, freq
         self._next = 0
         self._baseline: dict[Any, tuple[float, float]] | None = None
+        self._pending = False  # logged values not yet written (SB3 writes them at the end of the rollout)
 
     def _on_training_start(self) -> None:
         self._next = (self._count() // self.freq + 1) * self.freq
+
+    def _on_rollout_end(self) -> None:
+        self._pending = False
+
+    def _on_training_end(self) -> None:
+        # The budget stops training in the first step of the rollout after the budget is spent, before SB3
+        # writes the log: write an evaluation made at that rollout's start here, or it never reaches TensorBoard.
+        if self._pending:
+            self.logger.dump(self.model.num_timesteps)  # the steps trained on
+            self._pending = False
 
     def _count(self) -> int:
         return int(getattr(self.model, "av_decisions", self.num_timesteps))
@@ -118,6 +129,7 @@ class HeldOutEvalCallback(BaseCallback):
             logged[f"eval/{name}"] = sum(logged[f"eval/p{p}/{name}"] for p in pens) / len(pens)
         for key, value in logged.items():
             self.logger.record(key, value)
+        self._pending = True
         self._append_curve(cfg, rows)
         return logged
 
