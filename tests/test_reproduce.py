@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 from pathlib import Path
 
 import pytest
@@ -64,7 +65,10 @@ def test_reproduce_writes_table_figures_and_resumes(tmp_path: Path, monkeypatch:
         rows = list(csv.DictReader(fh))
     assert len(rows) == 2 * 2 * 1  # scenarios × penetrations (0.3, 1.0) × seeds
     readme = (results / "README.md").read_text()
-    assert "Budget: 128 training timesteps" in readme and "seeds [0]" in readme
+    assert "Budget: 128 AV decisions of training per method" in readme and "seeds [0]" in readme
+    # --budget counts AV decisions: the run spent them and stopped at the end of the rollout that did
+    done = json.loads((tmp_path / "runs" / "mrmel" / "done.json").read_text())
+    assert 128 <= done["av_decisions"] < 128 + 32 * 4 and done["num_timesteps"] % (32 * 4) == 0
     # Run again: everything is kept (nothing retrained, nothing re-evaluated).
     stamp = (tmp_path / "runs" / "mrmel" / "model.zip").stat().st_mtime_ns
     capsys.readouterr()
