@@ -5,13 +5,14 @@ the SUMO worker processes and the forkserver they were forked from; nothing gets
 The kill comes as soon as the first checkpoint that follows a PPO update is complete (so the Adam
 state in it is non-empty). ``mrmel-sb3 train --resume`` in a new process must then:
 
-- resume at the newest complete checkpoint (the ``resuming ... at N timesteps`` line = the folder's N);
-- lose at most one checkpoint interval rounded up to whole rollouts (:data:`LOSS_BOUND`) of the steps
-  collected before the kill (progress from the checkpoints and the TensorBoard events, whose step is
-  ``num_timesteps`` at the end of every rollout, written before that rollout is trained on and checkpointed);
-- reach the budget (the final model's ``num_timesteps``);
-- continue the VecNormalize statistics of the checkpoint (their sample count grows by exactly the steps
-  run after the resume; fresh statistics would have lost the checkpoint's count);
+- resume at the newest complete checkpoint (the ``resuming ... from step_<N> at <D> AV decisions`` line names
+  the folder and the checkpoint's AV decisions; ``N`` is SB3's ``num_timesteps``, the slot-steps trained on);
+- lose at most one checkpoint interval rounded up to a rollout (:data:`LOSS_BOUND`) of the AV decisions
+  collected before the kill (progress from the checkpoints and the TensorBoard ``time/av_decisions`` events,
+  written at the end of every rollout, before that rollout is trained on and checkpointed);
+- reach the budget (the final model's ``av_decisions``, at a rollout boundary);
+- continue the VecNormalize statistics of the checkpoint (their return count grows by exactly the AV
+  decisions run after the resume; fresh statistics would have lost the checkpoint's count);
 - continue from exactly the checkpoint: the model that ``train(..., resume=True)`` hands to ``learn`` has the
   checkpoint's step count, policy weights, Adam state and VecNormalize statistics, and its env the
   checkpoint's sampler state (:func:`resume_start` resumes in-process to look);
@@ -19,8 +20,8 @@ state in it is non-empty). ``mrmel-sb3 train --resume`` in a new process must th
   uninterrupted env with the run's seed has after as many sim episodes, and the resumed run starts, in every
   simulation, the (scenario, episode seed) the uninterrupted env starts next.
 
-Budget: one run of 2 simulations × 8 slots, rollouts of 16 × 16 = 256 steps, checkpoints every 400,
-2000 steps in all; about 30-40 s on an idle 2-core machine (the time limits below are sized for a loaded one).
+Budget: one run of 2 simulations × 8 slots on the built-in Salt Lake City tasks, rollouts of 16 × 16 = 256
+slot-steps, checkpoints every 400 AV decisions (the time limits below are sized for a loaded 2-core machine).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from __future__ import annotations
 import atexit
 import copy
 import io
+import json
 import math
 import os
 import pickle
@@ -58,17 +60,20 @@ if "MRMEL_SB3_CACHE" not in os.environ:
     os.environ["MRMEL_SB3_CACHE"] = _CACHE
 
 N_SIMS, SLOTS, N_STEPS = 2, 8, 16
-ROLLOUT = N_SIMS * SLOTS * N_STEPS  # 256 timesteps per PPO rollout
-INTERVAL = 400  # checkpoint interval (a multiple of the 16 steps per env step)
-# The guarantee of CheckpointEveryCallback: a checkpoint is written at the start of the first rollout at or
-# after each multiple of INTERVAL, before any step of that rollout. Checkpoints sit at rollout boundaries
-# (multiples of ROLLOUT), so two consecutive ones are at most ceil(INTERVAL / ROLLOUT) rollouts apart, and a
-# run never collects a step beyond the next checkpoint's boundary before that checkpoint is complete. A kill
-# at any instant thus loses at most this many of the steps collected (512 here: 1792 collected and logged,
-# killed while training on them, resumes at 1280):
-LOSS_BOUND = math.ceil(INTERVAL / ROLLOUT) * ROLLOUT
+ROLLOUT = N_SIMS * SLOTS * N_STEPS  # 256 slot-steps per PPO rollout: at most 256 AV decisions
+INTERVAL = 400  # checkpoint interval in AV decisions (train.checkpoint_freq)
+# The guarantee of CheckpointEveryCallback(unit="av_decisions"): a checkpoint is written at the start of the
+# first rollout that begins with at least the next multiple of INTERVAL AV decisions after the previous
+# checkpoint, before any step of that rollout. The boundary before it had fewer decisions than that multiple,
+# which is at most INTERVAL after the previous checkpoint's count, and one rollout adds at most ROLLOUT
+# decisions (one per slot-step). A run never collects a step beyond the next checkpoint's boundary before that
+# checkpoint is complete, so a kill at any instant loses fewer than one interval rounded up to a rollout of
+# the AV decisions collected. When every slot holds an AV at every step (decisions = slot-steps) this is
+# ceil(INTERVAL / ROLLOUT) whole rollouts (512; see test_loss_bound_is_what_the_callback_schedules).
+LOSS_BOUND = INTERVAL + ROLLOUT
 # The first run's budget is out of reach, so it is always killed mid-run however fast the machine is; the
-# resumed run extends from the newest checkpoint by two rollouts (only the budget may change on resume).
+# resumed run extends from the newest checkpoint by two rollouts' worth of AV decisions (only the budget may
+# change on resume).
 FIRST_BUDGET = 10_000_000
 TINY = [
     "env.horizon=120",
@@ -125,17 +130,24 @@ def _group_alive(pgid: int) -> bool:
     return True
 
 
-def _tensorboard_max_step(tb: Path) -> int:
-    """Largest ``num_timesteps`` SB3 logged to TensorBoard (it dumps at every rollout), 0 without events."""
+def _tensorboard_max(tb: Path) -> tuple[int, int]:
+    """Largest ``num_timesteps`` (event step) and ``time/av_decisions`` (value) SB3 logged to TensorBoard (it
+    dumps at the end of every rollout); 0 without events."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    best = 0
+    step = decisions = 0
     for events in tb.rglob("events.out.tfevents.*"):
         acc = EventAccumulator(str(events.parent), size_guidance={"scalars": 0})
         acc.Reload()
         for tag in acc.Tags().get("scalars", []):
-            best = max([best, *(e.step for e in acc.Scalars(tag))])
-    return best
+            step = max([step, *(e.step for e in acc.Scalars(tag))])
+            if tag == "time/av_decisions":
+                decisions = max([decisions, *(int(e.value) for e in acc.Scalars(tag))])
+    return step, decisions
+
+
+def _decisions_of(checkpoint: Path) -> int:
+    return int(json.loads((checkpoint / "meta.json").read_text())["av_decisions"])
 
 
 def _ret_count(path: Path) -> float:
@@ -195,13 +207,15 @@ def interrupted(tmp_path_factory: pytest.TempPathFactory) -> dict:
         group_gone = not _group_alive(pgid)
         newest = _latest(run)
         assert newest is not None
-        kill_step = max(_step_of(newest), _tensorboard_max_step(run / "tb"))
+        tb_step, tb_decisions = _tensorboard_max(run / "tb")
+        kill_step = max(_step_of(newest), tb_step)
+        kill_decisions = max(_decisions_of(newest), tb_decisions)
         checkpoints_at_kill = sorted(p.name for p in (run / "checkpoints").glob("step_*"))
         done_at_kill = (run / "done.json").exists()
         snapshot = base / "checkpoint_at_kill"
         shutil.copytree(newest, snapshot)  # the resumed run deletes old checkpoints (keeps 3)
 
-        budget = _step_of(newest) + 2 * ROLLOUT
+        budget = _decisions_of(newest) + 2 * ROLLOUT
         resumed = subprocess.run(_command(run, resume=True, budget=budget), capture_output=True, text=True, env=_env(cache),
                                  timeout=RUN_TIMEOUT, start_new_session=True)  # fmt: skip
         return {
@@ -211,6 +225,7 @@ def interrupted(tmp_path_factory: pytest.TempPathFactory) -> dict:
             "newest": newest,
             "snapshot": snapshot,
             "kill_step": kill_step,
+            "kill_decisions": kill_decisions,
             "checkpoints_at_kill": checkpoints_at_kill,
             "done_at_kill": done_at_kill,
             "resumed": resumed,
@@ -221,9 +236,10 @@ def interrupted(tmp_path_factory: pytest.TempPathFactory) -> dict:
 
 
 def _resumed_at(result: dict) -> tuple[str, int]:
+    """The checkpoint folder and the AV decisions the resumed run says it resumes from."""
     out = result["resumed"]
     assert out.returncode == 0, out.stdout + out.stderr
-    match = re.search(r"resuming \S+ from (step_\d+) at (\d+) timesteps", out.stdout)
+    match = re.search(r"resuming mrmel from (step_\d+) at (\d+) AV decisions", out.stdout)
     assert match, out.stdout
     return match.group(1), int(match.group(2))
 
@@ -235,38 +251,62 @@ def test_the_kill_took_the_whole_process_group(interrupted: dict) -> None:
 
 
 def test_resumes_at_the_newest_checkpoint(interrupted: dict) -> None:
-    folder, step = _resumed_at(interrupted)
+    folder, decisions = _resumed_at(interrupted)
     assert folder == interrupted["newest"].name
-    assert step == _step_of(interrupted["newest"])
-    assert step > ROLLOUT
+    assert decisions == _decisions_of(interrupted["newest"]) >= INTERVAL  # a scheduled checkpoint, not the start
+    assert _step_of(interrupted["newest"]) > ROLLOUT
 
 
 def test_loses_at_most_one_checkpoint_interval(interrupted: dict) -> None:
-    _, step = _resumed_at(interrupted)
+    _, decisions = _resumed_at(interrupted)
+    step = _step_of(interrupted["newest"])
     print(
-        f"kill at >= {interrupted['kill_step']} steps, checkpoints {interrupted['checkpoints_at_kill']}, resumed at {step}"
+        f"kill at >= {interrupted['kill_decisions']} AV decisions ({interrupted['kill_step']} steps), checkpoints "
+        f"{interrupted['checkpoints_at_kill']}, resumed at {decisions} AV decisions ({step} steps)"
     )
-    assert interrupted["kill_step"] >= step
-    assert interrupted["kill_step"] - step <= LOSS_BOUND, (interrupted["kill_step"], step, LOSS_BOUND)
+    assert interrupted["kill_step"] >= step and interrupted["kill_decisions"] >= decisions
+    lost = interrupted["kill_decisions"] - decisions
+    assert lost < LOSS_BOUND, (interrupted["kill_decisions"], decisions, LOSS_BOUND)
     # the newest checkpoint is one of the rollout boundaries the callback schedules
     assert step % ROLLOUT == 0
 
 
-def test_loss_bound_is_what_the_callback_schedules(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Drive CheckpointEveryCallback through 40 rollouts: the largest gap between its checkpoints is LOSS_BOUND."""
+def _schedule(monkeypatch: pytest.MonkeyPatch, per_rollout: list[int]) -> tuple[list[int], list[int]]:
+    """Drive CheckpointEveryCallback(unit="av_decisions") through rollouts with these AV decisions each; return
+    the AV decisions at the rollout boundaries and at the checkpoints it saved."""
     from mrmel_sb3.experiments import checkpoints
 
     saved: list[int] = []
-    monkeypatch.setattr(checkpoints, "save_checkpoint", lambda model, folder, keep: saved.append(model.num_timesteps))
-    callback = checkpoints.CheckpointEveryCallback(Path("unused"), INTERVAL)
-    callback.model = model = type("Model", (), {"num_timesteps": 0})()
+    monkeypatch.setattr(checkpoints, "save_checkpoint", lambda model, folder, keep: saved.append(model.av_decisions))
+    callback = checkpoints.CheckpointEveryCallback(Path("unused"), INTERVAL, unit="av_decisions")
+    callback.model = model = type("Model", (), {"num_timesteps": 0, "av_decisions": 0})()
     callback.num_timesteps = 0
     callback._on_training_start()
-    for boundary in range(0, 40 * ROLLOUT + 1, ROLLOUT):  # the start of the rollout after `boundary` steps
-        callback.num_timesteps = model.num_timesteps = boundary
+    boundaries = [0]
+    for k, decisions in enumerate([0, *per_rollout]):  # the start of the rollout after k rollouts
+        model.av_decisions += decisions
+        callback.num_timesteps = model.num_timesteps = k * ROLLOUT
+        boundaries.append(model.av_decisions)
         callback._on_rollout_start()
+    return boundaries[1:], saved
+
+
+def test_loss_bound_is_what_the_callback_schedules(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The largest gap between checkpoints in AV decisions stays below LOSS_BOUND, whatever the activity."""
+    # an AV in every slot at every step: AV decisions = slot-steps, checkpoints ceil(INTERVAL / ROLLOUT) rollouts apart
+    _, saved = _schedule(monkeypatch, [ROLLOUT] * 40)
     assert saved[:4] == [512, 1024, 1280, 1792]
-    assert np.diff([0, *saved]).max() == LOSS_BOUND
+    assert np.diff([0, *saved]).max() == math.ceil(INTERVAL / ROLLOUT) * ROLLOUT
+    # varying activity, empty rollouts (the warm-up) included: each checkpoint at the first boundary at or after
+    # the next multiple of INTERVAL, so less than INTERVAL + one rollout apart, and the bound is nearly reached
+    rng = np.random.default_rng(0)
+    per_rollout = [0, 0, *rng.integers(0, ROLLOUT + 1, size=400).tolist(), 399, ROLLOUT, ROLLOUT]
+    boundaries, saved = _schedule(monkeypatch, per_rollout)
+    gaps = np.diff([0, *saved])
+    assert len(saved) > 10 and gaps.max() < LOSS_BOUND and gaps.max() > LOSS_BOUND - ROLLOUT // 4
+    for previous, current in zip([0, *saved], saved):
+        multiple = (previous // INTERVAL + 1) * INTERVAL
+        assert current == next(b for b in boundaries if b >= multiple)
 
 
 def test_reaches_the_budget(interrupted: dict) -> None:
@@ -274,24 +314,29 @@ def test_reaches_the_budget(interrupted: dict) -> None:
 
     _resumed_at(interrupted)
     model = PPO.load(interrupted["run"] / "model.zip", device="cpu")
-    assert model.num_timesteps == interrupted["budget"]  # checkpoint + two whole rollouts, as uninterrupted
-    assert (interrupted["run"] / "done.json").is_file()
+    # the budget in AV decisions is spent, and training stopped at the end of the rollout that spent it
+    assert interrupted["budget"] <= model.av_decisions < interrupted["budget"] + ROLLOUT
+    assert model.num_timesteps % ROLLOUT == 0 and model.num_timesteps > _step_of(interrupted["newest"])
+    done = json.loads((interrupted["run"] / "done.json").read_text())
+    assert (done["num_timesteps"], done["av_decisions"]) == (model.num_timesteps, model.av_decisions)
 
 
 def test_vecnormalize_statistics_were_restored(interrupted: dict) -> None:
-    """The final statistics = the checkpoint's + one sample per env step after the resume (not fresh ones)."""
+    """The final statistics = the checkpoint's + one return sample per AV decision after the resume (not fresh
+    ones): ActiveVecNormalize updates its return statistics with the slots that were active for the reward."""
     from stable_baselines3 import PPO
 
-    _, step = _resumed_at(interrupted)
+    _, decisions = _resumed_at(interrupted)
     run, snapshot = interrupted["run"], interrupted["snapshot"]
     at_checkpoint = _ret_count(snapshot / "vecnormalize.pkl")
-    assert at_checkpoint == pytest.approx(step, abs=1e-3)  # one reward sample per env and step so far
-    final_steps = PPO.load(run / "model.zip", device="cpu").num_timesteps
+    assert at_checkpoint == pytest.approx(decisions, abs=1e-3)  # one return sample per AV decision so far
+    final_decisions = PPO.load(run / "model.zip", device="cpu").av_decisions
     final = _ret_count(run / "vecnormalize.pkl")
-    assert final == pytest.approx(at_checkpoint + (final_steps - step), abs=1e-3)
-    obs_ckpt, obs_final = _obs_count(snapshot / "vecnormalize.pkl"), _obs_count(run / "vecnormalize.pkl")
-    if obs_ckpt is not None:  # observation statistics, when the config normalises observations
-        assert obs_final == pytest.approx(obs_ckpt + (final_steps - step), abs=1e-3)
+    # plus the AVs of the one step that ended training (stepped, then not trained on nor counted)
+    extra = final - (at_checkpoint + (final_decisions - decisions))
+    assert -1e-3 < extra < N_SIMS * SLOTS + 1e-3, extra
+    # the env scales its own observations: no observation statistics (norm_obs=False), before and after
+    assert _obs_count(snapshot / "vecnormalize.pkl") is None and _obs_count(run / "vecnormalize.pkl") is None
 
 
 def _policy_state(model_zip: Path) -> dict:
@@ -343,6 +388,7 @@ def resume_start(interrupted: dict, tmp_path_factory: pytest.TempPathFactory) ->
         env = self.get_env()
         raw = env.unwrapped
         seen["num_timesteps"] = self.num_timesteps
+        seen["av_decisions"] = self.av_decisions
         seen["reset_num_timesteps"] = reset_num_timesteps
         seen["policy"] = copy.deepcopy(self.policy.state_dict())
         seen["optimizer"] = copy.deepcopy(self.policy.optimizer.state_dict())
@@ -355,7 +401,7 @@ def resume_start(interrupted: dict, tmp_path_factory: pytest.TempPathFactory) ->
         seen["episode"] = raw.get_attr("_episode")[:: raw.slots_per_sim]
         return self
 
-    cfg = load_config(CONFIG, [*TINY, f"train.total_timesteps={interrupted['budget']}"])
+    cfg = load_config(CONFIG, [*TINY, f"train.av_decisions={interrupted['budget']}"])
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(PPO, "learn", probe)
         train(cfg, run, resume=True, progress_bar=False)
@@ -367,6 +413,7 @@ def test_resume_hands_learn_the_checkpoint(interrupted: dict, resume_start: dict
     """Step count, weights, Adam state, VecNormalize statistics and sampler state are the checkpoint's."""
     snapshot = interrupted["snapshot"]
     assert resume_start["num_timesteps"] == _step_of(interrupted["newest"])
+    assert resume_start["av_decisions"] == _decisions_of(interrupted["newest"])  # the budget's count continues
     assert resume_start["reset_num_timesteps"] is False  # SB3 would restart the step count (and the TB steps)
     _assert_same_tensors(resume_start["policy"], _policy_state(snapshot / "model.zip"))
     saved = _optimizer_state(snapshot / "model.zip")
@@ -380,7 +427,7 @@ def test_resume_hands_learn_the_checkpoint(interrupted: dict, resume_start: dict
     assert (ret.count, ret.mean.tolist(), ret.var.tolist()) == (
         vecnorm["ret_rms"].count, vecnorm["ret_rms"].mean.tolist(), vecnorm["ret_rms"].var.tolist()
     )  # fmt: skip
-    assert ret.count == pytest.approx(resume_start["num_timesteps"], abs=1e-3)  # not fresh statistics
+    assert ret.count == pytest.approx(resume_start["av_decisions"], abs=1e-3)  # not fresh statistics
     assert (resume_start["obs_rms"] is None) == (vecnorm.get("obs_rms") is None)
     with (snapshot / "env_state.pkl").open("rb") as fh:
         env_state = pickle.load(fh)
