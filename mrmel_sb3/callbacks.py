@@ -88,6 +88,8 @@ class ActiveDecisionBudget(BaseCallback):
         when :class:`~mrmel_sb3.vec_env.MRMELVecEnv` makes it a Dict, as with soft gating)
     :param active_key: key of the flag in a Dict observation (instead of ``active_index``)
     :param progress_bar: show a tqdm bar in decisions
+    :param max_idle_rollouts: stop with an error after this many rollouts in a row without a single decision
+        (e.g. scenarios at 0 % AVs): the budget would never be spent
     :param verbose: verbosity level
     """
 
@@ -97,6 +99,7 @@ class ActiveDecisionBudget(BaseCallback):
         active_index: int | None = None,
         active_key: str | None = None,
         progress_bar: bool = False,
+        max_idle_rollouts: int = 50,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
@@ -110,6 +113,9 @@ class ActiveDecisionBudget(BaseCallback):
         self.progress_bar = progress_bar
         self._bar = None
         self._fresh_rollout = False
+        self.max_idle_rollouts = int(max_idle_rollouts)
+        self._idle = 0
+        self._at_rollout_start = 0
 
     @property
     def decisions(self) -> int:
@@ -128,6 +134,7 @@ class ActiveDecisionBudget(BaseCallback):
 
     def _on_rollout_start(self) -> None:
         self._fresh_rollout = True
+        self._at_rollout_start = self.decisions
 
     def _active_count(self) -> int:
         obs = self.model._last_obs  # the observation the actions of this step were taken on
@@ -154,6 +161,12 @@ class ActiveDecisionBudget(BaseCallback):
 
     def _on_rollout_end(self) -> None:
         self.logger.record("time/av_decisions", self.decisions)
+        self._idle = self._idle + 1 if self.decisions == self._at_rollout_start else 0
+        if self.budget is not None and self._idle >= self.max_idle_rollouts:
+            raise RuntimeError(
+                f"ActiveDecisionBudget: {self._idle} rollouts in a row without any agent decision (no active slot); "
+                "the budget would never be spent: check the penetration rate and the scenarios"
+            )
 
     def _on_training_end(self) -> None:
         if self._bar is not None:

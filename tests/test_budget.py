@@ -87,3 +87,22 @@ def test_dummy_env_sanity():
     env = ActiveFlagEnv()
     obs, _ = env.reset(seed=0)
     assert obs.shape == (3,) and np.isfinite(obs).all()
+
+
+def test_a_run_without_any_decision_stops_with_an_error():
+
+    class Empty(ActiveFlagEnv):
+        def reset(self, *, seed=None, options=None):
+            _, info = super().reset(seed=seed, options=options)
+            self.active = False
+            return np.zeros(3, dtype=np.float32), info
+
+    venv = DummyVecEnv([Empty for _ in range(2)])
+    env = MRMELVecEnv(venv, [ZeroExpert()], active_key=2)
+    model = PPO(MRMELPolicy, env, n_steps=4, batch_size=8, n_epochs=1, device="cpu", policy_kwargs={"net_arch": [8]},
+                rollout_buffer_class=ActiveAgentRolloutBuffer, rollout_buffer_kwargs={"active_index": 2})  # fmt: skip
+    with (
+        pytest.raises(RuntimeError, match="3 rollouts in a row without any agent decision"),
+        pytest.warns(RuntimeWarning),
+    ):
+        model.learn(10**6, callback=ActiveDecisionBudget(100, active_index=2, max_idle_rollouts=3))
