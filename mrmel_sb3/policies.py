@@ -166,7 +166,9 @@ class MRMELActorCriticBase(ActorCriticPolicy):
         self.log_std = nn.Parameter(self.log_std.data[: self.residual_dim].clone(), requires_grad=True)
         if self.expert_prior is not None:
             # the gate starts at the prior: the head's weights are ~0 (gain 0.01), its bias sets the logits
-            bias = self.action_net.bias.data
+            head = self.action_net
+            assert isinstance(head, nn.Linear)
+            bias = head.bias.data
             bias[self.residual_dim :] = th.log(th.as_tensor(self.expert_prior, dtype=bias.dtype))
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
 

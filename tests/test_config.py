@@ -34,7 +34,8 @@ def test_every_paper_method_has_a_valid_config() -> None:
     raw = yaml.safe_load((CONFIGS / "mrmel.yaml").read_text())
     assert raw["ppo"]["learning_rate"] == pytest.approx(1e-4) and raw["policy"]["net_arch"] == [256] * 4
     assert raw["env"]["reward"] == {
-        "w_emission": 30.0, "w_stop": 15.0, "w_accel": 10.0, "p_shared": 0.2, "speed_term": "deficit", "fleet": "lane"
+        "w_emission": 30.0, "w_stop": 15.0, "w_accel": 10.0, "p_shared": 0.2, "speed_term": "deficit", "fleet": "lane",
+        "stop_penalty": "event",
     }  # fmt: skip
     # The configs run on the built-in real dataset, not on a synthetic profile.
     assert raw["env"]["dataset"] == "salt-lake-city" and raw["env"]["profile"] is None
