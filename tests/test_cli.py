@@ -112,7 +112,7 @@ def evaluations(run: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str
     """Evaluation CSVs of the baseline (idm), glosa and the trained run, on the run's held-out scenarios."""
     folder = tmp_path_factory.mktemp("eval")
     out = {}
-    for what in ("idm", "glosa", str(run)):
+    for what in ("idm", "glosa", "sumo", str(run)):
         name = Path(what).name
         path = folder / f"{name}.csv"
         assert cli("evaluate", what, "--config", run / "config.yaml", *EVAL, "--workers", "2", "--out", path) == 0
@@ -212,7 +212,7 @@ def test_existing_run_without_resume_is_an_error(capsys: pytest.CaptureFixture[s
 # evaluate ------------------------------------------------------------------------------------------
 @pytest.mark.parametrize(
     ("name", "method", "penetrations"),
-    [("idm", "idm", {0.0}), ("glosa", "glosa", {0.5, 1.0}), ("run", "mrmel", {0.5, 1.0})],
+    [("idm", "idm", {0.0}), ("glosa", "glosa", {0.5, 1.0}), ("sumo", "sumo", {0.5, 1.0}), ("run", "mrmel", {0.5, 1.0})],
 )
 def test_evaluate_writes_one_row_per_episode(
     evaluations: dict[str, Path], name: str, method: str, penetrations: set[float]
@@ -230,7 +230,7 @@ def test_evaluate_writes_one_row_per_episode(
 
 def test_evaluations_share_the_held_out_scenarios(evaluations: dict[str, Path]) -> None:
     scenarios = [{r["scenario"] for r in read_csv(path)[1]} for path in evaluations.values()]
-    assert scenarios[0] == scenarios[1] == scenarios[2]
+    assert scenarios[0] == scenarios[1] == scenarios[2] == scenarios[3]
 
 
 # compare and plot ----------------------------------------------------------------------------------
@@ -239,12 +239,12 @@ def test_compare_writes_the_table(evaluations: dict[str, Path], tmp_path: Path) 
     assert cli("compare", *evaluations.values(), "--out", out) == 0
     _, rows = read_csv(out / "table.csv")
     assert sorted((r["method"], float(r["penetration"])) for r in rows) == [
-        ("glosa", 0.5), ("glosa", 1.0), ("mrmel", 0.5), ("mrmel", 1.0),
+        ("glosa", 0.5), ("glosa", 1.0), ("mrmel", 0.5), ("mrmel", 1.0), ("sumo", 0.5), ("sumo", 1.0),
     ]  # fmt: skip
     assert all(int(r["n_scenarios"]) == 2 and int(r["n_seeds"]) == 2 for r in rows)
     md = (out / "table.md").read_text().strip().splitlines()
-    assert len(md) == 2 + 2  # header, separator, one row per method
-    assert md[2].startswith("| glosa |") and md[3].startswith("| mrmel |")
+    assert len(md) == 2 + 3  # header, separator, one row per method (the paper's order, the reference first)
+    assert md[2].startswith("| sumo |") and md[3].startswith("| glosa |") and md[4].startswith("| mrmel |")
 
 
 @pytest.fixture

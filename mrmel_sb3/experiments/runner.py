@@ -346,12 +346,13 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
 
     :param args: parsed CLI arguments
     """
-    if args.what in ("idm", "glosa"):
+    if args.what in ("idm", "glosa", "sumo"):
         cfg = load_config(args.config) if args.config else None
         experts: tuple[str, ...] = ()
         model_path, gating = None, "hard"
-        # The table's IDM row is the baseline: everyone a human SUMO-IDM driver (penetration 0).
-        controller = "baseline" if args.what == "idm" else "glosa"
+        # The table's IDM row is the baseline: everyone a human SUMO-IDM driver (penetration 0); "sumo" is the
+        # reference of AVs with the AV vehicle type left to SUMO.
+        controller = "baseline" if args.what == "idm" else args.what
         method = args.method or args.what
     else:
         model, cfg = _model_and_config(args.what, args.config)
