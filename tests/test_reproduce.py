@@ -87,10 +87,13 @@ def test_quickstart_prints_a_benefit_table(tmp_path: Path, monkeypatch: pytest.M
     monkeypatch.setenv("MRMEL_SB3_CACHE", str(tmp_path / "cache"))
     assert main(["quickstart", "--timesteps", "256", "--out", str(tmp_path / "qs")]) == 0
     out = capsys.readouterr().out
-    assert "MRMEL vs all-human driving" in out
+    assert "Benefit over all-human driving" in out and "AVs left to SUMO" in out
     assert (tmp_path / "qs" / "run" / "model.zip").is_file()
     # The printed cells are what compare() computes from the evaluation CSVs the quick start wrote.
-    header, body = table(compare(read_rows([tmp_path / "qs" / "eval_idm.csv", tmp_path / "qs" / "eval_mrmel.csv"])))
-    assert len(body) == 1 and body[0][0] == "mrmel" and len(header) == 1 + 2 * 2  # 30 % and 100 %: Emis., Thr.
-    printed = out.split("MRMEL vs all-human driving", 1)[1].splitlines()[1:5]
-    assert printed == [f"  {name:40s} {cell}" for name, cell in zip(header[1:], body[0][1:])]
+    csvs = [tmp_path / "qs" / f"eval_{m}.csv" for m in ("idm", "mrmel", "sumo")]
+    header, body = table(compare(read_rows(csvs)))
+    rows = {row[0]: row for row in body}
+    assert set(rows) == {"mrmel", "sumo"} and len(header) == 1 + 2 * 2  # 30 % and 100 %: Emis., Thr.
+    printed = out.split("before any controller:", 1)[1].splitlines()[2:6]
+    expected = [f"  {name:40s} {rows['mrmel'][i]:>16s} {rows['sumo'][i]:>18s}" for i, name in enumerate(header[1:], 1)]
+    assert printed == expected

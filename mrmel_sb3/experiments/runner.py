@@ -587,16 +587,22 @@ def quickstart(timesteps: int | None, out: Path) -> None:
     run_dir = out / "run"
     if not _trained(run_dir, cfg.train.av_decisions):
         train(cfg, run_dir, resume=latest_checkpoint(RunPaths(run_dir).checkpoints) is not None)
-    print(f"evaluating on {cfg.env.n_test_scenarios} held-out scenarios against the all-human baseline ...")
-    base = load_config(default_configs_dir() / "idm.yaml", [f"env.{k}={v}" for k, v in (
+    print(f"evaluating on {cfg.env.n_test_scenarios} held-out tasks against the all-human baseline ...")
+    same = [f"env.{k}={v}" for k, v in (
         ("n_train_scenarios", cfg.env.n_train_scenarios), ("n_test_scenarios", cfg.env.n_test_scenarios),
         ("horizon", cfg.env.horizon), ("scenario_seed", cfg.env.scenario_seed))] + [
-        f"evaluate.seeds={cfg.evaluate.seeds}", f"evaluate.penetration={cfg.evaluate.penetration}"])  # fmt: skip
+        f"evaluate.seeds={cfg.evaluate.seeds}", f"evaluate.penetration={cfg.evaluate.penetration}"]  # fmt: skip
+    base = load_config(default_configs_dir() / "idm.yaml", same)
+    reference = load_config(default_configs_dir() / "sumo.yaml", same)
     csvs = [_evaluate_method(base, None, out / "eval_idm.csv", cfg.env.n_sims),
-            _evaluate_method(cfg, run_dir, out / "eval_mrmel.csv", cfg.env.n_sims)]  # fmt: skip
+            _evaluate_method(cfg, run_dir, out / "eval_mrmel.csv", cfg.env.n_sims),
+            _evaluate_method(reference, None, out / "eval_sumo.csv", cfg.env.n_sims)]  # fmt: skip
     results = compare(read_rows(csvs))
     header, body = table(results)
-    print("\nMRMEL vs all-human driving (positive = better; % of the baseline):")
-    for name, cell in zip(header[1:], body[0][1:]):
-        print(f"  {name:40s} {cell}")
+    rows = {row[0]: row for row in body}
+    print("\nBenefit over all-human driving (positive = better; % of the baseline), MRMEL beside the reference of")
+    print("AVs with the AV vehicle type left to SUMO (no control): the vehicle's own effect, before any controller:")
+    print(f"  {'':40s} {'MRMEL':>16s} {'AVs left to SUMO':>18s}")
+    for i, name in enumerate(header[1:], start=1):
+        print(f"  {name:40s} {rows['mrmel'][i]:>16s} {rows['sumo'][i]:>18s}")
     print(f"\nTensorBoard: tensorboard --logdir {RunPaths(run_dir).tensorboard}\nCSV: {csvs[1]}")
