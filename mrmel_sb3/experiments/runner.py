@@ -167,6 +167,8 @@ class FaultLogCallback(BaseCallback):
         uncontrolled = sum(m.av_steps_uncontrolled for m in done)
         if controlled + uncontrolled:
             self.logger.record("env/uncontrolled_av_share", uncontrolled / (controlled + uncontrolled))
+        # SUMO sentinel readings (e.g. a collision teleport's speed) replaced in the recent sim episodes
+        self.logger.record("env/sentinel_readings", sum(m.sentinel_readings for m in done))
 
 
 def _source(env_cfg: Any) -> str:
