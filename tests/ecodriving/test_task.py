@@ -147,32 +147,29 @@ def test_a_reached_slot_cap_is_counted(slc_tasks):
     assert metrics.n_av_uncontrolled > 0 and metrics.av_steps_controlled > 0
 
 
-def test_slot_handover_on_the_horizon_step_does_not_bootstrap_from_the_next_vehicle(slc_tasks):
+def test_slot_handover_on_the_horizon_step_does_not_bootstrap_from_the_next_vehicle(slc_tasks, tmp_path):
     """A vehicle that leaves on the horizon step ends with its own last observation, not truncated."""
-    task = _by_name(slc_tasks)["salt-lake-city/0/A"].replace(penetration=1.0)
+    from mrmel_sb3.ecodriving.builder import build_scenario
 
-    def leave_times(horizon: float) -> list[float]:
+    task = _by_name(slc_tasks)["salt-lake-city/0/A"].replace(penetration=1.0)
+    # one built demand for both runs: the horizon of a run then only decides when it ends
+    built = build_scenario(task, seed=0, horizon=400.0, cache_dir=tmp_path)
+
+    def run(horizon: float) -> list:
         # one slot, a queue of AVs waiting for it: whenever its vehicle leaves, the next one takes the slot
-        sim = SlotSimulation([task], n_slots=1, horizon=horizon, seed=0, auto_restart=False)
+        sim = SlotSimulation([built], n_slots=1, horizon=horizon, seed=0, auto_restart=False)
         try:
-            history = _run(sim)
-            times = [
-                25.0 + 0.5 * (i + 1)
-                for i, h in enumerate(history)
-                if "episode" in h[4][0] and "TimeLimit.truncated" not in h[4][0]
-            ]
+            return _run(sim)
         finally:
             sim.close()
-        return times
 
-    first = leave_times(400.0)
-    assert first, "the slot vehicle must leave at least once"
-    horizon = first[0]
-    sim = SlotSimulation([task], n_slots=1, horizon=horizon, seed=0, auto_restart=False)
-    try:
-        history = _run(sim)
-    finally:
-        sim.close()
+    first = run(400.0)
+    leaves = [i for i, h in enumerate(first) if "episode" in h[4][0] and "TimeLimit.truncated" not in h[4][0]]
+    assert leaves, "the slot vehicle must leave at least once"
+    k = leaves[0]
+    assert first[k][1][0][-1] == 1.0, "another AV takes the slot in the same step"  # the active flag
+    history = run(25.0 + 0.5 * (k + 1))  # the horizon falls on that very step
+    assert len(history) == k + 1
     obs, _new_obs, _rewards, dones, infos = history[-1]
     assert "sim_episode" in infos[0]
     assert dones[0] and "TimeLimit.truncated" not in infos[0], "the leaving vehicle terminates; it is not truncated"
