@@ -41,3 +41,14 @@ def test_no_curve_is_a_clear_error(tmp_path):
     (tmp_path / "run").mkdir()
     with pytest.raises(ValueError, match=r"none of .* has an eval_curve\.csv; train with train\.eval_freq > 0"):
         read_curves([tmp_path / "run"])
+
+
+def test_fixed_controllers_are_drawn_as_reference_lines(tmp_path):
+    from mrmel_sb3.experiments.plots import plot_learning_curves
+
+    _run(tmp_path / "a", "mrmel", 2.0)
+    plain = mpimg.imread(plot_learning_curves([tmp_path / "a"], tmp_path / "plain.png"))
+    refs = {("glosa", 0.3): (5.0, 2.0), ("glosa", 1.0): (7.0, 1.0), ("sumo", 1.0): (6.0, 3.0)}
+    with_refs = mpimg.imread(plot_learning_curves([tmp_path / "a"], tmp_path / "refs.png", references=refs))
+    assert plain.shape == with_refs.shape
+    assert (abs(plain - with_refs) > 0.1).any()  # the dashed lines (and their legend) changed the picture

@@ -201,14 +201,22 @@ def read_curves(run_dirs: Sequence[str | Path]) -> list[dict[str, Any]]:
     return rows
 
 
-def plot_learning_curves(run_dirs: Sequence[str | Path], out_file: str | Path, title: str | None = None) -> Path:
+def plot_learning_curves(
+    run_dirs: Sequence[str | Path],
+    out_file: str | Path,
+    title: str | None = None,
+    references: Mapping[tuple[str, float], tuple[float, float]] | None = None,
+) -> Path:
     """Held-out emission and throughput benefit (%) against AV decisions, per method and penetration.
 
-    Runs of the same method (e.g. several training seeds) are drawn in the same colour.
+    Runs of the same method (e.g. several training seeds) are drawn in the same colour; fixed controllers
+    evaluated on the same held-out tasks (``references``) are dashed horizontal lines.
 
     :param run_dirs: training run folders
     :param out_file: PNG path
     :param title: optional figure title
+    :param references: ``(method, penetration) -> (emission %, throughput %)``, e.g. from
+        :func:`~mrmel_sb3.experiments.compare.compare` on evaluation CSVs of GLOSA and the baseline
     """
     rows = read_curves(run_dirs)
     pens = sorted({float(r["penetration"]) for r in rows})
@@ -229,6 +237,13 @@ def plot_learning_curves(run_dirs: Sequence[str | Path], out_file: str | Path, t
             for i, key in enumerate(("emission_benefit_pct", "throughput_benefit_pct")):
                 y = np.array([float(r[key]) for r in group])[order]
                 axes[i][j].plot(x[order], y, marker=marker, ms=4, color=colours[method], label=f"{method} ({run})")
+        styles = iter(["--", "-.", ":", (0, (5, 1))])
+        for (method, ref_pen), (emission, throughput) in sorted((references or {}).items()):
+            if abs(ref_pen - pen) > 1e-9:
+                continue
+            style = next(styles, "--")
+            for i, value in enumerate((emission, throughput)):
+                axes[i][j].axhline(value, color="grey", lw=1.2, ls=style, label=f"{method} (fixed)")
         axes[0][j].set_title(f"{pen * 100:g} % AVs")
         axes[0][j].set_ylabel("emission benefit (%)")
         axes[1][j].set_ylabel("throughput benefit (%)")
