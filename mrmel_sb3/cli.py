@@ -13,12 +13,14 @@ from pathlib import Path
 
 def _parser() -> argparse.ArgumentParser:
     from mrmel_sb3.ecodriving.emissions import EMISSION_MODEL_NAMES
+    from mrmel_sb3.version import __version__
 
     parser = argparse.ArgumentParser(prog="mrmel-sb3", description="MRMEL for Stable-Baselines3: eco-driving on SUMO")
+    parser.add_argument("--version", action="version", version=f"mrmel-sb3 {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("train", help="train a method from a YAML config (configs/*.yaml)")
-    p.add_argument("config", help="YAML config file")
+    p.add_argument("config", help="YAML config file, or a packaged config's name (mrmel, mrtl, glosa, ...)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value by its dotted path, e.g. --set ppo.learning_rate=3e-4")  # fmt: skip
     p.add_argument("--out", default=None, help="run folder (default: <train.output_dir>/<method>)")

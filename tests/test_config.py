@@ -88,3 +88,15 @@ def test_fixed_controller_refuses_experts_and_bad_files(tmp_path: Path) -> None:
 def test_round_trip() -> None:
     cfg = load_config(CONFIGS / "mrmel_soft.yaml")
     assert from_dict(cfg.to_dict()) == cfg
+
+
+def test_packaged_configs_load_by_name_from_anywhere(tmp_path, monkeypatch):
+    from mrmel_sb3.cli import main
+
+    monkeypatch.chdir(tmp_path)  # outside the repository: no configs/ folder here
+    assert load_config("mrmel").method == "mrmel" and load_config("sumo").controller == "sumo"
+    with pytest.raises(ConfigError, match=r"'nosuch' does not exist; give a YAML file or a packaged config: \['glosa'"):
+        load_config("nosuch")
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--version"])
+    assert exit_info.value.code == 0

@@ -337,15 +337,24 @@ def apply_overrides(data: dict[str, Any], overrides: Sequence[str]) -> dict[str,
     return data
 
 
+#: The configs shipped with the package (one YAML per method).
+PACKAGED_CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
 def load_config(path: str | Path, overrides: Sequence[str] = ()) -> ExperimentConfig:
     """Read a YAML config file, apply ``--set`` overrides and validate.
 
-    :param path: YAML file
+    :param path: YAML file, or the name of a packaged config (``mrmel``, ``mrtl``, ``glosa``... the files of
+        ``mrmel_sb3/configs``), so that ``mrmel-sb3 train mrmel`` works outside the repository
     :param overrides: ``key.path=value`` strings
     """
     path = Path(path)
+    packaged = PACKAGED_CONFIGS / f"{path.name}.yaml"
+    if not path.is_file() and path.suffix == "" and path.parent == Path(".") and packaged.is_file():
+        path = packaged
     if not path.is_file():
-        raise ConfigError(f"config file {str(path)!r} does not exist")
+        names = sorted(p.stem for p in PACKAGED_CONFIGS.glob("*.yaml"))
+        raise ConfigError(f"config file {str(path)!r} does not exist; give a YAML file or a packaged config: {names}")
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as err:
