@@ -742,6 +742,20 @@ class EcoDrivingVecEnv(VecEnv):
         return [values[i // self.slots_per_sim] for i in idx]
 
     def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
+        from stable_baselines3.common.monitor import Monitor
+
+        if wrapper_class is Monitor and not getattr(self, "_warned_monitor", False):
+            # SB3's evaluate_policy (and EvalCallback) ask this before counting episodes: it would count each
+            # slot's dummy episode (an empty slot: reward 0, length 1) and report their mean
+            self._warned_monitor = True
+            warnings.warn(
+                "EcoDrivingVecEnv: SB3's evaluate_policy / EvalCallback count every slot's episodes, the empty "
+                "slots' dummy episodes included, and report no traffic metric; evaluate with "
+                "mrmel_sb3.experiments.evaluation (run_tasks / `mrmel-sb3 evaluate`) or "
+                "mrmel_sb3.experiments.runner.HeldOutEvalCallback instead",
+                UserWarning,
+                stacklevel=2,
+            )
         return [False] * len(list(self._get_indices(indices)))
 
     def get_images(self) -> Sequence[np.ndarray | None]:

@@ -117,3 +117,22 @@ def test_inprocess_single_simulation(scenarios, scenario_cache):
         assert obs.shape == (4, env.layout.size) and len(infos) == 4
     finally:
         env.close()
+
+
+def test_sb3_evaluate_policy_warns_and_points_to_the_eco_driving_evaluation(tiny_context, scenario_cache):
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    from mrmel_sb3.ecodriving.vec_env import EcoDrivingVecEnv
+
+    env = EcoDrivingVecEnv([tiny_context], slots_per_sim=4, start_method="inprocess", horizon=40.0,
+                           cache_dir=scenario_cache)  # fmt: skip
+
+    class Zero:
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            return np.zeros((len(obs), 1), dtype=np.float32), None
+
+    try:
+        with pytest.warns(UserWarning, match="evaluate_policy / EvalCallback count every slot's episodes.*run_tasks"):
+            evaluate_policy(Zero(), env, n_eval_episodes=2, warn=False)
+    finally:
+        env.close()
