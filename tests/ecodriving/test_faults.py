@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shutil
@@ -200,4 +201,26 @@ def test_ppo_learns_across_a_killed_worker(good, scenario_cache):
         assert callback.killed and model.num_timesteps == 2 * 16 * env.num_envs
         assert [f["sim"] for f in env.fault_log] == [0]
     finally:
+        env.close()
+
+
+def test_a_worker_that_stops_answering_is_killed_and_restarted(good, scenario_cache):
+    """``step_timeout``: a frozen worker (SIGSTOP) is handled like a dead one, the fault names the timeout."""
+    env = EcoDrivingVecEnv([good], n_sims=1, slots_per_sim=4, seed=0, cache_dir=scenario_cache, step_timeout=30.0,
+                           **FAST)  # fmt: skip
+    try:
+        env.reset()
+        _steps(env, 3)
+        frozen = env.worker_pids[0]
+        os.kill(frozen, signal.SIGSTOP)
+        with pytest.warns(RuntimeWarning, match="did not answer within 30 s"):
+            _obs, rewards, dones, infos = env.step(np.zeros((4, 1), dtype=np.float32))
+        assert dones.all() and all("mrmel_fault" in i for i in infos) and (rewards == 0).all()
+        assert env.worker_pids[0] != frozen and len(env.fault_log) == 1
+        assert "did not answer within 30 s" in env.fault_log[0]["error"]
+        results = _steps(env, 5)  # training goes on with the new worker
+        assert all(np.isfinite(r[1]).all() for r in results)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(frozen, signal.SIGKILL)
         env.close()
