@@ -1,0 +1,32 @@
+"""The README's result tables are what ``tools/readme_tables.py`` makes from the committed result files."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _tool():
+    spec = importlib.util.spec_from_file_location("readme_tables", ROOT / "tools" / "readme_tables.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_readme_tables_equal_what_the_command_makes():
+    tool = _tool()
+    text = (ROOT / "README.md").read_text()
+    names = [m.group("name") for m in tool.BLOCK.finditer(text)]
+    assert {"task-check", "quickstart", "first-look", "reproduction-300k", "reproduction-80k"} <= set(names)
+    assert tool.stale_blocks(text) == [], "run python tools/readme_tables.py"
+
+
+def test_a_hand_edited_number_is_caught():
+    tool = _tool()
+    text = (ROOT / "README.md").read_text()
+    block = next(m for m in tool.BLOCK.finditer(text) if m.group("name") == "task-check")
+    edited = text.replace(block.group("body"), block.group("body").replace("33.80", "34.80"), 1)
+    assert edited != text and tool.stale_blocks(edited) == ["task-check"]

@@ -1,0 +1,167 @@
+"""Generate the README's result tables from the committed result files (and check they match).
+
+Every measured table of the README sits between two markers::
+
+    <!-- generated: NAME -->
+    | ... the table ... |
+    <!-- end generated -->
+
+and is rebuilt by the generator ``NAME`` below from files committed under ``results/`` or
+``benchmarks/results/``, so that no number of those tables is typed by hand.
+
+    python tools/readme_tables.py           # rewrite the tables in README.md
+    python tools/readme_tables.py --check   # exit 1 (naming the tables) when README.md differs
+
+``tests/test_readme_tables.py`` runs the check.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import re
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+BLOCK = re.compile(r"(<!-- generated: (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- end generated -->)", re.S)
+
+
+def _read(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _benefits(csvs: list[Path]) -> dict[tuple[str, float], tuple[float, float, float, float]]:
+    """``(method, penetration) -> (emission, emission CI, throughput, throughput CI)`` from evaluation CSVs."""
+    sys.path.insert(0, str(ROOT))
+    from mrmel_sb3.experiments.compare import compare, read_rows
+
+    return {(m, p): (b.emission, b.emission_ci, b.throughput, b.throughput_ci) for (m, _, p), b in
+            compare(read_rows(csvs)).items()}  # fmt: skip
+
+
+def _table(csv_path: Path) -> dict[tuple[str, float], dict[str, str]]:
+    return {(r["method"], float(r["penetration"])): r for r in _read(csv_path)}
+
+
+def task_check() -> str:
+    """Fixed controllers on 40 real tasks (``benchmarks/task_check.py``)."""
+    t = _table(ROOT / "benchmarks/results/task_check/table.csv")
+    labels = {"sumo": "AVs left to SUMO (AV vehicle type, no control)", "glosa": "GLOSA"}
+    lines = ["| controller | 30 % emission | 30 % throughput | 100 % emission | 100 % throughput |",
+             "| --- | --- | --- | --- | --- |"]  # fmt: skip
+    for method, label in labels.items():
+        cells = []
+        for pen in (0.3, 1.0):
+            r = t[(method, pen)]
+            cells += [f"{float(r['emission_benefit_pct']):.2f} ± {float(r['emission_ci95']):.2f}",
+                      f"{float(r['throughput_benefit_pct']):.2f} ± {float(r['throughput_ci95']):.2f}"]  # fmt: skip
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def quickstart() -> str:
+    """The quick start's evaluation (``results/quickstart``: the CSVs ``mrmel-sb3 quickstart`` wrote)."""
+    folder = ROOT / "results/quickstart"
+    b = _benefits([folder / f"eval_{m}.csv" for m in ("idm", "mrmel", "sumo")])
+    lines = ["| % of the all-human baseline | MRMEL (quick start) | AVs left to SUMO (no control) |",
+             "| --- | ---: | ---: |"]  # fmt: skip
+    for pen in (0.3, 1.0):
+        for i, what in ((0, "emission"), (2, "throughput")):
+            lines.append(
+                f"| {pen * 100:g} % AVs, {what} benefit | {b[('mrmel', pen)][i]:.2f} | {b[('sumo', pen)][i]:.2f} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def first_look() -> str:
+    """One MRMEL run on the validation split with the references (``results/faithful-first-look``)."""
+    folder = ROOT / "results/faithful-first-look"
+    refs = _table(folder / "references_validation.csv")
+    lines = ["| validation, 1 seed (% of all-human) | 30 % emission | 30 % throughput | 100 % emission | 100 % throughput |",
+             "| --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
+    for method, label in (("sumo", "AVs left to SUMO (no control)"), ("glosa", "GLOSA")):
+        cells = [f"{float(refs[(method, p)][k]):.2f}" for p in (0.3, 1.0)
+                 for k in ("emission_benefit_pct", "throughput_benefit_pct")]  # fmt: skip
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    for curve in sorted(folder.glob("*_eval_curve.csv")):
+        run = curve.name[: -len("_eval_curve.csv")]
+        by_step: dict[int, dict[float, dict[str, str]]] = {}
+        for r in _read(curve):
+            by_step.setdefault(int(r["av_decisions"]), {})[float(r["penetration"])] = r
+        for step, pens in sorted(by_step.items()):
+            cells = [
+                f"{float(pens[p][k]):.2f}"
+                for p in (0.3, 1.0)
+                for k in ("emission_benefit_pct", "throughput_benefit_pct")
+            ]
+            lines.append(
+                f"| {pens[0.3]['method']} `{run}`, {step / 1e6:.2f} M AV decisions | " + " | ".join(cells) + " |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def _include(path: str) -> Callable[[], str]:
+    def make() -> str:
+        return (ROOT / path).read_text()
+
+    make.__doc__ = f"the table ``{path}`` as written by ``mrmel-sb3 compare``"
+    return make
+
+
+GENERATORS: dict[str, Callable[[], str]] = {
+    "task-check": task_check,
+    "quickstart": quickstart,
+    "first-look": first_look,
+    "reproduction-300k": _include("results/budget-300k/table.md"),
+    "reproduction-80k": _include("results/budget-80k/table.md"),
+}
+
+
+def render(text: str) -> str:
+    """README text with every generated block rebuilt.
+
+    :param text: README text
+    :raises ValueError: on a block naming an unknown generator
+    """
+
+    def rebuild(m: re.Match[str]) -> str:
+        name = m.group("name")
+        if name not in GENERATORS:
+            raise ValueError(f"README: generated block {name!r} is unknown; known: {sorted(GENERATORS)}")
+        return m.group(1) + GENERATORS[name]() + m.group(4)
+
+    return BLOCK.sub(rebuild, text)
+
+
+def stale_blocks(text: str) -> list[str]:
+    """Names of the generated blocks whose text differs from what the generators make.
+
+    :param text: README text
+    """
+    fresh = {m.group("name"): m.group("body") for m in BLOCK.finditer(render(text))}
+    return [m.group("name") for m in BLOCK.finditer(text) if m.group("body") != fresh[m.group("name")]]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--check", action="store_true", help="do not write; exit 1 when a table is stale")
+    args = parser.parse_args(argv)
+    text = README.read_text()
+    if args.check:
+        stale = stale_blocks(text)
+        if stale:
+            print(f"README.md: stale generated tables {stale}; run python tools/readme_tables.py")
+            return 1
+        print(f"README.md: {len(BLOCK.findall(text))} generated tables up to date")
+        return 0
+    README.write_text(render(text))
+    print(f"README.md: {len(BLOCK.findall(text))} generated tables written")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
