@@ -277,19 +277,21 @@ def assert_png(path: Path, height: int, width: int) -> None:
 def test_plot_usage(run: Path, tmp_path: Path, figures: list) -> None:
     out = tmp_path / "usage.png"
     assert cli("plot", "usage", run / "tb", "--out", out) == 0
-    assert_png(out, 4 * 120, 7 * 120)
+    assert_png(out, int(4.2 * 120), 8 * 120)
     (fig,) = figures
     ax = fig.axes[0]
     shares = {line.get_label(): line for line in ax.get_lines()}
     assert sorted(shares) == sorted(EXPERTS)  # one curve per expert, named after it
+    assert "mean episode return (right)" in [t.get_text() for t in ax.get_legend().get_texts()]
     logged = scalars(run / "tb")
-    for name, line in shares.items():  # in percent, at the logged steps
+    decisions = dict(logged["time/av_decisions"])  # the x axis: AV decisions at each rollout's end
+    for name, line in shares.items():  # in percent, against the AV decisions of the logged steps
         steps, values = zip(*logged[f"mrmel/expert_share/{name}"])
-        np.testing.assert_array_equal(line.get_xdata(), steps)
+        np.testing.assert_array_equal(line.get_xdata(), [decisions[s] for s in steps])
         np.testing.assert_allclose(line.get_ydata(), 100 * np.asarray(values))
     total = sum(np.asarray(line.get_ydata()) for line in shares.values())
     np.testing.assert_allclose(total, 100.0, rtol=1e-4)  # hard gating: the shares of every rollout sum to 100 %
-    assert ax.get_xlabel() == "environment steps" and "%" in ax.get_ylabel()
+    assert ax.get_xlabel() == "AV decisions" and "%" in ax.get_ylabel()
 
 
 def test_plot_benefits(evaluations: dict[str, Path], tmp_path: Path, figures: list) -> None:

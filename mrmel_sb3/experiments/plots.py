@@ -63,18 +63,42 @@ def plot_expert_usage(log_dir: str | Path, out_file: str | Path, title: str | No
     shares = {tag[len(SHARE_PREFIX) :]: v for tag, v in scalars.items() if tag.startswith(SHARE_PREFIX)}
     if not shares:
         raise ValueError(f"plot: no {SHARE_PREFIX}* scalars under {str(log_dir)!r}; train with ExpertUsageCallback")
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for name, (steps, values) in sorted(shares.items()):
-        ax.plot(steps, 100 * values, label=name)
-    ax.set_xlabel("environment steps")
+    # x axis in AV decisions when the run logged them (time/av_decisions at the same rollout ends)
+    decisions = scalars.get("time/av_decisions")
+    to_x: dict[int, float] | None = None
+    if decisions is not None:
+        to_x = dict(zip(decisions[0].tolist(), decisions[1].tolist()))
+
+    def xs(steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if to_x is None:
+            return steps, np.ones(len(steps), dtype=bool)
+        keep = np.array([int(s) in to_x for s in steps], dtype=bool)
+        return np.array([to_x[int(s)] for s in steps[keep]]), keep
+
+    fig, ax = plt.subplots(figsize=(8, 4.2))
+    markers = "osD^v<>P*X"
+    for i, (name, (steps, values)) in enumerate(sorted(shares.items())):
+        x, keep = xs(steps)
+        every = max(1, len(x) // 25)  # markers on a subset: readable with hundreds of rollouts
+        ax.plot(x, 100 * values[keep], label=name, marker=markers[i % len(markers)], ms=3.5, markevery=every, lw=1.3)
+    ax.set_xlabel("AV decisions" if to_x is not None else "environment steps")
+    if to_x is not None:
+        from matplotlib.ticker import EngFormatter
+
+        ax.xaxis.set_major_formatter(EngFormatter())
     ax.set_ylabel("use of nominal policy (%)")
+    ax.set_ylim(0, 100)
+    handles, labels = ax.get_legend_handles_labels()
     reward_tag = next((t for t in REWARD_TAGS if t in scalars), None)
     if reward_tag is not None:
         ax2 = ax.twinx()
         steps, values = scalars[reward_tag]
-        ax2.plot(steps, values, "k--", label="mean reward")
-        ax2.set_ylabel("mean reward")
-    ax.legend(loc="upper left", fontsize=8)
+        x, keep = xs(steps)
+        (line,) = ax2.plot(x, values[keep], "k--", lw=1.0, label="mean episode return (right)")
+        ax2.set_ylabel("mean episode return")
+        handles.append(line)
+        labels.append(line.get_label())
+    ax.legend(handles, labels, loc="upper left", bbox_to_anchor=(1.12, 1.0), fontsize=8, frameon=False)
     ax.set_title(title or "Expert usage during training")
     fig.tight_layout()
     return _save(fig, out_file)
