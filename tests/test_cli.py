@@ -325,6 +325,8 @@ def test_plot_time_space(run: Path, tmp_path: Path, what: str, figures: list) ->
     solid_black = [line for line in lines if line.get_linestyle() == "-" and line.get_color() == "black"]  # humans
     signal = [line for line in lines if line.get_linewidth() == 4]  # the signal state at the stop line
     assert signal and len(dashed) + len(solid_black) + len(signal) == len(lines)
+    legend = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert legend[:2] == ["human driver", "AV (one colour each)"] and "red" in legend
     if what == "idm":
         assert not dashed and solid_black  # the baseline: everyone human
     else:

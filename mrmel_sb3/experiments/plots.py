@@ -136,6 +136,16 @@ def plot_time_space(
         ax.plot([t0, t1], [stop_line, stop_line], color=colour.get(state, "grey"), lw=4, solid_capstyle="butt")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("position (m)")
+    from matplotlib.lines import Line2D
+
+    legend = [
+        Line2D([], [], color="black", lw=0.9, label="human driver"),
+        Line2D([], [], color="tab:blue", ls="--", lw=1.0, label="AV (one colour each)"),
+        Line2D([], [], color=colour.get("g", "green"), lw=4, label="signal green at the stop line"),
+        Line2D([], [], color=colour.get("y", "gold"), lw=4, label="yellow"),
+        Line2D([], [], color=colour.get("r", "red"), lw=4, label="red"),
+    ]
+    ax.legend(handles=legend, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
     ax.set_title(title or "Time–space diagram (humans solid, AVs dashed)")
     fig.tight_layout()
     return _save(fig, out_file)
