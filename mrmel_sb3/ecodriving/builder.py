@@ -59,7 +59,7 @@ from mrmel_sb3.ecodriving.sumo_home import ensure_sumo_home, sumo_binary, sumo_v
 ensure_sumo_home()
 
 #: Bump when the generated files change for the same context.
-BUILDER_VERSION = 2
+BUILDER_VERSION = 3
 #: Length of the feeder edges ``XA2X`` and ``XB2X`` of generated networks (m).
 FEEDER_LENGTH = 100.0
 #: Lane width of generated networks (m), as in IntersectionZoo.
@@ -191,6 +191,21 @@ def _atomic_write(path: Path, text: str) -> None:
             tmp.unlink()
 
 
+def demand_seed(context: ScenarioContext) -> int:
+    """Seed of a context's random draws that shape its traffic: everything but the penetration and the path.
+
+    Neither the AV penetration (common random numbers: the same human drivers and arrivals at every
+    penetration) nor where the network file lies (an IntersectionZoo dataset extracted into another cache
+    folder gives the same traffic) may change the traffic.
+
+    :param context: the scenario context
+    """
+    data = context.to_dict()
+    data.pop("penetration")
+    data.pop("net_file")
+    return int(_hash(data), 16)
+
+
 def make_vtypes(context: ScenarioContext) -> dict[str, VTypeInfo]:
     """All vehicle types of a context's demand (deterministic from the context).
 
@@ -201,7 +216,7 @@ def make_vtypes(context: ScenarioContext) -> dict[str, VTypeInfo]:
     :param context: the scenario context
     :return: vType id -> info, in a fixed order
     """
-    rng = np.random.default_rng(int(context.content_hash(), 16))
+    rng = np.random.default_rng(demand_seed(context))  # the same human drivers at every penetration
     out: dict[str, VTypeInfo] = {}
     for entry in context.vehicle_mix:
         variants = [False, True] if context.electric_share > 0 else [False]
@@ -468,7 +483,7 @@ def _routes_xml(
     # vehicles at every penetration (common random numbers), and the AVs at a lower penetration are a
     # subset of those at a higher one (is_av = u < p on the same u), so a method is compared with the
     # all-human baseline on exactly the same traffic.
-    rng = np.random.default_rng([seed, int(context.replace(penetration=0.0).content_hash(), 16)])
+    rng = np.random.default_rng([seed, demand_seed(context)])
     routes: list[str] = []
     arrivals: list[tuple[float, str, str, int]] = []  # (depart, route id, vehicle id stem, lane)
     for approach in context.inflow_approaches:  # a single-approach task: the other approaches stay empty

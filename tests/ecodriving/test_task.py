@@ -218,3 +218,20 @@ def test_idm_expert_matches_sumo_idm_on_a_recorded_leader(tmp_path):
     euler = idm_acceleration(v[:-1], gap[:-1], v_lead[:-1], v0, **params)
     assert np.abs(euler - a_sumo).mean() > 0.05
     assert IDMExpert().params == params
+
+
+def test_traffic_depends_neither_on_the_cache_folder_nor_on_the_penetration(tmp_path):
+    """The same task and seed give the same routes wherever the dataset was extracted, and the same human
+    drivers at every penetration (common random numbers)."""
+    from mrmel_sb3.ecodriving.builder import build_scenario, make_vtypes
+
+    here = _by_name(ScenarioSet.from_intersectionzoo("salt-lake-city"))["salt-lake-city/0/A"]
+    there = _by_name(ScenarioSet.from_intersectionzoo("salt-lake-city", cache_dir=tmp_path / "other"))[
+        "salt-lake-city/0/A"
+    ]
+    assert here.net_file != there.net_file
+    a = build_scenario(here.replace(penetration=1.0), seed=3, horizon=200.0, cache_dir=tmp_path / "c1")
+    b = build_scenario(there.replace(penetration=1.0), seed=3, horizon=200.0, cache_dir=tmp_path / "c2")
+    assert a.route_file.read_text().split("\n", 2)[2] == b.route_file.read_text().split("\n", 2)[2]
+    humans = {k: v for k, v in make_vtypes(here.replace(penetration=0.0)).items() if not v.is_av}
+    assert humans == {k: v for k, v in make_vtypes(here.replace(penetration=0.3)).items() if not v.is_av}
