@@ -97,8 +97,8 @@ def test_default_reward_ranks_controllers_like_the_objective():
 
 
 def test_the_literal_speed_reward_misranks_them():
-    """The paper's literal ``v`` with a per-step stop penalty prefers GLOSA to human-like driving although
-    GLOSA takes longer for the same CO2 (measured: 11 s more in the control region, 1 g less): why the
-    default is ``v - v_lim`` with stop events."""
+    """The paper's literal ``v`` with a per-step stop penalty misranks them (measured: cruising at 60 % of the
+    limit ahead of human-like driving, which takes less time and CO2): why the default is ``v - v_lim``
+    with stop events."""
     by_return, by_objective, _ = rankings(RewardConfig(speed_term="speed", stop_penalty="step"))
     assert by_return != by_objective
