@@ -282,8 +282,10 @@ def test_plot_usage(run: Path, tmp_path: Path, figures: list) -> None:
     ax = fig.axes[0]
     shares = {line.get_label(): line for line in ax.get_lines()}
     assert sorted(shares) == sorted(EXPERTS)  # one curve per expert, named after it
-    assert "mean episode return (right)" in [t.get_text() for t in ax.get_legend().get_texts()]
     logged = scalars(run / "tb")
+    # the mean return (right axis) is in the legend whenever SB3 logged one (a finished AV episode)
+    has_return = "rollout/ep_rew_mean" in logged
+    assert ("mean episode return (right)" in [t.get_text() for t in ax.get_legend().get_texts()]) == has_return
     decisions = dict(logged["time/av_decisions"])  # the x axis: AV decisions at each rollout's end
     for name, line in shares.items():  # in percent, against the AV decisions of the logged steps
         steps, values = zip(*logged[f"mrmel/expert_share/{name}"])
