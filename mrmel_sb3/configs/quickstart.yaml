@@ -31,6 +31,7 @@ policy:
   log_std_init: -1.0           # initial residual std exp(-1) = 0.37 m/s²: start near the nominal (our choice)
   residual_entropy_weight: 1.0
   expert_entropy_weight: 1.0
+  expert_prior: [0.6, 0.1, 0.1, 0.1, 0.1]   # gate starts on GLOSA: a uniform gate's argmax is an arbitrary expert per state (measured: a fresh quick start lost 84-97 % throughput without it)
 ppo:
   learning_rate: 3.0e-4        # the paper: 1.0e-4
   n_steps: 32                  # per slot; rollout = n_steps * n_sims * slots_per_sim
