@@ -16,7 +16,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from mrmel_sb3.callbacks import ActiveDecisionBudget, ExpertUsageCallback
 from mrmel_sb3.experiments import factory
 from mrmel_sb3.experiments.checkpoints import CheckpointEveryCallback, latest_checkpoint, load_env_state
-from mrmel_sb3.experiments.compare import aggregate_benefit, mean_by_key
+from mrmel_sb3.experiments.compare import PAPER_ORDER, aggregate_benefit, mean_by_key
 from mrmel_sb3.experiments.config import ExperimentConfig, from_dict, load_config
 from mrmel_sb3.experiments.evaluation import make_tasks, run_tasks, write_rows
 
@@ -447,18 +447,8 @@ REPRODUCE_SETTINGS: tuple[str, ...] = (
     "evaluate.penetration=[0.3, 1.0]",
 )
 REPRODUCE_BUDGET = 300_000
-#: Table order (the paper's).
-METHOD_ORDER = (
-    "sumo",
-    "glosa",
-    "multitask",
-    "mrtl",
-    "rrl_idm",
-    "rrl_const_acc",
-    "rrl_const_dec",
-    "mrmel",
-    "mrmel_soft",
-)
+#: Training / evaluation order of a reproduction: the table's (the paper's), after the baseline.
+METHOD_ORDER = tuple(m for m in PAPER_ORDER if m != "idm")
 
 
 def default_configs_dir() -> Path:
