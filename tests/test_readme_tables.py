@@ -27,6 +27,9 @@ def test_readme_tables_equal_what_the_command_makes():
 def test_a_hand_edited_number_is_caught():
     tool = _tool()
     text = (ROOT / "README.md").read_text()
+    import re
+
     block = next(m for m in tool.BLOCK.finditer(text) if m.group("name") == "task-check")
-    edited = text.replace(block.group("body"), block.group("body").replace("33.80", "34.80"), 1)
+    number = re.search(r"\d+\.\d\d", block.group("body")).group(0)  # the first measured number of the table
+    edited = text.replace(block.group("body"), block.group("body").replace(number, f"{float(number) + 1:.2f}", 1), 1)
     assert edited != text and tool.stale_blocks(edited) == ["task-check"]

@@ -19,9 +19,9 @@ pay for arriving sooner, and a controller that crawls at 30 % of the limit out-s
 (measured). ``Σ (v - v_lim)·dt = L - v_lim·T`` is, up to the route constant ``L``, a travel-time cost:
 the return then tracks the paper's objective, emissions plus travel time (its Eq. for π*). The stop
 penalty counts stops (events), as the paper's "penalty for vehicle stops": charged for every stopped step
-it outweighed the travel time (measured on 8 real intersections: with the literal ``v`` and a per-step
-stop penalty, cruising at 60 % of the limit out-scored human-like driving, which is faster for less CO2).
-With both, the return ranks fixed
+it outweighed the travel time in an earlier traffic draw (GLOSA, 11 s slower for the same CO2, out-scored
+human-like driving); with the literal ``v``, cruising at 60 % of the limit out-scores human-like driving,
+which is faster for less CO2 (measured on 8 real intersections). With both, the return ranks fixed
 controllers like the objective does (``tests/ecodriving/test_reward_ranking.py``).
 
 Fleet reward (IntersectionZoo's ``fleet_reward_ratio``, the paper's p = 0.2), ``fleet="lane"``: per

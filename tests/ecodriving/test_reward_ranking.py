@@ -97,8 +97,7 @@ def test_default_reward_ranks_controllers_like_the_objective():
 
 
 def test_the_literal_speed_reward_misranks_them():
-    """The paper's literal ``v`` with a per-step stop penalty misranks them (measured: cruising at 60 % of the
-    limit ahead of human-like driving, which takes less time and CO2): why the default is ``v - v_lim``
-    with stop events."""
-    by_return, by_objective, _ = rankings(RewardConfig(speed_term="speed", stop_penalty="step"))
+    """The paper's literal speed term ``v`` misranks them (measured: cruising at 60 % of the limit ahead of
+    human-like driving, which takes less time and CO2): why the default is ``v - v_lim``."""
+    by_return, by_objective, _ = rankings(RewardConfig(speed_term="speed"))
     assert by_return != by_objective
