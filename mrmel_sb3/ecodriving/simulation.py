@@ -786,21 +786,25 @@ class SlotSimulation:
         idx = state.idx_of_row[self.slots.slot_row[stay]]
         lanes_stay = state.lanes[idx]
         prev = state.speed - state.accel * self.step_length  # the speed one step earlier (stop events)
-        own_stay = individual_reward(
-            cfg, state.speed[idx], self._emission[idx], state.accel[idx], self._speed_limit(lanes_stay), prev[idx]
-        )
+        everyone = None
+        if cfg.fleet == "lane":  # every vehicle's own reward is needed for the lane means: the slots' are among them
+            everyone = individual_reward(
+                cfg, state.speed, self._emission, state.accel, self._speed_limit(state.lanes), prev
+            )
+            own_stay = everyone[idx]
+        else:
+            own_stay = individual_reward(
+                cfg, state.speed[idx], self._emission[idx], state.accel[idx], self._speed_limit(lanes_stay), prev[idx]
+            )
         # a leaving vehicle: its last speed on its last lane, no more emission or acceleration
         lanes_left = last_lane[left]
         zeros = np.zeros(len(left))
         own_left = individual_reward(cfg, last_speed[left], zeros, zeros, self._speed_limit(lanes_left))
         own = np.concatenate([own_stay, own_left])
-        if cfg.fleet == "simulation":
+        if everyone is None:
             shared, _ = share_rewards(cfg, own, self._rng)
             return shared
         # IntersectionZoo's fleet reward: the mean over the vehicle's lane, humans included
-        everyone = individual_reward(
-            cfg, state.speed, self._emission, state.accel, self._speed_limit(state.lanes), prev
-        )
         return share_rewards_by_lane(
             cfg,
             own,
