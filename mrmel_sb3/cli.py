@@ -147,7 +147,9 @@ def _dispatch(args: argparse.Namespace) -> int:
         if args.penetration is not None:
             rows = [r for r in rows if r["method"] == args.baseline or float(r["penetration"]) == args.penetration]
         points = per_scenario_benefits(rows, args.method, args.baseline)
-        print(f"wrote {plot_benefit_distribution(points, args.out, title=f'{args.method}: emission benefit')}")
+        at = "every penetration" if args.penetration is None else f"{args.penetration * 100:g} % AVs"
+        title = f"{args.method}: emission benefit per task, {at}"
+        print(f"wrote {plot_benefit_distribution(points, args.out, title=title)}")
         return 0
 
     # The rest needs the SUMO task.

@@ -172,6 +172,7 @@ def plot_benefit_distribution(
         )
         fig.colorbar(sc, ax=ax, label="emission benefit (%)")
         ax.set_xlabel("longitude")
+        ax.xaxis.set_major_locator(plt.MaxNLocator(5))  # six-digit longitudes overlap at the default density
         ax.set_ylabel("latitude")
     else:
         ax.hist(benefit, bins=min(30, max(5, len(benefit) // 2)), color="tab:green", edgecolor="k")
