@@ -25,6 +25,7 @@ _EXPORTS: dict[str, str] = {
     "Expert": "mrmel_sb3.experts",
     "FunctionExpert": "mrmel_sb3.experts",
     "ZeroExpert": "mrmel_sb3.experts",
+    "ExpertHold": "mrmel_sb3.hold",
     "ExpertMixer": "mrmel_sb3.mixer",
     "MixedAction": "mrmel_sb3.mixer",
     "MRMELController": "mrmel_sb3.mixer",
@@ -48,6 +49,7 @@ __all__ = [
     "ActiveVecNormalize",
     "ConstantExpert",
     "Expert",
+    "ExpertHold",
     "ExpertMixer",
     "ExpertUsageCallback",
     "FunctionExpert",
@@ -84,6 +86,7 @@ if TYPE_CHECKING:
     from mrmel_sb3.callbacks import ActiveDecisionBudget, ExpertUsageCallback
     from mrmel_sb3.distributions import MRMELDistribution
     from mrmel_sb3.experts import ConstantExpert, Expert, FunctionExpert, ZeroExpert
+    from mrmel_sb3.hold import ExpertHold
     from mrmel_sb3.mixer import ExpertMixer, MixedAction, MRMELController
     from mrmel_sb3.normalize import ActiveVecNormalize
     from mrmel_sb3.policies import PAPER_POLICY_KWARGS, PAPER_PPO_KWARGS, MRMELPolicy

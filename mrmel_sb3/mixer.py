@@ -18,6 +18,7 @@ import numpy as np
 from gymnasium import spaces
 
 from mrmel_sb3.experts import Expert, batch_size
+from mrmel_sb3.hold import ExpertHold
 from mrmel_sb3.policies import MASK_KEY, NOMINAL_KEY
 from mrmel_sb3.registry import ExpertSpec, make_experts
 from mrmel_sb3.spaces import GATINGS, Gating, MRMELActionSpace, _fmt
@@ -309,24 +310,43 @@ class MRMELController:
     """A trained MRMEL model as a plain controller ``raw observation batch -> applied actions``.
 
     For simulators that are not a VecEnv (evaluation loops, deployment). It applies the same mixing as
-    :class:`~mrmel_sb3.MRMELVecEnv` with the same experts, bounds and gating.
+    :class:`~mrmel_sb3.MRMELVecEnv` with the same experts, bounds, gating and expert hold.
 
     :param model: a trained SB3 model (``PPO``/``A2C``) with an ``MRMELPolicy``
     :param mixer: the mixer the model was trained with (same experts in the same order)
     :param deterministic: mean residual and most likely expert (``True``) or sampled actions
     :param vec_normalize: the ``VecNormalize`` the model was trained under, if it normalised observations
+    :param hold_steps: the ``hold_steps`` the model was trained with (the mixer must append the mask)
+    :param active_index: with a hold, the index of the active flag in a flat observation (a row without
+        an agent holds nothing); ``None``: every row is an agent
     """
 
-    def __init__(self, model: Any, mixer: ExpertMixer, deterministic: bool = True, vec_normalize: Any = None) -> None:
+    def __init__(
+        self,
+        model: Any,
+        mixer: ExpertMixer,
+        deterministic: bool = True,
+        vec_normalize: Any = None,
+        hold_steps: int = 1,
+        active_index: int | None = None,
+    ) -> None:
         if model.action_space != mixer.action_space:
             raise ValueError(
                 f"MRMELController: the model's action space {model.action_space} does not match the mixer's "
                 f"{mixer.action_space}; use the experts (and gating) the model was trained with"
             )
+        if hold_steps != 1 and not mixer.append_expert_mask:
+            raise ValueError(
+                f"MRMELController: hold_steps={hold_steps!r} needs a mixer with append_expert_mask=True "
+                "(the hold reaches the policy through the mask)"
+            )
         self.model = model
         self.mixer = mixer
         self.deterministic = deterministic
         self.vec_normalize = vec_normalize
+        self.hold_steps = int(hold_steps)
+        self.active_index = active_index
+        self.hold: ExpertHold | None = None  # sized at the first batch
         self.last: MixedAction | None = None
 
     def __call__(self, obs: Any) -> np.ndarray:
@@ -335,9 +355,24 @@ class MRMELController:
         :param obs: raw observation batch of the task
         """
         nominal, available = self.mixer.evaluate(obs)
+        if self.hold_steps != 1:
+            if self.hold is None or self.hold.n_envs != len(nominal):
+                self.hold = ExpertHold(len(nominal), self.mixer.n_experts, self.hold_steps)
+            available = self.hold.mask(available)
         policy_obs = self.mixer.augment(obs, nominal, available)
         if self.vec_normalize is not None:
             policy_obs = self.vec_normalize.normalize_obs(policy_obs)
         actions, _ = self.model.predict(policy_obs, deterministic=self.deterministic)
         self.last = self.mixer.combine(actions, nominal)
+        if self.hold is not None:
+            active = None if self.active_index is None else np.asarray(obs)[:, self.active_index] > 0.5
+            self.hold.update(self.last.expert, active)
         return self.last.applied
+
+    def end_episodes(self, rows: np.ndarray) -> None:
+        """Tell the controller that these rows' agents are gone (a slot's vehicle left): holds end.
+
+        :param rows: row indices
+        """
+        if self.hold is not None:
+            self.hold.release(rows)

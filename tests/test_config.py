@@ -60,6 +60,8 @@ def test_overrides_apply_with_yaml_values() -> None:
         (["experts=[glosa, nope]"], r"experts\[1\]='nope' is invalid; allowed"),
         (["ppo.n_steps=abc"], r"ppo\.n_steps='abc' is invalid; expected an integer"),
         (["gating=medium"], r"gating='medium' is invalid"),
+        (["hold_steps=0"], r"hold_steps=0 is invalid; must be an integer >= 1"),
+        (["gating=soft", "hold_steps=4"], r"hold_steps=4 is invalid; needs gating: hard"),
         (["env.horizon=10"], r"env\.horizon=10\.0 is invalid; must exceed env\.warmup"),
         (["env.profile=salt-lake-city"], r"env\.profile='salt-lake-city' is invalid; give exactly one"),
         (["env.dataset=null"], r"env\.profile=None is invalid; give exactly one"),

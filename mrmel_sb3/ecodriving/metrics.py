@@ -377,11 +377,15 @@ def _run_controller(
         auto_restart=False,
     )
     act = _make_controller(controller, sim.layout)
+    # a stateful controller (an MRMEL model holding its experts) learns which slots' vehicles left
+    end_episodes = getattr(controller, "end_episodes", None)
     try:
         obs = sim.reset(episode_seed=int(seed))
         while True:
             actions = None if act is None else np.asarray(act(obs), dtype=np.float64).reshape(sim.n_slots, 1)
-            obs, _, _, infos = sim.step(actions)
+            obs, _, dones, infos = sim.step(actions)
+            if end_episodes is not None and dones.any():
+                end_episodes(np.flatnonzero(dones))
             if on_step is not None:
                 on_step(sim)
             if "sim_episode" in infos[0]:

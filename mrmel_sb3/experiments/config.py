@@ -193,11 +193,15 @@ class ExperimentConfig:
     - ``controller`` set (``idm`` / ``glosa``): a fixed controller, no training;
     - otherwise PPO trains ``MRMELPolicy`` over ``experts``: multi-task RL = ``[zero]``, RRL(X) = ``[X]``,
       MRTL = ``[glosa]``, MRMEL = the pool of five.
+
+    ``hold_steps`` keeps each chosen expert for that many steps (:class:`~mrmel_sb3.hold.ExpertHold`);
+    ``1`` is the paper's choice at every step.
     """
 
     method: str
     experts: list[str] = field(default_factory=list)
     gating: str = "hard"
+    hold_steps: int = 1
     controller: str | None = None
     env: EnvSection = field(default_factory=EnvSection)
     policy: PolicySection = field(default_factory=PolicySection)
@@ -210,6 +214,10 @@ class ExperimentConfig:
         _check(bool(self.method) and self.method.replace("_", "").replace("-", "").isalnum(), f"{p}method",
                self.method, "use letters, digits, '_' or '-'")  # fmt: skip
         _check(self.gating in ("hard", "soft"), f"{p}gating", self.gating, "allowed: ['hard', 'soft']")
+        _check(isinstance(self.hold_steps, int) and not isinstance(self.hold_steps, bool) and self.hold_steps >= 1,
+               f"{p}hold_steps", self.hold_steps, "must be an integer >= 1 (1: choose an expert every step)")  # fmt: skip
+        _check(self.hold_steps == 1 or self.gating == "hard", f"{p}hold_steps", self.hold_steps,
+               "needs gating: hard (soft gating has no choice to hold)")  # fmt: skip
         if self.controller is not None:
             _check(self.controller in CONTROLLERS, f"{p}controller", self.controller, f"allowed: {list(CONTROLLERS)}")
             _check(not self.experts, f"{p}experts", self.experts, "must be empty for a fixed controller")

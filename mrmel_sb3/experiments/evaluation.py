@@ -78,6 +78,7 @@ class EvalTask:
     :param scenario_source: where the scenarios come from (dataset or profile name), written in the row
     :param model_seed: training seed of the model (rows of independently trained models differ here)
     :param emission_model: emission model name (``sumo`` or ``neuralmoves``)
+    :param hold_steps: expert hold the model was trained with (``1``: none)
     """
 
     method: str
@@ -97,6 +98,7 @@ class EvalTask:
     scenario_source: str = ""
     model_seed: int = 0
     emission_model: str = "sumo"
+    hold_steps: int = 1
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -126,11 +128,14 @@ def make_controller(task: EvalTask) -> Callable[[Any], Any] | str | None:
         return None
     if task.controller in ("idm", "glosa"):
         return task.controller
+    from mrmel_sb3.ecodriving.observation import ObservationLayout
     from mrmel_sb3.experiments.factory import make_mixer
     from mrmel_sb3.mixer import MRMELController
 
     model = _load_model(str(task.model_path))
-    return MRMELController(model, make_mixer(task.experts, task.gating))
+    layout = ObservationLayout()
+    mixer = make_mixer(task.experts, task.gating, layout, hold_steps=task.hold_steps)
+    return MRMELController(model, mixer, hold_steps=task.hold_steps, active_index=layout.index("active"))
 
 
 def run_task(task: EvalTask) -> dict[str, Any]:
@@ -285,6 +290,7 @@ def make_tasks(
     scenario_source: str = "",
     model_seed: int = 0,
     emission_model: str = "sumo",
+    hold_steps: int = 1,
 ) -> list[EvalTask]:
     """The scenario × penetration × seed product (the baseline runs once per scenario and seed).
 
@@ -304,6 +310,7 @@ def make_tasks(
     :param scenario_source: dataset or profile name written in the rows (default: ``city``)
     :param model_seed: training seed of the model
     :param emission_model: emission model name (``sumo`` or ``neuralmoves``)
+    :param hold_steps: the model's expert hold
     """
     pens = [0.0] if controller == "baseline" else list(penetrations)
     return [
@@ -325,6 +332,7 @@ def make_tasks(
             scenario_source=scenario_source or city,
             model_seed=model_seed,
             emission_model=emission_model,
+            hold_steps=hold_steps,
         )
         for i, ctx in enumerate(scenarios)
         for p in pens

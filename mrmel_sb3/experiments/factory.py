@@ -14,7 +14,7 @@ import torch as th
 from gymnasium import spaces
 
 from mrmel_sb3.experiments.config import EnvSection, ExperimentConfig
-from mrmel_sb3.mixer import ExpertMixer
+from mrmel_sb3.mixer import OBS_KEY, ExpertMixer
 from mrmel_sb3.registry import BUILTIN_EXPERTS
 from mrmel_sb3.registry import make_experts as registry_make_experts
 
@@ -45,17 +45,21 @@ def action_space() -> spaces.Box:
     return spaces.Box(np.float32(ACTION_LOW), np.float32(ACTION_HIGH), shape=(1,), dtype=np.float32)
 
 
-def make_mixer(names: list[str] | tuple[str, ...], gating: str = "hard", layout: Any = None) -> ExpertMixer:
+def make_mixer(
+    names: list[str] | tuple[str, ...], gating: str = "hard", layout: Any = None, hold_steps: int = 1
+) -> ExpertMixer:
     """The mixer a model of these experts was trained with (for evaluation outside the VecEnv).
 
     :param names: expert names, in training order
     :param gating: ``hard`` or ``soft``
     :param layout: observation layout (default when ``None``)
+    :param hold_steps: the model's expert hold (a hold appends the expert mask, as in training)
     """
     from mrmel_sb3.ecodriving.observation import ObservationLayout
 
     layout = layout if layout is not None else ObservationLayout()
-    return ExpertMixer(make_experts(names, layout), action_space(), layout.observation_space(), gating=gating)  # type: ignore[arg-type]
+    return ExpertMixer(make_experts(names, layout), action_space(), layout.observation_space(), gating=gating,  # type: ignore[arg-type]
+                       append_expert_mask=hold_steps != 1)  # fmt: skip
 
 
 def scenario_sets(env: EnvSection) -> tuple[Any, Any, str]:
@@ -142,8 +146,10 @@ def wrap_env(cfg: ExperimentConfig, raw: Any) -> Any:
 
     layout = raw.layout
     mixed = MRMELVecEnv(raw, make_experts(cfg.experts, layout), gating=cfg.gating,  # type: ignore[arg-type]
-                        active_key=layout.index("active"), experts_on_active_only=True)  # fmt: skip
-    return ActiveVecNormalize(mixed, active_index=layout.index("active"), norm_obs=False,
+                        active_key=layout.index("active"), experts_on_active_only=True,
+                        hold_steps=cfg.hold_steps)  # fmt: skip
+    # a hold appends the expert mask: the observation is then a Dict with the state under "observation"
+    return ActiveVecNormalize(mixed, active_index=layout.index("active"), active_key=OBS_KEY, norm_obs=False,
                               norm_reward=cfg.ppo.normalize_reward, gamma=cfg.ppo.gamma)  # fmt: skip
 
 
@@ -157,11 +163,12 @@ def make_model(cfg: ExperimentConfig, env: Any, tensorboard_log: str | None, see
     """
     from stable_baselines3 import PPO
 
-    from mrmel_sb3.buffers import ActiveAgentRolloutBuffer
+    from mrmel_sb3.buffers import ActiveAgentDictRolloutBuffer, ActiveAgentRolloutBuffer
     from mrmel_sb3.policies import MRMELPolicy
 
     p, o = cfg.policy, cfg.ppo
     active_index = env.unwrapped.layout.index("active") if hasattr(env, "unwrapped") else -1
+    dict_obs = isinstance(env.observation_space, spaces.Dict)  # the expert mask of a hold
     return PPO(
         MRMELPolicy,
         env,
@@ -175,8 +182,8 @@ def make_model(cfg: ExperimentConfig, env: Any, tensorboard_log: str | None, see
         ent_coef=o.ent_coef,
         vf_coef=o.vf_coef,
         max_grad_norm=o.max_grad_norm,
-        rollout_buffer_class=ActiveAgentRolloutBuffer,
-        rollout_buffer_kwargs={"active_index": active_index},
+        rollout_buffer_class=ActiveAgentRolloutBuffer if not dict_obs else ActiveAgentDictRolloutBuffer,
+        rollout_buffer_kwargs={"active_index": active_index, **({"active_key": OBS_KEY} if dict_obs else {})},
         policy_kwargs={
             "net_arch": {"pi": list(p.net_arch), "vf": list(p.net_arch)},
             "activation_fn": ACTIVATIONS[p.activation],

@@ -115,7 +115,7 @@ class HeldOutEvalCallback(BaseCallback):
         path = self.run.root / "eval_policy.zip"
         self.model.save(path)
         rows = run_tasks(make_tasks(self.scenarios, method=cfg.method, controller="model", model_path=str(path),
-                                    experts=cfg.experts, gating=cfg.gating, **common),
+                                    experts=cfg.experts, gating=cfg.gating, hold_steps=cfg.hold_steps, **common),
                          workers=workers, progress=False)  # fmt: skip
         logged: dict[str, float] = {}
         for pen in cfg.env.penetration:
@@ -351,7 +351,7 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
     if args.what in ("idm", "glosa", "sumo"):
         cfg = load_config(args.config) if args.config else None
         experts: tuple[str, ...] = ()
-        model_path, gating = None, "hard"
+        model_path, gating, hold_steps = None, "hard", 1
         # The table's IDM row is the baseline: everyone a human SUMO-IDM driver (penetration 0); "sumo" is the
         # reference of AVs with the AV vehicle type left to SUMO.
         controller = "baseline" if args.what == "idm" else args.what
@@ -359,6 +359,7 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
     else:
         model, cfg = _model_and_config(args.what, args.config)
         model_path, experts, gating, controller = str(model), tuple(cfg.experts), cfg.gating, "model"
+        hold_steps = cfg.hold_steps
         method = args.method or cfg.method
     env_cfg = cfg.env if cfg is not None else ExperimentConfig(method="x", controller="idm").env
     if args.dataset or args.profile:
@@ -381,7 +382,8 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
     emission_model = getattr(args, "emission_model", None) or env_cfg.emission_model
     tasks = make_tasks(scenarios, method=method, city=city, controller=controller, penetrations=pens, seeds=seeds,
                        horizon=horizon, warmup=env_cfg.warmup, model_path=model_path, experts=experts,
-                       gating=gating, n_slots=env_cfg.slots_per_sim, scenario_source=_source(env_cfg), emission_model=emission_model)  # fmt: skip
+                       gating=gating, n_slots=env_cfg.slots_per_sim, scenario_source=_source(env_cfg), emission_model=emission_model,
+                       hold_steps=hold_steps)  # fmt: skip
     rows = run_tasks(tasks, backend=args.backend, workers=args.workers, ray_address=args.ray_address)
     return write_rows(rows, args.out)
 
@@ -406,6 +408,7 @@ def time_space_cli(args: argparse.Namespace) -> Path:
             "model_path": str(model),
             "experts": tuple(cfg.experts),
             "gating": cfg.gating,
+            "hold_steps": cfg.hold_steps,
         }
         label = cfg.method
     env_cfg = _env_with_source(cfg.env, args.profile, args.dataset)
@@ -465,7 +468,7 @@ def _evaluate_method(cfg: ExperimentConfig, run_dir: Path | None, out_csv: Path,
     if cfg.trains:
         assert run_dir is not None
         tasks = make_tasks(test_set, method=cfg.method, controller="model", model_path=str(RunPaths(run_dir).model),
-                           experts=cfg.experts, gating=cfg.gating, **common)  # fmt: skip
+                           experts=cfg.experts, gating=cfg.gating, hold_steps=cfg.hold_steps, **common)  # fmt: skip
     else:
         controller = "baseline" if cfg.controller == "idm" else str(cfg.controller)
         tasks = make_tasks(test_set, method=cfg.method, controller=controller, **common)

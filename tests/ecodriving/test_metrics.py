@@ -10,6 +10,7 @@ import pytest
 pytest.importorskip("libsumo")
 
 from mrmel_sb3.ecodriving.metrics import EpisodeMetrics, MetricsRecorder, run_controller
+from mrmel_sb3.ecodriving.observation import ObservationLayout
 
 
 @pytest.mark.parametrize("controller", ["idm", "glosa", None])
@@ -47,6 +48,32 @@ def test_callable_controller_and_errors(tiny_built_scenario):
         run_controller(tiny_built_scenario, None, seed=-1, horizon=60.0)
     with pytest.raises(ValueError, match="penetration"):
         run_controller(tiny_built_scenario, None, seed=0, horizon=60.0, penetration=0.0)
+
+
+def test_a_stateful_controller_learns_which_slots_vehicles_left(tiny_built_scenario):
+    """``end_episodes`` (an MRMEL model's expert hold) receives every slot whose vehicle left."""
+    active = ObservationLayout().index("active")
+
+    class Recorder:
+        def __init__(self) -> None:
+            self.before: set[int] = set()
+            self.announced: set[int] = set()
+            self.left = self.missed = 0
+
+        def act(self, obs: np.ndarray) -> np.ndarray:
+            now = set(np.flatnonzero(obs[:, active] > 0.5).tolist())
+            gone = self.before - now  # had a vehicle at the last step, empty now
+            self.left += len(gone)
+            self.missed += len(gone - self.announced)
+            self.before, self.announced = now, set()
+            return np.zeros((obs.shape[0], 1))
+
+        def end_episodes(self, rows: np.ndarray) -> None:
+            self.announced |= set(rows.tolist())
+
+    rec = Recorder()
+    run_controller(tiny_built_scenario, rec, seed=0, horizon=150.0, n_slots=64)
+    assert rec.left > 0 and rec.missed == 0
 
 
 def test_run_controller_in_subprocess(tiny_context, scenario_cache):
