@@ -108,7 +108,9 @@ class ActiveVecNormalize(VecNormalize):
             if acted.any():
                 self.ret_rms.update(self.returns[acted])
         out_rewards = self.normalize_reward(rewards)
-        for idx in np.flatnonzero(dones):
+        # without observation normalisation there is nothing to do (VecNormalize would deep-copy each one:
+        # the empty slots of a slot env end an episode at every step)
+        for idx in np.flatnonzero(dones) if self.norm_obs else ():
             if "terminal_observation" in infos[idx]:
                 infos[idx]["terminal_observation"] = self.normalize_obs(infos[idx]["terminal_observation"])
         self.returns[dones] = 0

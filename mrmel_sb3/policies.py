@@ -256,6 +256,13 @@ class MRMELPolicy(MRMELActorCriticBase):
     :param expert_prior: initial expert-choice probabilities (K positive numbers in the pool's order,
         normalised): the gate starts there instead of uniform. A uniform gate re-drawn every step mixes
         every expert, and its argmax (deterministic evaluation) is an arbitrary expert per state
+    :param active_index: many-agent envs with empty slots (the eco-driving env): index of the ``active``
+        flag in the (flat, or ``active_key`` entry of the Dict) observation. Rollout-time inference
+        (``forward``, ``predict``) then runs the networks on the active rows only; an inactive row gets
+        residual 0, the first expert (hard) or a uniform gate (soft), value 0 and log-probability 0, which
+        an active-agent buffer (:class:`~mrmel_sb3.ActiveAgentRolloutBuffer`) never trains on. With 5 %
+        of 256 slots occupied this skips 95 % of the rollout's matrix products
+    :param active_key: Dict observations: the key whose Box holds the flag (default ``"observation"``)
     :param n_critics: refused; off-policy algorithms (DDPG) pass it, and MRMEL is on-policy
     """
 
@@ -283,6 +290,8 @@ class MRMELPolicy(MRMELActorCriticBase):
         expert_mask_key: str | None = "auto",
         nominal_key: str = NOMINAL_KEY,
         expert_prior: Sequence[float] | None = None,
+        active_index: int | None = None,
+        active_key: str | None = None,
         n_critics: int | None = None,
     ) -> None:
         if n_critics is not None:  # DDPG passes it: refuse with the on-policy message, not a TypeError
@@ -319,6 +328,51 @@ class MRMELPolicy(MRMELActorCriticBase):
             optimizer_kwargs=optimizer_kwargs,
         )
         self.action_dist = mrmel_dist
+        self.active_index, self.active_key = self._check_active(observation_space, active_index, active_key)
+
+    def _check_active(
+        self, observation_space: spaces.Space, index: int | None, key: str | None
+    ) -> tuple[int | None, str | None]:
+        if index is None:
+            return None, None
+        box = observation_space
+        if isinstance(observation_space, spaces.Dict):
+            key = key or "observation"
+            if key not in observation_space.spaces:
+                raise ValueError(
+                    f"{type(self).__name__}: active_key={key!r} is not a key of {list(observation_space.spaces)}"
+                )
+            box = observation_space.spaces[key]
+        shape = box.shape
+        if shape is None or len(shape) != 1 or not -shape[0] <= int(index) < shape[0]:
+            raise ValueError(
+                f"{type(self).__name__}: active_index={index!r} is invalid for an observation of shape {shape}"
+            )
+        return int(index), key if isinstance(observation_space, spaces.Dict) else None
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(active_index=self.active_index, active_key=self.active_key)
+        return data
+
+    def _active_rows(self, obs: PyTorchObs) -> th.Tensor | None:
+        """Indices of the active rows, or ``None`` to run every row (no flag configured, or all active)."""
+        if self.active_index is None:
+            return None
+        flags = obs[self.active_key] if isinstance(obs, dict) else obs  # type: ignore[index]
+        active = flags[:, self.active_index] > 0.5
+        if bool(active.all()):
+            return None
+        return th.nonzero(active, as_tuple=True)[0]
+
+    def _inactive_actions(self, n: int, like: th.Tensor) -> th.Tensor:
+        """What an inactive row emits: residual 0 and a valid expert part (ignored by the env)."""
+        out = th.zeros((n, self.residual_dim + self.n_experts), dtype=like.dtype, device=like.device)
+        if self.gating == "hard":
+            out[:, self.residual_dim] = 1.0
+        else:
+            out[:, self.residual_dim :] = 1.0 / self.n_experts
+        return out
 
     def _latents(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
         features = self.extract_features(obs)
@@ -328,6 +382,21 @@ class MRMELPolicy(MRMELActorCriticBase):
         return self.mlp_extractor.forward_actor(pi_features), self.mlp_extractor.forward_critic(vf_features)
 
     def forward(self, obs: PyTorchObs, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        rows = self._active_rows(obs)
+        if rows is not None:
+            first = obs[next(iter(obs))] if isinstance(obs, dict) else obs
+            n = len(first)
+            actions = self._inactive_actions(n, first.float())
+            values = th.zeros((n, 1), dtype=actions.dtype, device=actions.device)
+            log_prob = th.zeros(n, dtype=actions.dtype, device=actions.device)
+            if len(rows):
+                sub = {k: v[rows] for k, v in obs.items()} if isinstance(obs, dict) else obs[rows]
+                a, v, lp = self._forward_all(sub, deterministic)
+                actions[rows], values[rows], log_prob[rows] = a.reshape(len(rows), -1), v, lp
+            return actions.reshape((-1, *self.action_space.shape)), values, log_prob  # type: ignore[misc]
+        return self._forward_all(obs, deterministic)
+
+    def _forward_all(self, obs: PyTorchObs, deterministic: bool) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         latent_pi, latent_vf = self._latents(obs)
         distribution = self._get_mrmel_distribution(latent_pi, obs)
         actions = distribution.get_actions(deterministic=deterministic)
@@ -339,6 +408,17 @@ class MRMELPolicy(MRMELActorCriticBase):
         distribution = self._get_mrmel_distribution(latent_pi, obs)
         self._record_entropies(distribution)
         return self.value_net(latent_vf), distribution.log_prob(actions), distribution.entropy()
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        rows = self._active_rows(observation)
+        if rows is None:
+            return self.get_distribution(observation).get_actions(deterministic=deterministic)
+        first = observation[next(iter(observation))] if isinstance(observation, dict) else observation
+        actions = self._inactive_actions(len(first), first.float())
+        if len(rows):
+            sub = {k: v[rows] for k, v in observation.items()} if isinstance(observation, dict) else observation[rows]
+            actions[rows] = self.get_distribution(sub).get_actions(deterministic=deterministic).reshape(len(rows), -1)
+        return actions
 
     def get_distribution(self, obs: PyTorchObs) -> MRMELDistribution:
         features = super(ActorCriticPolicy, self).extract_features(obs, self.pi_features_extractor)

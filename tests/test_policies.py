@@ -321,3 +321,34 @@ def test_ppo_raises_the_better_experts_probability(gating: str) -> None:
     after = p_good()
     assert after > before + 0.1, (before, after)
     assert after > 0.6
+
+
+@pytest.mark.parametrize("gating", ["hard", "soft"])
+def test_active_rows_only_inference_matches_the_full_batch(gating: str) -> None:
+    """``active_index``: the networks run on the active rows only, with the outputs those rows get in a
+    full batch; inactive rows get residual 0, a valid expert part, value 0 and log-probability 0."""
+    inner = DummyVecEnv([lambda: PointMassEnv(dim=1)] * 6)
+    env = MRMELVecEnv(inner, [ConstantExpert([0.5], name="up"), ZeroExpert(1)], gating=gating)
+    kwargs: dict[str, Any] = {"net_arch": [16]}
+    full = PPO(MRMELPolicy, env, n_steps=8, seed=0, device="cpu", policy_kwargs=kwargs).policy
+    lean = PPO(MRMELPolicy, env, n_steps=8, seed=0, device="cpu", policy_kwargs={**kwargs, "active_index": 1}).policy
+    lean.load_state_dict(full.state_dict())
+    obs = env.reset()
+    flat = obs["observation"] if isinstance(obs, dict) else obs
+    flat[:, 1] = [1.0, 0.0, 1.0, 0.0, 0.0, 1.0]  # the column playing the active flag
+    active = flat[:, 1] > 0.5
+    obs_t = full.obs_to_tensor(obs)[0]
+    with th.no_grad():
+        a_full, v_full, lp_full = full(obs_t, deterministic=True)
+        a_lean, v_lean, lp_lean = lean(obs_t, deterministic=True)
+    np.testing.assert_allclose(a_lean[active].numpy(), a_full[active].numpy(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(v_lean[active].numpy(), v_full[active].numpy(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(lp_lean[active].numpy(), lp_full[active].numpy(), rtol=1e-5, atol=1e-5)
+    idle = a_lean[~active].numpy()
+    assert (idle[:, 0] == 0).all() and (v_lean[~active] == 0).all() and (lp_lean[~active] == 0).all()
+    np.testing.assert_allclose(idle[:, 1:].sum(axis=1), 1.0)
+    pred_lean, _ = lean.predict(obs, deterministic=True)
+    pred_full, _ = full.predict(obs, deterministic=True)
+    np.testing.assert_allclose(pred_lean[active], pred_full[active], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="active_index=9 is invalid"):
+        PPO(MRMELPolicy, env, n_steps=8, device="cpu", policy_kwargs={"active_index": 9})

@@ -49,6 +49,7 @@ train:
   eval_freq: 50000             # AV decisions between held-out evaluations (eval_curve.csv); 0 disables
   eval_episodes: 1
   output_dir: runs
+  torch_threads: 1             # learner threads; the SUMO workers need the other cores (2 threads: 4.2x slower here)
 evaluate:
   seeds: [0, 1, 2]
   episodes: 1

@@ -154,6 +154,9 @@ class TrainSection:
 
     An AV decision is one active slot-step: one AV choosing an action. SB3's timesteps count every slot of
     every step, empty slots included, so a budget in timesteps would depend on how many slots are empty.
+
+    ``torch_threads`` is the learner's intra-op thread count. The SUMO workers need the cores too: on this
+    2-core machine, 2 torch threads made a rollout and update 4.2x slower than 1 (measured).
     """
 
     av_decisions: int = 200_000
@@ -162,12 +165,14 @@ class TrainSection:
     eval_freq: int = 50_000
     eval_episodes: int = 1
     output_dir: str = "runs"
+    torch_threads: int = 1
 
     def validate(self, path: str) -> None:
         _check(self.av_decisions >= 1, f"{path}.av_decisions", self.av_decisions, "must be >= 1")
         _check(self.checkpoint_freq >= 1, f"{path}.checkpoint_freq", self.checkpoint_freq, "must be >= 1")
         _check(self.eval_freq >= 0, f"{path}.eval_freq", self.eval_freq, "must be >= 0 (0 disables)")
         _check(self.eval_episodes >= 1, f"{path}.eval_episodes", self.eval_episodes, "must be >= 1")
+        _check(self.torch_threads >= 1, f"{path}.torch_threads", self.torch_threads, "must be >= 1")
 
 
 @dataclass(frozen=True)

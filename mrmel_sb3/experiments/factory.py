@@ -191,6 +191,8 @@ def make_model(cfg: ExperimentConfig, env: Any, tensorboard_log: str | None, see
             "residual_entropy_weight": p.residual_entropy_weight,
             "expert_entropy_weight": p.expert_entropy_weight,
             "expert_prior": p.expert_prior,
+            # rollout-time inference on the occupied slots only (most slots are empty)
+            "active_index": active_index if active_index >= 0 else None,
         },
         tensorboard_log=tensorboard_log,
         seed=seed,

@@ -217,6 +217,9 @@ def train(cfg: ExperimentConfig, run_dir: str | Path, resume: bool = False, prog
     elif run.checkpoints.exists() and any(run.checkpoints.iterdir()):
         raise ValueError(f"{str(run.root)!r} already holds a run; pass --resume to continue it or choose another --out")
     _write_config(cfg, run.config)
+    import torch as th
+
+    th.set_num_threads(cfg.train.torch_threads)  # the learner's share of the cores (the SUMO workers need theirs)
 
     train_set, test_set, city = factory.scenario_sets(cfg.env)
     raw = factory.make_env(cfg, factory.with_penetrations(train_set, cfg.env.penetration), seed=cfg.train.seed)
