@@ -80,14 +80,26 @@ def _parser() -> argparse.ArgumentParser:
     q.add_argument("--penetration", type=float, default=None)
     q.add_argument("--out", default="results/benefits.png")
 
+    q = kinds.add_parser("expert-shares", help="expert usage at evaluation by penetration and scenario feature")
+    q.add_argument("csv", nargs="+", help="evaluation CSVs of trained models (rows with expert_shares)")
+    q.add_argument("--method", default=None, help="method to draw (default: the first); the table has all")
+    q.add_argument("--out", default="results", help="folder for expert_usage.csv/.md/.png (default: %(default)s)")
+
     p = sub.add_parser("reproduce", help="train and evaluate every method, then write results/ (table, figures)")
     p.add_argument("--budget", type=int, default=None,
                    help="training budget per method in AV decisions (active slot-steps; default: the reproduction's)")  # fmt: skip
     p.add_argument("--methods", nargs="+", default=None, help="subset of methods (default: all of configs/)")
     p.add_argument("--configs", default=None, help="folder of the YAML configs (default: the packaged ones)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--out", default="results")
-    p.add_argument("--runs", default="runs")
+    p.add_argument("--train-seeds", type=int, default=1,
+                   help="independently trained models of each --seeded-methods method (default: %(default)s)")  # fmt: skip
+    p.add_argument("--seeded-methods", nargs="+", default=None, metavar="METHOD",
+                   help="methods trained --train-seeds times (default: mrmel mrtl)")  # fmt: skip
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a value of every method's config, e.g. --set env.n_test_scenarios=16")  # fmt: skip
+    p.add_argument(
+        "--out", default="results", help="folder for the table, figures and evaluation CSVs (default: %(default)s)"
+    )
+    p.add_argument("--runs", default="runs", help="folder for the training runs (default: %(default)s)")
 
     p = sub.add_parser("quickstart", help="a short MRMEL training and evaluation on the built-in default")
     p.add_argument("--budget", "--timesteps", dest="timesteps", type=int, default=None,
@@ -127,6 +139,16 @@ def _dispatch(args: argparse.Namespace) -> int:
         from mrmel_sb3.experiments.plots import plot_expert_usage
 
         print(f"wrote {plot_expert_usage(args.logdir, args.out)}")
+        return 0
+    if args.command == "plot" and args.kind == "expert-shares":
+        from mrmel_sb3.experiments.compare import read_rows
+        from mrmel_sb3.experiments.usage import expert_usage_table, plot_usage_by_feature, write_usage_table
+
+        table = expert_usage_table(read_rows(args.csv))
+        csv_path, md_path = write_usage_table(table, args.out)
+        png = plot_usage_by_feature(table, Path(args.out) / "expert_usage.png", method=args.method)
+        print(md_path.read_text(), end="")
+        print(f"wrote {csv_path}, {md_path} and {png}")
         return 0
     if args.command == "plot" and args.kind == "curves":
         from mrmel_sb3.experiments.compare import compare, read_rows

@@ -348,6 +348,8 @@ class MRMELController:
         self.active_index = active_index
         self.hold: ExpertHold | None = None  # sized at the first batch
         self.last: MixedAction | None = None
+        #: summed expert weights over the agent rows seen so far (one-hots for hard gating)
+        self.usage = np.zeros(mixer.n_experts, dtype=np.float64)
 
     def __call__(self, obs: Any) -> np.ndarray:
         """Applied actions for a raw observation batch, shape ``(n, d)``.
@@ -364,10 +366,19 @@ class MRMELController:
             policy_obs = self.vec_normalize.normalize_obs(policy_obs)
         actions, _ = self.model.predict(policy_obs, deterministic=self.deterministic)
         self.last = self.mixer.combine(actions, nominal)
+        active = None if self.active_index is None else np.asarray(obs)[:, self.active_index] > 0.5
+        self.usage += (self.last.weights if active is None else self.last.weights[active]).sum(axis=0)
         if self.hold is not None:
-            active = None if self.active_index is None else np.asarray(obs)[:, self.active_index] > 0.5
             self.hold.update(self.last.expert, active)
         return self.last.applied
+
+    def expert_shares(self) -> dict[str, float]:
+        """Share of each expert over the agent rows seen so far (the active rows, given ``active_index``).
+
+        :return: ``{expert name: share}`` (all 0 before any agent row)
+        """
+        total = float(self.usage.sum())
+        return {name: (float(u) / total if total else 0.0) for name, u in zip(self.mixer.expert_names, self.usage)}
 
     def end_episodes(self, rows: np.ndarray) -> None:
         """Tell the controller that these rows' agents are gone (a slot's vehicle left): holds end.

@@ -61,7 +61,8 @@ EXPERTS = ("glosa", "idm", "const_acc", "const_dec", "zero")
 ROW_COLUMNS = [
     "method", "city", "penetration", "scenario", "scenario_index", "seed", "model_seed", "co2_per_vehicle",
     "throughput", "travel_time", "stops_per_vehicle", "vehicles", "teleports", "collisions", "colliding_vehicles",
-    "sentinel_readings", "uncontrolled_av_share", "latitude", "longitude", "horizon", "warmup", "step_length",
+    "sentinel_readings", "uncontrolled_av_share", "latitude", "longitude", "speed_limit", "cycle", "demand",
+    "expert_shares", "horizon", "warmup", "step_length",
     "n_slots", "scenario_source", "emission_model", "settings_hash",
 ]  # fmt: skip
 EVAL = ["--n-scenarios", "2", "--seeds", "0", "1", "--penetration", "0.5", "--penetration", "1.0", "--horizon", "100"]
@@ -313,6 +314,34 @@ def test_plot_benefits(evaluations: dict[str, Path], tmp_path: Path, figures: li
     (points,) = ax.collections
     np.testing.assert_allclose(points.get_offsets(), [[float(r["longitude"]), float(r["latitude"])] for r in expected])
     np.testing.assert_allclose(points.get_array(), [r["emission_benefit_pct"] for r in expected])
+
+
+def test_evaluation_rows_carry_expert_shares_and_the_usage_table(
+    evaluations: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from mrmel_sb3.experiments.evaluation import parse_shares
+
+    _, model_rows = read_csv(evaluations["run"])
+    for r in model_rows:
+        shares = parse_shares(r["expert_shares"])
+        assert list(shares) == list(EXPERTS) and abs(sum(shares.values()) - 1.0) < 1e-3
+        assert float(r["speed_limit"]) > 0 and float(r["cycle"]) > 0 and float(r["demand"]) > 0
+    assert all(r["expert_shares"] == "" for r in read_csv(evaluations["glosa"])[1])  # fixed controllers: none
+    out = tmp_path / "usage"
+    assert cli("plot", "expert-shares", evaluations["run"], evaluations["glosa"], "--out", out) == 0
+    _, table = read_csv(out / "expert_usage.csv")
+    overall = [r for r in table if r["feature"] == "all"]
+    for pen in {r["penetration"] for r in overall}:  # "all tasks" = the vehicle-weighted mean of the rows
+        rows = [r for r in model_rows if r["penetration"] == pen]
+        weights = np.array([float(r["vehicles"]) for r in rows])
+        for e in EXPERTS:
+            expected = np.average([parse_shares(r["expert_shares"])[e] for r in rows], weights=weights)
+            (cell,) = [r for r in overall if r["penetration"] == pen and r["expert"] == e]
+            assert float(cell["share"]) == pytest.approx(expected, abs=1e-4)
+    assert {r["feature"] for r in table} == {"all", "demand", "speed_limit", "cycle"}
+    assert_png(out / "expert_usage.png", int(3.8 * 120), int((3.2 * 4 + 1.5) * 120))
+    assert "glosa" in (out / "expert_usage.md").read_text()
+    assert "no row has expert_shares" in one_line_error(capsys, "plot", "expert-shares", evaluations["glosa"])
 
 
 @pytest.mark.parametrize("what", ["run", "idm"])

@@ -83,8 +83,10 @@ def test_bad_backend_and_workers(tasks: list[EvalTask]) -> None:
         EvalTask("m", "c", 0, {}, 0.3, 0, 90.0, 25.0, "pid")
 
 
-@pytest.mark.parametrize("gating", ["hard", "soft"])
-def test_evaluated_model_drives_as_in_training(gating: str, tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize(("gating", "hold"), [("hard", 1), ("soft", 1), ("hard", 3)], ids=["hard", "soft", "hold3"])
+def test_evaluated_model_drives_as_in_training(
+    gating: str, hold: int, tmp_path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """Evaluation equals training: for the same saved model and the same raw observations, the controller
     that evaluation builds (``make_controller``: ``PPO.load`` + ``make_mixer``) applies exactly the actions
     the training env stack (``factory.wrap_env``) applies (deterministic policy, hard and soft gating)."""
@@ -98,7 +100,7 @@ def test_evaluated_model_drives_as_in_training(gating: str, tmp_path, monkeypatc
 
     monkeypatch.setenv("MRMEL_SB3_CACHE", str(tmp_path / "cache"))
     config = Path(__file__).resolve().parents[1] / "configs" / "mrmel.yaml"
-    cfg = load_config(config, [f"gating={gating}", "env.n_sims=1", "env.slots_per_sim=6", "env.horizon=60",
+    cfg = load_config(config, [f"gating={gating}", f"hold_steps={hold}", "env.n_sims=1", "env.slots_per_sim=6", "env.horizon=60",
                                "policy.net_arch=[16]", "env.penetration=[1.0]", "ppo.batch_size=64"])  # fmt: skip
     scenarios = ScenarioSet.from_profile("salt-lake-city", 1, seed=3, length_scale=0.3)
     raw = factory.make_env(cfg, factory.with_penetrations(scenarios, [1.0]), seed=0)
@@ -109,7 +111,7 @@ def test_evaluated_model_drives_as_in_training(gating: str, tmp_path, monkeypatc
             model.policy.action_net.weight.normal_(0.0, 0.3, generator=th.Generator().manual_seed(0))
         model.save(tmp_path / "model.zip")
         task = EvalTask("m", "slc", 0, scenarios[0].to_dict(), 1.0, 0, 60.0, 25.0, "model",
-                        str(tmp_path / "model.zip"), tuple(cfg.experts), cfg.gating)  # fmt: skip
+                        str(tmp_path / "model.zip"), tuple(cfg.experts), cfg.gating, hold_steps=hold)  # fmt: skip
         controller = make_controller(task)
         mixed = find_mrmel_wrapper(env)
         obs = env.reset()
@@ -118,9 +120,10 @@ def test_evaluated_model_drives_as_in_training(gating: str, tmp_path, monkeypatc
         for _ in range(40):
             raw_obs = mixed.raw_observation.copy()
             actions, _ = model.predict(obs, deterministic=True)
-            obs, _, _, _ = env.step(actions)
+            obs, _, dones, _ = env.step(actions)
             np.testing.assert_array_equal(controller(raw_obs), mixed.last_applied_action)
             np.testing.assert_array_equal(controller.last.expert, mixed.last_expert)
+            controller.end_episodes(np.flatnonzero(dones))  # what the evaluation loop tells it
             compared += int((raw_obs[:, active] > 0.5).sum())
         assert compared > 0  # AVs were driven, not only empty slots
     finally:

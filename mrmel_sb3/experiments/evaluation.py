@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from tqdm.auto import tqdm
 
 from mrmel_sb3.ecodriving.emissions import EMISSION_MODEL_NAMES
@@ -34,7 +35,8 @@ SETTINGS_FIELDS = ("horizon", "warmup", "step_length", "n_slots", "scenario_sour
 ROW_FIELDS = (
     "method", "city", "penetration", "scenario", "scenario_index", "seed", "model_seed", "co2_per_vehicle",
     "throughput", "travel_time", "stops_per_vehicle", "vehicles", "teleports", "collisions", "colliding_vehicles",
-    "sentinel_readings", "uncontrolled_av_share", "latitude", "longitude", *SETTINGS_FIELDS, "settings_hash",
+    "sentinel_readings", "uncontrolled_av_share", "latitude", "longitude", "speed_limit", "cycle", "demand",
+    "expert_shares", *SETTINGS_FIELDS, "settings_hash",
 )  # fmt: skip
 
 
@@ -148,9 +150,10 @@ def run_task(task: EvalTask) -> dict[str, Any]:
 
     context = ScenarioContext.from_dict(task.context)
     penetration = 0.0 if task.controller == "baseline" else task.penetration
+    controller = make_controller(task)
     metrics = run_controller(
         context.replace(penetration=penetration),
-        make_controller(task),
+        controller,
         seed=task.seed,
         horizon=task.horizon,
         warmup=task.warmup,
@@ -177,6 +180,11 @@ def run_task(task: EvalTask) -> dict[str, Any]:
         "uncontrolled_av_share": metrics.uncontrolled_av_share,
         "latitude": "" if context.latitude is None else context.latitude,
         "longitude": "" if context.longitude is None else context.longitude,
+        # scenario features, for expert usage by scenario (the inflow approaches' mean)
+        "speed_limit": round(float(np.mean([a.speed_limit for a in context.inflow_approaches])), 3),
+        "cycle": round(float(context.signal.cycle), 3),
+        "demand": round(float(np.mean([a.demand for a in context.inflow_approaches])), 3),
+        "expert_shares": _shares_text(controller),
         "model_seed": task.model_seed,
         "horizon": task.horizon,
         "warmup": task.warmup,
@@ -187,6 +195,26 @@ def run_task(task: EvalTask) -> dict[str, Any]:
     }
     row["settings_hash"] = settings_hash(row)
     return row
+
+
+def _shares_text(controller: Any) -> str:
+    """``"glosa=0.8123 idm=0.1000 ..."`` for a model controller, ``""`` for the others."""
+    shares = getattr(controller, "expert_shares", None)
+    if shares is None:
+        return ""
+    return " ".join(f"{name}={share:.4f}" for name, share in shares().items())
+
+
+def parse_shares(text: str) -> dict[str, float]:
+    """Inverse of the ``expert_shares`` column: ``{expert: share}`` (empty for fixed controllers).
+
+    :param text: the column's value
+    """
+    out: dict[str, float] = {}
+    for item in str(text or "").split():
+        name, _, value = item.partition("=")
+        out[name] = float(value)
+    return out
 
 
 def _init_worker() -> None:

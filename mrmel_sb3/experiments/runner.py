@@ -453,6 +453,8 @@ REPRODUCE_SETTINGS: tuple[str, ...] = (
     "evaluate.penetration=[0.3, 1.0]",
 )
 REPRODUCE_BUDGET = 300_000
+#: Methods trained ``--train-seeds`` times (MRMEL and the strongest learned baseline).
+DEFAULT_SEEDED_METHODS: tuple[str, ...] = ("mrmel", "mrtl")
 #: Training / evaluation order of a reproduction: the table's (the paper's), after the baseline.
 METHOD_ORDER = tuple(m for m in PAPER_ORDER if m != "idm")
 
@@ -463,11 +465,15 @@ def default_configs_dir() -> Path:
 
 
 def _evaluate_method(cfg: ExperimentConfig, run_dir: Path | None, out_csv: Path, workers: int) -> Path:
-    """Evaluate one method on its config's held-out scenarios (the baseline for ``idm``)."""
+    """Evaluate one method on its config's held-out scenarios (the baseline for ``idm``).
+
+    The rows' ``model_seed`` is the config's ``train.seed``, so rows of independently trained models of
+    one method pool into one table cell whose CI spans them.
+    """
     _, test_set, city = factory.scenario_sets(cfg.env)
     common: dict[str, Any] = dict(city=city, penetrations=cfg.evaluate.penetration, seeds=cfg.evaluate.seeds, horizon=cfg.env.horizon,
                   warmup=cfg.env.warmup, n_slots=cfg.env.slots_per_sim, scenario_source=_source(cfg.env),
-                  emission_model=cfg.env.emission_model)  # fmt: skip
+                  emission_model=cfg.env.emission_model, model_seed=cfg.train.seed if cfg.trains else 0)  # fmt: skip
     if cfg.trains:
         assert run_dir is not None
         tasks = make_tasks(test_set, method=cfg.method, controller="model", model_path=str(RunPaths(run_dir).model),
@@ -487,7 +493,13 @@ def reproduce(args: argparse.Namespace) -> None:
     :param args: parsed CLI arguments
     """
     from mrmel_sb3.experiments.compare import compare, read_rows, write_table
-    from mrmel_sb3.experiments.plots import per_scenario_benefits, plot_benefit_distribution, plot_expert_usage
+    from mrmel_sb3.experiments.plots import (
+        per_scenario_benefits,
+        plot_benefit_distribution,
+        plot_expert_usage,
+        plot_learning_curves,
+    )
+    from mrmel_sb3.experiments.usage import expert_usage_table, plot_usage_by_feature, write_usage_table
 
     configs_dir = Path(args.configs) if args.configs else default_configs_dir()
     budget = args.budget if args.budget is not None else REPRODUCE_BUDGET
@@ -497,6 +509,13 @@ def reproduce(args: argparse.Namespace) -> None:
     if "idm" not in methods:
         methods.insert(0, "idm")  # the baseline every benefit is relative to
     overrides = [*REPRODUCE_SETTINGS, f"train.av_decisions={budget}", *args.overrides]
+    train_seeds = int(getattr(args, "train_seeds", 1) or 1)
+    if train_seeds < 1:
+        raise ValueError(f"--train-seeds={train_seeds} is invalid; must be >= 1")
+    seeded = list(getattr(args, "seeded_methods", None) or DEFAULT_SEEDED_METHODS)
+    unknown = [m for m in seeded if m not in methods]
+    if train_seeds > 1 and unknown:
+        raise ValueError(f"--seeded-methods: {unknown} are not among the methods {methods}")
     configs = {}
     for method in methods:
         path = configs_dir / f"{method}.yaml"
@@ -505,24 +524,33 @@ def reproduce(args: argparse.Namespace) -> None:
                 f"--methods: no config {str(path)!r}; allowed: {sorted(p.stem for p in configs_dir.glob('*.yaml'))}"
             )
         configs[method] = load_config(path, overrides)
+    # (method, training seed, run folder, evaluation CSV): seed 0 keeps the single-run names
+    jobs: list[tuple[str, ExperimentConfig, Path | None, str]] = []
+    for method, cfg in configs.items():
+        n = train_seeds if (cfg.trains and method in seeded) else 1
+        for k in range(n):
+            seed = cfg.train.seed + k
+            name = method if k == 0 else f"{method}_s{seed}"
+            job_cfg = replace(cfg, train=replace(cfg.train, seed=seed))
+            jobs.append((method, job_cfg, Path(args.runs) / name if cfg.trains else None, name))
     out, runs = Path(args.out), Path(args.runs)
     started = time.time()
-    print(f"reproduce: {len(methods)} methods, budget {budget} AV decisions each, settings: {' '.join(overrides)}")
-    for method, cfg in configs.items():
-        if cfg.trains:
-            run_dir = runs / method
+    print(f"reproduce: {len(methods)} methods, budget {budget} AV decisions each"
+          f"{f', {train_seeds} training seeds for {seeded}' if train_seeds > 1 else ''}; settings: {' '.join(overrides)}")  # fmt: skip
+    for _, cfg, run_dir, name in jobs:
+        if run_dir is not None:
             if _trained(run_dir, budget):
-                print(f"[{method}] trained already ({run_dir})")
+                print(f"[{name}] trained already ({run_dir})")
             else:
-                print(f"[{method}] training ({budget} AV decisions)")
+                print(f"[{name}] training ({budget} AV decisions, seed {cfg.train.seed})")
                 train(cfg, run_dir, resume=latest_checkpoint(RunPaths(run_dir).checkpoints) is not None)
     workers = max(cfg.env.n_sims for cfg in configs.values())
     csvs = []
-    for method, cfg in configs.items():
-        csv_path = out / "eval" / f"{method}.csv"
+    for _, cfg, run_dir, name in jobs:
+        csv_path = out / "eval" / f"{name}.csv"
         if not csv_path.is_file():
-            print(f"[{method}] evaluating on held-out scenarios")
-            _evaluate_method(cfg, runs / method if cfg.trains else None, csv_path, workers)
+            print(f"[{name}] evaluating on held-out scenarios")
+            _evaluate_method(cfg, run_dir, csv_path, workers)
         csvs.append(csv_path)
     rows = read_rows(csvs)
     results = compare(rows)
@@ -540,6 +568,15 @@ def reproduce(args: argparse.Namespace) -> None:
         figures.append(time_space_cli(ns))
         ns.what, ns.config, ns.out = "idm", None, str(out / "time_space_idm.png")
         figures.append(time_space_cli(ns))
+        # which expert MRMEL uses where: per penetration and by scenario feature, at evaluation
+        usage = expert_usage_table([r for r in rows if r["method"] == "mrmel"])
+        write_usage_table(usage, out)
+        figures.append(plot_usage_by_feature(usage, out / "expert_usage.png"))
+    curve_runs = [run_dir for _, _, run_dir, _ in jobs if run_dir is not None and (run_dir / CURVE_FILE).is_file()]
+    if curve_runs:
+        base_csvs = [out / "eval" / f"{m}.csv" for m in ("idm", "glosa", "sumo") if m in configs]
+        refs = {(m, pen): (b.emission, b.throughput) for (m, _, pen), b in compare(read_rows(base_csvs)).items()}
+        figures.append(plot_learning_curves(curve_runs, out / "learning_curves.png", references=refs))
     minutes = (time.time() - started) / 60
     stamp = time.strftime("%Y-%m-%d")
     seeds = configs["idm"].evaluate.seeds
@@ -547,8 +584,12 @@ def reproduce(args: argparse.Namespace) -> None:
         f"# Reproduction ({stamp})",
         "",
         f"Budget: {budget} AV decisions of training per method; held-out tasks: {configs['idm'].env.n_test_scenarios} "
-        f"from {_source(configs['idm'].env)}; seeds {seeds}; horizon {configs['idm'].env.horizon:g} s; "
+        f"from {_source(configs['idm'].env)}; traffic seeds {seeds}; horizon {configs['idm'].env.horizon:g} s; "
         f"wall time {minutes:.1f} min (this invocation).",
+        "",
+        "Training runs per learned method: "
+        + ", ".join(f"{m} {sum(1 for j in jobs if j[0] == m)}" for m, c in configs.items() if c.trains)
+        + " (a cell of a method with one run rests on that single training run; its ± spans traffic seeds only).",
         "",
         f"Settings: `{' '.join(overrides)}`",
         "",
