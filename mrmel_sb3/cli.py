@@ -35,7 +35,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default=None, help="config of the trained model (default: the run folder's config.yaml)")
     p.add_argument("--profile", default=None, help="built-in scenario profile (default: the config's)")
     p.add_argument("--dataset", default=None, help="IntersectionZoo city or intersection folder instead of a profile")
-    p.add_argument("--split", choices=("test", "train", "all"), default="test", help="which scenarios of the set")
+    p.add_argument("--split", choices=("test", "train", "all"), default="test",
+                   help="test: the config's held-out split (env.eval_split: test or validation); train; all (default: %(default)s)")  # fmt: skip
     p.add_argument("--n-scenarios", type=int, default=None, help="limit the number of scenarios")
     p.add_argument("--penetration", type=float, action="append", default=None, help="AV penetration (repeatable)")
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="simulation seeds")
@@ -43,21 +44,23 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--method", default=None, help="method name written in the CSV")
     p.add_argument("--emission-model", choices=EMISSION_MODEL_NAMES, default=None,
                    help="CO2 model: sumo (HBEFA4, default) or neuralmoves (the paper's MOVES surrogates)")  # fmt: skip
-    p.add_argument("--workers", type=int, default=1, help="local worker processes")
-    p.add_argument("--backend", choices=("local", "ray"), default="local", help="where to run the episodes")
+    p.add_argument("--workers", type=int, default=1, help="local worker processes (default: %(default)s)")
+    p.add_argument(
+        "--backend", choices=("local", "ray"), default="local", help="where to run the episodes (default: %(default)s)"
+    )
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local instance)")
     p.add_argument("--out", required=True, help="per-scenario CSV to write")
 
     p = sub.add_parser("compare", help="the paper's Table 1 from evaluation CSVs")
     p.add_argument("csv", nargs="+", help="evaluation CSVs (the baseline's included)")
-    p.add_argument("--baseline", default="idm", help="baseline method name")
-    p.add_argument("--out", default="results", help="folder for table.csv and table.md")
+    p.add_argument("--baseline", default="idm", help="baseline method name (default: %(default)s)")
+    p.add_argument("--out", default="results", help="folder for table.csv and table.md (default: %(default)s)")
 
     p = sub.add_parser("plot", help="figures: expert usage, time-space diagram, benefit distribution")
     kinds = p.add_subparsers(dest="kind", required=True)
     q = kinds.add_parser("usage", help="expert usage over training (Figure 4) from TensorBoard logs")
     q.add_argument("logdir", help="TensorBoard folder of a run")
-    q.add_argument("--out", default="results/expert_usage.png")
+    q.add_argument("--out", default="results/expert_usage.png", help="PNG to write (default: %(default)s)")
     q = kinds.add_parser("curves", help="held-out benefit against AV decisions for training runs (learning curves)")
     q.add_argument("runs", nargs="+", help="training run folders (each with the eval_curve.csv training writes)")
     q.add_argument("--reference", nargs="+", default=[], metavar="CSV",
@@ -65,20 +68,20 @@ def _parser() -> argparse.ArgumentParser:
     q.add_argument("--out", default="results/learning_curves.png", help="PNG to write (default: %(default)s)")
     q = kinds.add_parser("time-space", help="time-space diagram of one scenario (Figure 3)")
     q.add_argument("what", help="a run folder / model .zip, or idm / glosa / sumo")
-    q.add_argument("--config", default=None)
-    q.add_argument("--profile", default=None)
-    q.add_argument("--dataset", default=None)
-    q.add_argument("--scenario", type=int, default=0, help="index in the test split")
-    q.add_argument("--penetration", type=float, default=1.0)
-    q.add_argument("--seed", type=int, default=0)
-    q.add_argument("--horizon", type=float, default=300.0)
-    q.add_argument("--out", default="results/time_space.png")
+    q.add_argument("--config", default=None, help="config of the model (default: the run folder's config.yaml)")
+    q.add_argument("--profile", default=None, help="built-in scenario profile (default: the config's)")
+    q.add_argument("--dataset", default=None, help="IntersectionZoo city or folder (default: the config's)")
+    q.add_argument("--scenario", type=int, default=0, help="index in the held-out split (default: %(default)s)")
+    q.add_argument("--penetration", type=float, default=1.0, help="AV penetration (default: %(default)s)")
+    q.add_argument("--seed", type=int, default=0, help="simulation seed (default: %(default)s)")
+    q.add_argument("--horizon", type=float, default=300.0, help="seconds simulated (default: %(default)s)")
+    q.add_argument("--out", default="results/time_space.png", help="PNG to write (default: %(default)s)")
     q = kinds.add_parser("benefits", help="per-scenario emission benefit (Figure 2; a map with lat/lon)")
     q.add_argument("csv", nargs="+", help="evaluation CSVs of the method and the baseline")
-    q.add_argument("--method", required=True)
-    q.add_argument("--baseline", default="idm")
-    q.add_argument("--penetration", type=float, default=None)
-    q.add_argument("--out", default="results/benefits.png")
+    q.add_argument("--method", required=True, help="method whose per-scenario benefit is drawn")
+    q.add_argument("--baseline", default="idm", help="baseline method name (default: %(default)s)")
+    q.add_argument("--penetration", type=float, default=None, help="only this AV penetration (default: all rows)")
+    q.add_argument("--out", default="results/benefits.png", help="PNG to write (default: %(default)s)")
 
     q = kinds.add_parser("expert-shares", help="expert usage at evaluation by penetration and scenario feature")
     q.add_argument("csv", nargs="+", help="evaluation CSVs of trained models (rows with expert_shares)")
@@ -104,7 +107,7 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser("quickstart", help="a short MRMEL training and evaluation on the built-in default")
     p.add_argument("--budget", "--timesteps", dest="timesteps", type=int, default=None,
                    help="training budget in AV decisions (default: the quick-start config's)")  # fmt: skip
-    p.add_argument("--out", default="runs/quickstart")
+    p.add_argument("--out", default="runs/quickstart", help="run and evaluation folder (default: %(default)s)")
     return parser
 
 

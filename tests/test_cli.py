@@ -383,3 +383,23 @@ def test_console_script_exit_status(tmp_path: Path) -> None:
                           capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT)  # fmt: skip
     assert done.returncode == 2
     assert done.stderr.startswith("mrmel-sb3: error: --n-scenarios=-1 is invalid")
+
+
+def test_every_flag_has_help() -> None:
+    """``--help`` documents every flag and argument of every subcommand (issue 10)."""
+    import argparse
+
+    from mrmel_sb3.cli import _parser
+
+    missing = []
+
+    def walk(parser: argparse.ArgumentParser, name: str) -> None:
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for sub_name, sub in action.choices.items():
+                    walk(sub, f"{name} {sub_name}")
+            elif not isinstance(action, argparse._HelpAction | argparse._VersionAction) and not action.help:
+                missing.append(f"{name} {'/'.join(action.option_strings) or action.dest}")
+
+    walk(_parser(), "mrmel-sb3")
+    assert not missing, missing
