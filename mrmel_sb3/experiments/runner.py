@@ -14,6 +14,7 @@ import yaml
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 from mrmel_sb3.callbacks import ActiveDecisionBudget, ExpertUsageCallback
+from mrmel_sb3.ecodriving.callbacks import SimMetricsCallback
 from mrmel_sb3.experiments import factory
 from mrmel_sb3.experiments.checkpoints import CheckpointEveryCallback, latest_checkpoint, load_env_state
 from mrmel_sb3.experiments.compare import PAPER_ORDER, aggregate_benefit, mean_by_key
@@ -151,26 +152,6 @@ class HeldOutEvalCallback(BaseCallback):
                                  f"{b.throughput:.4f}", b.n_scenarios])  # fmt: skip
 
 
-class FaultLogCallback(BaseCallback):
-    """Log the simulation faults survived so far (``env/faults``) and the excluded scenarios per rollout."""
-
-    def _on_step(self) -> bool:
-        return True
-
-    def _on_rollout_end(self) -> None:
-        raw = self.model.get_env().unwrapped  # type: ignore[union-attr]
-        self.logger.record("env/faults", len(getattr(raw, "fault_log", ())))
-        self.logger.record("env/excluded_scenarios", len(getattr(raw, "excluded_scenarios", ())))
-        # every AV in the control region should be driven by the policy: a reached slot cap shows here
-        done = getattr(raw, "episode_metrics", [])[-20:]
-        controlled = sum(m.av_steps_controlled for m in done)
-        uncontrolled = sum(m.av_steps_uncontrolled for m in done)
-        if controlled + uncontrolled:
-            self.logger.record("env/uncontrolled_av_share", uncontrolled / (controlled + uncontrolled))
-        # SUMO sentinel readings (e.g. a collision teleport's speed) replaced in the recent sim episodes
-        self.logger.record("env/sentinel_readings", sum(m.sentinel_readings for m in done))
-
-
 def _source(env_cfg: Any) -> str:
     """Scenario source written in evaluation rows: dataset (and task kind) or synthetic profile."""
     if env_cfg.dataset is not None:
@@ -241,7 +222,7 @@ def train(cfg: ExperimentConfig, run_dir: str | Path, resume: bool = False, prog
         callbacks: list[BaseCallback] = [
             budget,
             ExpertUsageCallback(),
-            FaultLogCallback(),
+            SimMetricsCallback(window=20),  # traffic metrics, faults, AVs left to SUMO
             CheckpointEveryCallback(run.checkpoints, cfg.train.checkpoint_freq, unit="av_decisions"),
         ]
         if cfg.train.eval_freq > 0:
