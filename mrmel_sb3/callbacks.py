@@ -16,7 +16,7 @@ class ExpertUsageCallback(BaseCallback):
 
     Logged keys (prefix ``mrmel/``): ``expert_share/<name>`` (fraction of active env-steps that used each
     expert; mean gate weight with soft gating), ``nominal_mean/<name>`` (mean nominal action of each
-    expert over active env-steps), ``residual_abs_mean`` (mean |residual| applied), and
+    expert over active env-steps), ``residual_abs_mean`` (mean ``|residual|`` applied), and
     ``active_fraction`` when the rollout buffer is an active-agent buffer (the buffer measures it when
     it is sampled, so the value logged at a rollout's end is the previous rollout's; NaN at the first).
 

@@ -66,7 +66,7 @@ class ExpertUsageStats:
         self.samples += len(weights)
 
     def summary(self) -> dict[str, float]:
-        """Shares of use per expert, mean |residual| and mean nominal action per expert (empty if no step)."""
+        """Shares of use per expert, mean ``|residual|`` and mean nominal action per expert (empty if no step)."""
         if self.samples == 0:
             return {}
         out: dict[str, float] = {}
@@ -256,7 +256,7 @@ class MRMELVecEnv(VecEnvWrapper):
         return self._raw_obs
 
     def expert_usage(self) -> dict[str, float]:
-        """Statistics since the last :meth:`reset_expert_usage` (shares, mean |residual|, mean nominals)."""
+        """Statistics since the last :meth:`reset_expert_usage` (shares, mean ``|residual|``, mean nominals)."""
         return self.stats.summary()
 
     def reset_expert_usage(self) -> None:

@@ -57,7 +57,8 @@ def test_reproduce_writes_table_figures_and_resumes(tmp_path: Path, monkeypatch:
     assert table_md.splitlines()[2:] == ["| " + " | ".join(cells) + " |" for cells in body]
     from matplotlib import image
 
-    for name in ("expert_usage_mrmel.png", "benefits_mrmel_100.png", "time_space_mrmel.png", "time_space_idm.png"):
+    for name in ("expert_usage_mrmel.png", "benefits_mrmel_100.png", "time_space_mrmel.png", "time_space_idm.png",
+                 "expert_usage.png", "learning_curves.png"):  # fmt: skip
         pixels = image.imread(results / name)[..., :3]
         assert min(pixels.shape[:2]) >= 400  # a figure, at 120 dpi
         assert 0.02 < (pixels < 0.9).any(axis=-1).mean() < 0.9, name  # drawn on: not a blank canvas
@@ -69,12 +70,40 @@ def test_reproduce_writes_table_figures_and_resumes(tmp_path: Path, monkeypatch:
     # --budget counts AV decisions: the run spent them and stopped at the end of the rollout that did
     done = json.loads((tmp_path / "runs" / "mrmel" / "done.json").read_text())
     assert 128 <= done["av_decisions"] < 128 + 32 * 4 and done["num_timesteps"] % (32 * 4) == 0
+    # expert usage at evaluation, by scenario feature; the curve of the held-out evaluations during training
+    with (results / "expert_usage.csv").open() as fh:
+        usage = list(csv.DictReader(fh))
+    assert {r["feature"] for r in usage} == {"all", "demand", "speed_limit", "cycle"}
+    with (tmp_path / "runs" / "mrmel" / "eval_curve.csv").open() as fh:
+        curve = list(csv.DictReader(fh))
+    final = json.loads((tmp_path / "runs" / "mrmel" / "done.json").read_text())["av_decisions"]
+    # evaluations every budget/2 decisions (here one rollout spent more than half): the last one is the final policy
+    assert len(curve) >= 2 and len(curve) % 2 == 0 and {int(r["av_decisions"]) for r in curve[-2:]} == {final}
     # Run again: everything is kept (nothing retrained, nothing re-evaluated).
     stamp = (tmp_path / "runs" / "mrmel" / "model.zip").stat().st_mtime_ns
     capsys.readouterr()
     assert main(args) == 0
     assert "[mrmel] trained already" in capsys.readouterr().out
     assert (tmp_path / "runs" / "mrmel" / "model.zip").stat().st_mtime_ns == stamp
+
+
+def test_reproduce_train_seeds_pool_into_one_cell(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--train-seeds 2``: a second, independently trained MRMEL whose rows pool with the first's."""
+    monkeypatch.setenv("MRMEL_SB3_CACHE", str(tmp_path / "cache"))
+    args = ["reproduce", "--budget", "64", "--methods", "mrmel", "--train-seeds", "2", "--seeded-methods", "mrmel",
+            "--out", str(tmp_path / "results"), "--runs", str(tmp_path / "runs")]  # fmt: skip
+    for item in [*TINY, "train.eval_freq=0"]:
+        args += ["--set", item]
+    assert main(args) == 0
+    assert (tmp_path / "runs" / "mrmel_s1" / "done.json").is_file()
+    with (tmp_path / "results" / "eval" / "mrmel_s1.csv").open() as fh:
+        assert {r["model_seed"] for r in csv.DictReader(fh)} == {"1"}
+    with (tmp_path / "results" / "table.csv").open(newline="") as fh:
+        cells = list(csv.DictReader(fh))
+    assert {int(r["n_seeds"]) for r in cells} == {2}  # (model seed, traffic seed) replicates: 2 models x 1 seed
+    assert "Training runs per learned method: mrmel 2" in (tmp_path / "results" / "README.md").read_text()
+    bad = [a if a != "mrmel" or i != args.index("--seeded-methods") + 1 else "nope" for i, a in enumerate(args)]
+    assert main(bad) == 2  # a seeded method that is not reproduced: one-line error
 
 
 def test_reproduce_bad_method_is_one_line(tmp_path: Path, capsys) -> None:

@@ -2,7 +2,7 @@
 
 SB3 logs returns and losses; what an eco-driving user watches is the traffic: CO2 and travel time per
 vehicle, throughput, stops, collisions, AVs left to SUMO for lack of a slot, sentinel readings and
-simulation faults. :class:`~mrmel_sb3.ecodriving.EcoDrivingVecEnv` records one
+simulation faults. :class:`~mrmel_sb3.ecodriving.vec_env.EcoDrivingVecEnv` records one
 :class:`~mrmel_sb3.ecodriving.metrics.EpisodeMetrics` per finished simulation episode; this callback
 logs the mean over the simulation episodes that finished since the last rollout (``sim/...``) and the
 running fault counts (``env/...``). The experiment CLI uses it; with the Python API::
@@ -56,7 +56,7 @@ class SimMetricsCallback(BaseCallback):
         if not hasattr(raw, "episode_metrics"):
             raise ValueError(
                 f"SimMetricsCallback: the training env {type(raw).__name__} has no episode_metrics; "
-                "use it with mrmel_sb3.ecodriving.EcoDrivingVecEnv (under any VecEnv wrappers)"
+                "use it with mrmel_sb3.ecodriving.vec_env.EcoDrivingVecEnv (under any VecEnv wrappers)"
             )
         return raw
 

@@ -9,7 +9,7 @@ folder:
 
 .. code-block:: python
 
-    from mrmel_sb3.ecodriving import ScenarioSet
+    from mrmel_sb3.ecodriving.scenarios import ScenarioSet
 
     tasks = ScenarioSet.from_intersectionzoo("salt-lake-city", penetration=0.3)  # one task per approach
 """

@@ -18,7 +18,7 @@ How IntersectionZoo uses the networks (its ``code/sumo/physical_models.py``), an
   (MOVES' grade resolution). IntersectionZoo passes SUMO's vehicle slope, which is in *degrees*, so
   ``grade_unit="degree"`` (default) converts our rise/run grade to degrees first;
   ``grade_unit="percent"`` uses percent grade (MOVES' own unit) instead. With either unit the dataset's
-  grades (|grade| <= 0.11) only reach the 0 and ±5 steps (±10 in percent);
+  grades (``|grade| <= 0.11``) only reach the 0 and ±5 steps (±10 in percent);
 - **weather**: temperature and humidity rounded to integers. MOVES' meteorology is in °F and
   IntersectionZoo's training condition ``"68_46"`` is 20 °C, 46 %, so our °C are converted to °F
   (IntersectionZoo's evaluation script default ``"20_50"`` passes 20 unconverted, i.e. −6.7 °C if read

@@ -1,7 +1,7 @@
 """The many-vehicle eco-driving env: an SB3 ``VecEnv`` whose envs are AV slots of SUMO simulations.
 
-``num_envs = n_sims × slots_per_sim``. Each simulation (:class:`~mrmel_sb3.ecodriving.simulation.
-SlotSimulation`) runs in its own worker process (libsumo holds one simulation per process), talking
+``num_envs = n_sims × slots_per_sim``. Each simulation
+(:class:`~mrmel_sb3.ecodriving.simulation.SlotSimulation`) runs in its own worker process (libsumo holds one simulation per process), talking
 through pipes like SB3's ``SubprocVecEnv``; env ``i`` is slot ``i % slots_per_sim`` of simulation
 ``i // slots_per_sim``. One shared policy drives every AV.
 

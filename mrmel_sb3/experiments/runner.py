@@ -423,17 +423,15 @@ def _env_with_source(env_cfg: Any, profile: str | None, dataset: str | None) -> 
 
 #: Overrides of every method's config for the one-command reproduction (about 60 minutes on 2 cores).
 REPRODUCE_SETTINGS: tuple[str, ...] = (
-    "env.n_train_scenarios=32",
-    "env.n_test_scenarios=8",
+    "env.n_train_scenarios=2000",  # tasks of the train split drawn from (the paper trains on thousands)
+    "env.n_test_scenarios=8",  # held-out tasks of the test split (other intersections)
+    "env.eval_split=test",
     "env.n_sims=2",
-    "ppo.n_steps=32",
-    "ppo.batch_size=512",
-    "train.eval_freq=0",
-    "train.checkpoint_freq=20000",
+    "train.checkpoint_freq=100000",
     "evaluate.seeds=[0, 1, 2]",
     "evaluate.penetration=[0.3, 1.0]",
 )
-REPRODUCE_BUDGET = 300_000
+REPRODUCE_BUDGET = 400_000
 #: Methods trained ``--train-seeds`` times (MRMEL and the strongest learned baseline).
 DEFAULT_SEEDED_METHODS: tuple[str, ...] = ("mrmel", "mrtl")
 #: Training / evaluation order of a reproduction: the table's (the paper's), after the baseline.
@@ -489,7 +487,9 @@ def reproduce(args: argparse.Namespace) -> None:
     methods = list(args.methods) if args.methods else ["idm", *METHOD_ORDER]
     if "idm" not in methods:
         methods.insert(0, "idm")  # the baseline every benefit is relative to
-    overrides = [*REPRODUCE_SETTINGS, f"train.av_decisions={budget}", *args.overrides]
+    # one held-out evaluation half-way through training and one at its end: the learning curves
+    overrides = [*REPRODUCE_SETTINGS, f"train.av_decisions={budget}", f"train.eval_freq={max(1, budget // 2)}",
+                 *args.overrides]  # fmt: skip
     train_seeds = int(getattr(args, "train_seeds", 1) or 1)
     if train_seeds < 1:
         raise ValueError(f"--train-seeds={train_seeds} is invalid; must be >= 1")
