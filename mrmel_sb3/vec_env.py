@@ -223,14 +223,22 @@ class MRMELVecEnv(VecEnvWrapper):
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
         finished = np.flatnonzero(dones)
+        ended = []
         for i, info in enumerate(infos):
             info["mrmel_expert"] = int(self.last_expert[i])
-            terminal = info.get("terminal_observation")
-            if terminal is not None and self.mixer.augments:
-                # SB3 bootstraps truncated episodes from this observation: give it the policy's format.
-                batch = {k: v[None] for k, v in terminal.items()} if isinstance(terminal, dict) else terminal[None]
-                augmented = self.mixer.augment(batch, *self.mixer.evaluate(batch))
-                info["terminal_observation"] = {k: v[0] for k, v in augmented.items()}
+            if self.mixer.augments and info.get("terminal_observation") is not None:
+                ended.append(i)
+        if ended:
+            # SB3 bootstraps truncated episodes from these observations: give them the policy's format, with
+            # the experts asked once for all of them (a slot env ends an episode in every empty slot each step)
+            terminals = [infos[i]["terminal_observation"] for i in ended]
+            if isinstance(terminals[0], dict):
+                batch: Any = {k: np.stack([t[k] for t in terminals]) for k in terminals[0]}
+            else:
+                batch = np.stack(terminals)
+            augmented = self.mixer.augment(batch, *self.mixer.evaluate(batch))
+            for row, i in enumerate(ended):
+                infos[i]["terminal_observation"] = {k: v[row] for k, v in augmented.items()}
         if len(finished) and self.hold is not None:
             self.hold.release(finished)  # a new episode (a new vehicle in the slot) chooses afresh
         if len(finished):

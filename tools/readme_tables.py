@@ -77,9 +77,9 @@ def quickstart() -> str:
     return "\n".join(lines) + "\n"
 
 
-def first_look() -> str:
-    """One MRMEL run on the validation split with the references (``results/faithful-first-look``)."""
-    folder = ROOT / "results/faithful-first-look"
+def _curves_table(folder: Path, labels: dict[str, str] | None = None) -> str:
+    """References (``references_validation.csv``) and every ``<run>_eval_curve.csv`` of a folder, one line
+    per held-out evaluation; ``labels`` names the runs (default: the file names)."""
     refs = _table(folder / "references_validation.csv")
     lines = ["| validation, 1 seed (% of all-human) | 30 % emission | 30 % throughput | 100 % emission | 100 % throughput |",
              "| --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
@@ -92,16 +92,46 @@ def first_look() -> str:
         by_step: dict[int, dict[float, dict[str, str]]] = {}
         for r in _read(curve):
             by_step.setdefault(int(r["av_decisions"]), {})[float(r["penetration"])] = r
+        name = (labels or {}).get(run, f"{next(iter(next(iter(by_step.values())).values()))['method']} `{run}`")
         for step, pens in sorted(by_step.items()):
             cells = [
                 f"{float(pens[p][k]):.2f}"
                 for p in (0.3, 1.0)
                 for k in ("emission_benefit_pct", "throughput_benefit_pct")
             ]
-            lines.append(
-                f"| {pens[0.3]['method']} `{run}`, {step / 1e6:.2f} M AV decisions | " + " | ".join(cells) + " |"
-            )
+            lines.append(f"| {name}, {step / 1e6:.2f} M AV decisions | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def first_look() -> str:
+    """One MRMEL run on the validation split with the references (``results/faithful-first-look``)."""
+    return _curves_table(ROOT / "results/faithful-first-look")
+
+
+def sweep() -> str:
+    """The validation sweep of this recipe (``results/sweep-validation``: runs' curves and references)."""
+    folder = ROOT / "results/sweep-validation"
+    labels = {}
+    for config in sorted(folder.glob("*_setting.txt")):
+        labels[config.name[: -len("_setting.txt")]] = config.read_text().strip()
+    return _curves_table(folder, labels)
+
+
+def _compare_table(csvs: list[Path]) -> str:
+    """The ``mrmel-sb3 compare`` markdown table of these evaluation CSVs."""
+    sys.path.insert(0, str(ROOT))
+    from mrmel_sb3.experiments.compare import compare, read_rows, table
+
+    header, body = table(compare(read_rows(csvs)))
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return "\n".join([*lines, *("| " + " | ".join(cells) + " |" for cells in body)]) + "\n"
+
+
+def reproduction_seed0() -> str:
+    """The default ``mrmel-sb3 reproduce`` (one training run per method): the seed-0 runs of the headline
+    reproduction, which are exactly the default's runs (same settings, budget and seed)."""
+    folder = ROOT / "results/reproduction/eval"
+    return _compare_table(sorted(p for p in folder.glob("*.csv") if not re.search(r"_s\d+$", p.stem)))
 
 
 def _include(path: str) -> Callable[[], str]:
@@ -116,6 +146,7 @@ GENERATORS: dict[str, Callable[[], str]] = {
     "task-check": task_check,
     "quickstart": quickstart,
     "first-look": first_look,
+    "sweep": sweep,
     "reproduction-300k": _include("results/budget-300k/table.md"),
     "reproduction-80k": _include("results/budget-80k/table.md"),
 }
