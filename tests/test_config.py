@@ -20,6 +20,8 @@ PAPER_METHODS = {
     "rrl_const_dec",
     "mrmel",
     "mrmel_soft",
+    "mrmel_paper",
+    "mrmel_hold",
 }
 
 
@@ -30,13 +32,22 @@ def test_every_paper_method_has_a_valid_config() -> None:
     assert found["mrmel_soft"].gating == "soft"
     assert found["multitask"].experts == ["zero"] and found["mrtl"].experts == ["glosa"]
     assert not found["idm"].trains and not found["glosa"].trains and found["mrmel"].trains
-    # The paper's numbers are shown, not hidden in defaults.
-    raw = yaml.safe_load((CONFIGS / "mrmel.yaml").read_text())
+    # The paper's numbers are shown, not hidden in defaults: its variant keeps them, the recipe names its changes.
+    raw = yaml.safe_load((CONFIGS / "mrmel_paper.yaml").read_text())
     assert raw["ppo"]["learning_rate"] == pytest.approx(1e-4) and raw["policy"]["net_arch"] == [256] * 4
+    assert raw["ppo"]["gamma"] == pytest.approx(0.99) and "expert_prior" not in raw["policy"]
     assert raw["env"]["reward"] == {
         "w_emission": 30.0, "w_stop": 15.0, "w_accel": 10.0, "p_shared": 0.2, "speed_term": "deficit", "fleet": "lane",
         "stop_penalty": "event",
     }  # fmt: skip
+    recipe = yaml.safe_load((CONFIGS / "mrmel.yaml").read_text())
+    assert recipe["policy"]["net_arch"] == [256] * 4 and recipe["gating"] == "hard"  # the paper's network and gating
+    # every learned method trains on the same reward and PPO settings (a fair table)
+    learned = [found[m] for m in sorted(PAPER_METHODS) if found[m].trains and m != "mrmel_paper"]
+    assert {(c.env.reward, c.ppo.learning_rate, c.ppo.gamma, c.ppo.n_steps) for c in learned} == {
+        (found["mrmel"].env.reward, 3e-4, 0.995, 256)
+    }
+    assert found["mrmel_hold"].hold_steps == 10 and found["mrmel"].hold_steps == 1
     # The configs run on the built-in real dataset, not on a synthetic profile.
     assert raw["env"]["dataset"] == "salt-lake-city" and raw["env"]["profile"] is None
     assert found["mrmel"].env.dataset == "salt-lake-city" and found["mrmel"].env.profile is None

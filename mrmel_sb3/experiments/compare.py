@@ -242,7 +242,9 @@ PAPER_ORDER = (
     "rrl_idm",
     "rrl_const_acc",
     "rrl_const_dec",
+    "mrmel_paper",
     "mrmel",
+    "mrmel_hold",
     "mrmel_soft",
 )
 
