@@ -44,12 +44,42 @@ def test_local_workers_agree_and_rows_are_complete(
 def test_ray_backend_is_bit_identical_to_local(
     tasks: list[EvalTask], monkeypatch: pytest.MonkeyPatch, tmp_path
 ) -> None:
+    """Every kind of controller (GLOSA, the human baseline, AVs left to SUMO, a trained MRMEL model with
+    its expert hold) gives the same rows on Ray as in the local pool."""
     pytest.importorskip("ray")
+    from dataclasses import replace
+
+    from mrmel_sb3.experiments import factory
+    from mrmel_sb3.experiments.config import load_config
+
     monkeypatch.setenv("MRMEL_SB3_CACHE", str(tmp_path))
-    subset = tasks[:3]
+    config = Path(__file__).resolve().parents[1] / "configs" / "mrmel.yaml"
+    cfg = load_config(config, ["hold_steps=3", "env.n_sims=1", "env.slots_per_sim=6", "env.horizon=60",
+                               "policy.net_arch=[16]", "env.penetration=[1.0]", "ppo.batch_size=64"])  # fmt: skip
+    raw = factory.make_env(cfg, ScenarioSet.from_profile("salt-lake-city", 1, seed=3, length_scale=0.3), seed=0)
+    try:
+        factory.make_model(cfg, factory.wrap_env(cfg, raw), None, seed=0).save(tmp_path / "model.zip")
+    finally:
+        raw.close()
+    glosa = next(t for t in tasks if t.controller == "glosa")
+    subset = [
+        glosa,
+        next(t for t in tasks if t.controller == "baseline"),
+        replace(glosa, method="sumo", controller="sumo"),
+        replace(
+            glosa,
+            method="mrmel",
+            controller="model",
+            model_path=str(tmp_path / "model.zip"),
+            experts=tuple(cfg.experts),
+            hold_steps=3,
+        ),
+    ]
     local = run_tasks(subset, workers=2, progress=False)
     remote = run_tasks(subset, backend="ray", progress=False)  # a local Ray instance on 127.0.0.1
     assert remote == local
+    assert [r["method"] for r in local] == ["glosa", "idm", "sumo", "mrmel"]
+    assert local[3]["expert_shares"]  # the model drove (its expert shares are in the row)
 
 
 def test_ray_tasks_pin_torch_threads_like_local_workers() -> None:

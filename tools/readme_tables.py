@@ -134,6 +134,31 @@ def reproduction_seed0() -> str:
     return _compare_table(sorted(p for p in folder.glob("*.csv") if not re.search(r"_s\d+$", p.stem)))
 
 
+def training_throughput() -> str:
+    """AV decisions per second with learning (``benchmarks/training_throughput.py``)."""
+    import statistics
+
+    folder = ROOT / "benchmarks/results/training_throughput"
+    rows = _read(folder / "throughput.csv")
+    bound = {r["what"]: r["value"] for r in _read(folder / "bound.csv")}
+    sides = {"mrmel": "MRMEL (inference on occupied slots)", "mrmel_all_slots": "MRMEL, inference on every slot",
+             "ppo": 'plain `PPO("MlpPolicy")`'}  # fmt: skip
+    by_rep: dict[str, dict[str, float]] = {}
+    for r in rows:
+        by_rep.setdefault(r["repeat"], {})[r["method"]] = float(r["decisions_per_s"])
+    lines = ["| side | AV decisions/s (median) | ÷ plain PPO (median of repetitions) | fraction of the learner's FLOP bound |",
+             "| --- | ---: | ---: | ---: |"]  # fmt: skip
+    for side, label in sides.items():
+        rate = statistics.median(float(r["decisions_per_s"]) for r in rows if r["method"] == side)
+        ratio = statistics.median(v[side] / v["ppo"] for v in by_rep.values())
+        frac = float(bound[f"{side}_fraction_of_bound"])
+        lines.append(f"| {label} | {rate:.0f} | {ratio:.2f} | {frac:.0%} |")
+    lines.append(f"| bound (matmul {float(bound['matmul_gflops_median']):.0f} GFLOP/s ÷ "
+                 f"{float(bound['mrmel_flops_per_decision']) / 1e6:.1f} MFLOP per decision) | "
+                 f"{float(bound['mrmel_bound_decisions_per_s']):.0f} | | 100% |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
 def _include(path: str) -> Callable[[], str]:
     def make() -> str:
         return (ROOT / path).read_text()
@@ -147,6 +172,7 @@ GENERATORS: dict[str, Callable[[], str]] = {
     "quickstart": quickstart,
     "first-look": first_look,
     "sweep": sweep,
+    "training-throughput": training_throughput,
     "reproduction-300k": _include("results/budget-300k/table.md"),
     "reproduction-80k": _include("results/budget-80k/table.md"),
 }

@@ -162,7 +162,7 @@ def test_bad_names_give_one_line_errors():
             call()
         message = str(err.value)
         assert named in message and "allowed" in message and "\n" not in message, message
-    with pytest.raises(ConfigError):
+    with pytest.raises(ConfigError, match=r"env\.emission_model='hbefa' is invalid; allowed"):
         EnvSection(emission_model="hbefa").validate("env")
     EnvSection(emission_model="neuralmoves").validate("env")
 
