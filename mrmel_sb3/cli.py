@@ -65,6 +65,8 @@ def _parser() -> argparse.ArgumentParser:
     q.add_argument("runs", nargs="+", help="training run folders (each with the eval_curve.csv training writes)")
     q.add_argument("--reference", nargs="+", default=[], metavar="CSV",
                    help="evaluation CSVs of fixed controllers and the baseline on the same held-out tasks: dashed lines")  # fmt: skip
+    q.add_argument("--colour-by", choices=("method", "run"), default="method",
+                   help="one colour per method (training seeds alike) or per run (a sweep) (default: %(default)s)")  # fmt: skip
     q.add_argument("--out", default="results/learning_curves.png", help="PNG to write (default: %(default)s)")
     q = kinds.add_parser("time-space", help="time-space diagram of one scenario (Figure 3)")
     q.add_argument("what", help="a run folder / model .zip, or idm / glosa / sumo")
@@ -162,7 +164,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             refs = {
                 (m, pen): (b.emission, b.throughput) for (m, _, pen), b in compare(read_rows(args.reference)).items()
             }
-        print(f"wrote {plot_learning_curves(args.runs, args.out, references=refs)}")
+        print(f"wrote {plot_learning_curves(args.runs, args.out, references=refs, colour_by=args.colour_by)}")
         return 0
     if args.command == "plot" and args.kind == "benefits":
         from mrmel_sb3.experiments.compare import read_rows

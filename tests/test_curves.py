@@ -52,3 +52,23 @@ def test_fixed_controllers_are_drawn_as_reference_lines(tmp_path):
     with_refs = mpimg.imread(plot_learning_curves([tmp_path / "a"], tmp_path / "refs.png", references=refs))
     assert plain.shape == with_refs.shape
     assert (abs(plain - with_refs) > 0.1).any()  # the dashed lines (and their legend) changed the picture
+
+
+def test_colour_by_run_gives_each_run_of_a_method_its_colour(tmp_path, monkeypatch):
+    from matplotlib import pyplot as plt
+
+    from mrmel_sb3.experiments.plots import plot_learning_curves
+
+    _run(tmp_path / "w30", "mrmel", 2.0)
+    _run(tmp_path / "w300", "mrmel", 1.0)
+    colours: dict[str, list] = {}
+    closed = []
+    monkeypatch.setattr(plt, "close", lambda fig: closed.append(fig))  # keep the figures to read their lines
+    for by in ("method", "run"):
+        plot_learning_curves([tmp_path / "w30", tmp_path / "w300"], tmp_path / f"{by}.png", colour_by=by)
+        lines = [ln for ln in closed[-1].axes[0].get_lines() if ln.get_label().startswith("mrmel (")]
+        colours[by] = [ln.get_color() for ln in lines]
+    assert len(set(map(str, colours["method"]))) == 1  # training seeds of one method: one colour
+    assert len(set(map(str, colours["run"]))) == 2  # a sweep: a colour per run
+    with pytest.raises(ValueError, match="colour_by='x' is invalid"):
+        plot_learning_curves([tmp_path / "w30"], tmp_path / "x.png", colour_by="x")

@@ -241,22 +241,28 @@ def plot_learning_curves(
     out_file: str | Path,
     title: str | None = None,
     references: Mapping[tuple[str, float], tuple[float, float]] | None = None,
+    colour_by: str = "method",
 ) -> Path:
     """Held-out emission and throughput benefit (%) against AV decisions, per method and penetration.
 
-    Runs of the same method (e.g. several training seeds) are drawn in the same colour; fixed controllers
-    evaluated on the same held-out tasks (``references``) are dashed horizontal lines.
+    Runs of the same method (e.g. several training seeds) are drawn in the same colour, unless
+    ``colour_by="run"`` (a sweep: every run its own colour); fixed controllers evaluated on the same
+    held-out tasks (``references``) are dashed horizontal lines.
 
     :param run_dirs: training run folders
     :param out_file: PNG path
     :param title: optional figure title
     :param references: ``(method, penetration) -> (emission %, throughput %)``, e.g. from
         :func:`~mrmel_sb3.experiments.compare.compare` on evaluation CSVs of GLOSA and the baseline
+    :param colour_by: ``"method"`` or ``"run"``
     """
+    if colour_by not in ("method", "run"):
+        raise ValueError(f"plot curves: colour_by={colour_by!r} is invalid; allowed: ['method', 'run']")
     rows = read_curves(run_dirs)
     pens = sorted({float(r["penetration"]) for r in rows})
-    methods = sorted({r["method"] for r in rows})
-    colours = {m: plt.get_cmap("tab10")(i % 10) for i, m in enumerate(methods)}
+    key_of = "method" if colour_by == "method" else "run"
+    keys = sorted({str(r[key_of]) for r in rows})
+    colours = {m: plt.get_cmap("tab10")(i % 10) for i, m in enumerate(keys)}
     from matplotlib.ticker import EngFormatter
 
     markers = "osD^v<>P*X"
@@ -271,7 +277,8 @@ def plot_learning_curves(
             order = np.argsort(x)
             for i, key in enumerate(("emission_benefit_pct", "throughput_benefit_pct")):
                 y = np.array([float(r[key]) for r in group])[order]
-                axes[i][j].plot(x[order], y, marker=marker, ms=4, color=colours[method], label=f"{method} ({run})")
+                colour = colours[method if colour_by == "method" else run]
+                axes[i][j].plot(x[order], y, marker=marker, ms=4, color=colour, label=f"{method} ({run})")
         styles = iter(["--", "-.", ":", (0, (5, 1))])
         for (method, ref_pen), (emission, throughput) in sorted((references or {}).items()):
             if abs(ref_pen - pen) > 1e-9:
