@@ -198,6 +198,7 @@ def train(cfg: ExperimentConfig, run_dir: str | Path, resume: bool = False, prog
     elif run.checkpoints.exists() and any(run.checkpoints.iterdir()):
         raise ValueError(f"{str(run.root)!r} already holds a run; pass --resume to continue it or choose another --out")
     _write_config(cfg, run.config)
+    started = time.time()
     import torch as th
 
     th.set_num_threads(cfg.train.torch_threads)  # the learner's share of the cores (the SUMO workers need theirs)
@@ -241,7 +242,7 @@ def train(cfg: ExperimentConfig, run_dir: str | Path, resume: bool = False, prog
     finally:
         raw.close()
     done = {"num_timesteps": int(model.num_timesteps), "av_decisions": int(getattr(model, "av_decisions", 0)),
-            "time": time.time()}  # fmt: skip
+            "time": time.time(), "wall_seconds": round(time.time() - started, 1)}  # this invocation, evaluations included  # fmt: skip
     (run.root / "done.json").write_text(json.dumps(done))
     return run.model
 
