@@ -165,6 +165,10 @@ def test_train_writes_model_checkpoints_and_tensorboard(run: Path) -> None:
         # one penetration: the overall benefit is that penetration's
         assert tags[f"eval/{name}"] == tags[f"eval/p1/{name}"]
         assert tags[f"eval/{name}"][0][1] == pytest.approx(float(curve[0][name]), abs=1e-3)
+    # expert shares and traffic metrics at evaluation (not only during training)
+    shares = [tags[f"eval/p1/expert_share/{name}"][0][1] for name in EXPERTS]
+    assert sum(shares) == pytest.approx(1.0, abs=1e-3)
+    assert tags["eval/p1/co2_per_vehicle"][0][1] > 0 and tags["eval/p1/throughput"][0][1] > 0
 
 
 def test_resume_extends_the_run_and_continues_its_log(

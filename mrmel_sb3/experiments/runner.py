@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
@@ -128,6 +129,7 @@ class HeldOutEvalCallback(BaseCallback):
         pens = [f"{pen:g}" for pen in cfg.env.penetration]
         for name in ("emission_benefit_pct", "throughput_benefit_pct"):
             logged[f"eval/{name}"] = sum(logged[f"eval/p{p}/{name}"] for p in pens) / len(pens)
+        logged.update(_eval_details(rows))
         for key, value in logged.items():
             self.logger.record(key, value)
         self._pending = True
@@ -150,6 +152,30 @@ class HeldOutEvalCallback(BaseCallback):
                 b = aggregate_benefit(mean_by_key([r for r in rows if r["penetration"] == pen]), self._baseline or {})
                 writer.writerow([cfg.method, decisions, self.num_timesteps, pen, f"{b.emission:.4f}",
                                  f"{b.throughput:.4f}", b.n_scenarios])  # fmt: skip
+
+
+def _eval_details(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """Expert shares and traffic metrics of a held-out evaluation, per penetration (``eval/p<pen>/...``).
+
+    Shares are weighted by each episode's vehicles; traffic metrics are episode means (NaN left out).
+    """
+    from mrmel_sb3.experiments.evaluation import parse_shares
+
+    out: dict[str, float] = {}
+    for pen in sorted({float(r["penetration"]) for r in rows}):
+        sub = [r for r in rows if float(r["penetration"]) == pen]
+        prefix = f"eval/p{pen:g}"
+        weights = [max(float(r["vehicles"]), 1.0) for r in sub]
+        shares = [parse_shares(str(r.get("expert_shares", ""))) for r in sub]
+        for name in shares[0] if shares and shares[0] else ():
+            out[f"{prefix}/expert_share/{name}"] = sum(w * s.get(name, 0.0) for w, s in zip(weights, shares)) / sum(
+                weights
+            )
+        for metric in ("co2_per_vehicle", "travel_time", "throughput", "stops_per_vehicle", "collisions"):
+            values = [float(r[metric]) for r in sub if math.isfinite(float(r[metric]))]
+            if values:
+                out[f"{prefix}/{metric}"] = sum(values) / len(values)
+    return out
 
 
 def _source(env_cfg: Any) -> str:
