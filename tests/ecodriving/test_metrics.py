@@ -19,8 +19,12 @@ def test_run_controller_metrics(tiny_context, scenario_cache, controller):
     assert isinstance(m, EpisodeMetrics)
     assert m.scenario == tiny_context.name and m.seed == 4 and m.end_time == pytest.approx(150.0)
     assert 0 < m.throughput <= m.n_departed
-    assert 0 < m.co2_per_vehicle < m.co2_total_per_vehicle < 1000.0
-    assert 10.0 < m.travel_time < 150.0
+    # Physical bounds of the tiny intersection: every route is feeder (100 m) + approach (>= 100 m) + exit
+    # (>= 100 m); no vehicle is faster than 2x the highest limit (SUMO truncates speedFactor at 2), and a
+    # 100 kW passenger-car engine at full load burns about 6.5 g/s of fuel: 20 g/s of CO2 at most.
+    min_route, v_max = 300.0, 2 * 13.4
+    assert min_route / v_max < m.travel_time < 150.0  # completed within the 150 s horizon
+    assert 0 < m.co2_per_vehicle < m.co2_total_per_vehicle < 20.0 * m.travel_time
     assert m.stops_per_vehicle >= 0 and m.teleports >= 0 and m.collisions >= 0
     if controller is None:
         assert m.guard_skips == 0
