@@ -407,3 +407,20 @@ def test_every_flag_has_help() -> None:
 
     walk(_parser(), "mrmel-sb3")
     assert not missing, missing
+
+
+def test_baseline_without_config_follows_the_packaged_configs(tmp_path: Path) -> None:
+    """``evaluate idm`` without ``--config`` uses the packaged ``idm`` config: the same tasks, slots and
+    settings as the packaged learned configs, so its rows compare with theirs (issue 10)."""
+    from mrmel_sb3.experiments.config import load_config
+    from mrmel_sb3.experiments.evaluation import settings_hash
+
+    out = tmp_path / "idm.csv"
+    args = ["evaluate", "idm", "--n-scenarios", "1", "--seeds", "0", "--horizon", "60", "--out", out]
+    assert cli(*args) == 0
+    (row,) = read_csv(out)[1]
+    env = load_config(CONFIG.parent / "mrmel.yaml").env
+    # the settings a row of a model trained with the packaged mrmel config would carry (same --horizon)
+    model_row = {"horizon": 60.0, "warmup": env.warmup, "step_length": 0.5, "n_slots": env.slots_per_sim,
+                 "scenario_source": f"{env.dataset}:{env.tasks}:{env.eval_split}", "emission_model": env.emission_model}  # fmt: skip
+    assert row["settings_hash"] == settings_hash(model_row)

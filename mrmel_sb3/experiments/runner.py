@@ -360,7 +360,9 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
     :param args: parsed CLI arguments
     """
     if args.what in ("idm", "glosa", "sumo"):
-        cfg = load_config(args.config) if args.config else None
+        # without --config, the controller's packaged config: the same tasks, slots and horizon as the
+        # packaged configs of the learned methods, so their rows compare
+        cfg = load_config(args.config if args.config else default_configs_dir() / f"{args.what}.yaml")
         experts: tuple[str, ...] = ()
         model_path, gating, hold_steps = None, "hard", 1
         # The table's IDM row is the baseline: everyone a human SUMO-IDM driver (penetration 0); "sumo" is the
@@ -372,7 +374,7 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
         model_path, experts, gating, controller = str(model), tuple(cfg.experts), cfg.gating, "model"
         hold_steps = cfg.hold_steps
         method = args.method or cfg.method
-    env_cfg = cfg.env if cfg is not None else ExperimentConfig(method="x", controller="idm").env
+    env_cfg = cfg.env
     if args.dataset or args.profile:
         env_cfg = type(env_cfg)(
             **{**env_cfg.__dict__, "dataset": args.dataset, "profile": None if args.dataset else args.profile}
@@ -384,8 +386,8 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
         if args.n_scenarios < 1:
             raise ValueError(f"--n-scenarios={args.n_scenarios} is invalid; must be >= 1")
         scenarios = list(scenarios)[: args.n_scenarios]
-    seeds = args.seeds if args.seeds is not None else (cfg.evaluate.seeds if cfg else [0, 1, 2])
-    pens = args.penetration if args.penetration is not None else (cfg.evaluate.penetration if cfg else [0.3, 1.0])
+    seeds = args.seeds if args.seeds is not None else cfg.evaluate.seeds
+    pens = args.penetration if args.penetration is not None else cfg.evaluate.penetration
     for p in pens:
         if not 0.0 <= p <= 1.0:
             raise ValueError(f"--penetration={p} is invalid; must be in [0, 1]")
@@ -409,7 +411,7 @@ def time_space_cli(args: argparse.Namespace) -> Path:
     from mrmel_sb3.experiments.timespace import record_time_space
 
     if args.what in ("idm", "glosa", "sumo"):
-        cfg = load_config(args.config) if args.config else ExperimentConfig(method=args.what, controller=args.what)
+        cfg = load_config(args.config if args.config else default_configs_dir() / f"{args.what}.yaml")
         task_kwargs: dict[str, Any] = {"controller": "baseline" if args.what == "idm" else args.what}
         label = {"idm": "all human (IDM)", "glosa": "GLOSA", "sumo": "AVs left to SUMO"}[args.what]
     else:
