@@ -18,7 +18,7 @@ env:
   n_sims: 2                    # SUMO simulations in worker processes (one per core)
   slots_per_sim: 128           # AV slots per simulation, the same in evaluation (a reached cap shows as env/uncontrolled_av_share)
   reward:                      # r = (v - v_lim) - w_emission*e - w_stop*s - w_accel*|a| (the paper's form, travel-time-consistent speed term)
-    w_emission: 30.0
+    w_emission: 300.0          # the recipe (configs/mrmel.yaml; chosen on validation)
     w_stop: 15.0
     w_accel: 10.0
     p_shared: 0.2              # probability per vehicle and step of the fleet reward
@@ -37,7 +37,7 @@ ppo:
   n_steps: 32                  # per slot; rollout = n_steps * n_sims * slots_per_sim
   batch_size: 512
   n_epochs: 10
-  gamma: 0.99
+  gamma: 0.995                 # the recipe
   gae_lambda: 0.95
   clip_range: 0.2
   ent_coef: 0.0
