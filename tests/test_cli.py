@@ -424,3 +424,18 @@ def test_baseline_without_config_follows_the_packaged_configs(tmp_path: Path) ->
     model_row = {"horizon": 60.0, "warmup": env.warmup, "step_length": 0.5, "n_slots": env.slots_per_sim,
                  "scenario_source": f"{env.dataset}:{env.tasks}:{env.eval_split}", "emission_model": env.emission_model}  # fmt: skip
     assert row["settings_hash"] == settings_hash(model_row)
+
+
+def test_evaluated_rows_carry_the_models_training_seed(run: Path, tmp_path: Path) -> None:
+    """``evaluate RUN`` writes the run's ``train.seed`` as ``model_seed``: rows of independently trained
+    models of one method pool into one cell of ``compare`` (its CI spans them)."""
+    import yaml
+
+    config = yaml.safe_load((run / "config.yaml").read_text())
+    config["train"]["seed"] = 7
+    (tmp_path / "seed7.yaml").write_text(yaml.safe_dump(config))
+    out = tmp_path / "m.csv"
+    args = ["evaluate", run, "--config", tmp_path / "seed7.yaml", "--n-scenarios", "1", "--seeds", "0",
+            "--penetration", "1.0", "--horizon", "60", "--out", out]  # fmt: skip
+    assert cli(*args) == 0
+    assert {r["model_seed"] for r in read_csv(out)[1]} == {"7"}

@@ -364,7 +364,7 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
         # packaged configs of the learned methods, so their rows compare
         cfg = load_config(args.config if args.config else default_configs_dir() / f"{args.what}.yaml")
         experts: tuple[str, ...] = ()
-        model_path, gating, hold_steps = None, "hard", 1
+        model_path, gating, hold_steps, model_seed = None, "hard", 1, 0
         # The table's IDM row is the baseline: everyone a human SUMO-IDM driver (penetration 0); "sumo" is the
         # reference of AVs with the AV vehicle type left to SUMO.
         controller = "baseline" if args.what == "idm" else args.what
@@ -373,6 +373,7 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
         model, cfg = _model_and_config(args.what, args.config)
         model_path, experts, gating, controller = str(model), tuple(cfg.experts), cfg.gating, "model"
         hold_steps = cfg.hold_steps
+        model_seed = cfg.train.seed  # rows of independently trained models pool into one cell of compare
         method = args.method or cfg.method
     env_cfg = cfg.env
     if args.dataset or args.profile:
@@ -396,7 +397,7 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
     tasks = make_tasks(scenarios, method=method, city=city, controller=controller, penetrations=pens, seeds=seeds,
                        horizon=horizon, warmup=env_cfg.warmup, model_path=model_path, experts=experts,
                        gating=gating, n_slots=env_cfg.slots_per_sim, scenario_source=_source(env_cfg), emission_model=emission_model,
-                       hold_steps=hold_steps)  # fmt: skip
+                       hold_steps=hold_steps, model_seed=model_seed)  # fmt: skip
     rows = run_tasks(tasks, backend=args.backend, workers=args.workers, ray_address=args.ray_address)
     return write_rows(rows, args.out)
 
