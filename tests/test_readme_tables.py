@@ -20,7 +20,8 @@ def test_readme_tables_equal_what_the_command_makes():
     tool = _tool()
     text = (ROOT / "README.md").read_text()
     names = [m.group("name") for m in tool.BLOCK.finditer(text)]
-    assert {"task-check", "quickstart", "first-look", "reproduction-300k", "reproduction-80k"} <= set(names)
+    assert {"task-check", "quickstart", "sweep", "reproduction", "reproduction-seed0", "reproduction-times",
+            "training-throughput"} <= set(names)  # fmt: skip
     assert tool.stale_blocks(text) == [], "run python tools/readme_tables.py"
 
 

@@ -103,11 +103,6 @@ def _curves_table(folder: Path, labels: dict[str, str] | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
-def first_look() -> str:
-    """One MRMEL run on the validation split with the references (``results/faithful-first-look``)."""
-    return _curves_table(ROOT / "results/faithful-first-look")
-
-
 def sweep() -> str:
     """The validation sweep of this recipe (``results/sweep-validation``: runs' curves and references)."""
     folder = ROOT / "results/sweep-validation"
@@ -159,6 +154,24 @@ def training_throughput() -> str:
     return "\n".join(lines) + "\n"
 
 
+def reproduction_times() -> str:
+    """Wall times of the headline reproduction's runs (``results/reproduction/times.csv``: each run's
+    training from its config's write to its ``done.json``, and when its evaluation CSV was written)."""
+    rows = _read(ROOT / "results/reproduction/times.csv")
+    start = min(float(r["train_start"]) for r in rows)
+    evals = sorted(float(r["eval_done"]) for r in rows if r["eval_done"])
+    end = max(evals) if evals else max(float(r["train_end"]) for r in rows)
+    seed0 = [r for r in rows if not re.search(r"_s\d+$", r["run"])]
+    lines = ["| run | AV decisions | training (min) |", "| --- | ---: | ---: |"]
+    lines += [f"| {r['run']} | {int(r['av_decisions']):,} | {float(r['train_minutes']):.1f} |" for r in rows]
+    lines.append(f"| **all runs, training in two parallel halves, then evaluation** | | "
+                 f"**{(end - start) / 60:.0f} min wall** |")  # fmt: skip
+    lines.append(f"| the one-run-per-method runs (what the default `reproduce` trains), training summed, each "
+                 f"timed while the other half shared the cores | | "
+                 f"{sum(float(r['train_minutes']) for r in seed0):.0f} min |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
 def _include(path: str) -> Callable[[], str]:
     def make() -> str:
         return (ROOT / path).read_text()
@@ -170,11 +183,11 @@ def _include(path: str) -> Callable[[], str]:
 GENERATORS: dict[str, Callable[[], str]] = {
     "task-check": task_check,
     "quickstart": quickstart,
-    "first-look": first_look,
     "sweep": sweep,
     "training-throughput": training_throughput,
-    "reproduction-300k": _include("results/budget-300k/table.md"),
-    "reproduction-80k": _include("results/budget-80k/table.md"),
+    "reproduction": _include("results/reproduction/table.md"),
+    "reproduction-seed0": reproduction_seed0,
+    "reproduction-times": reproduction_times,
 }
 
 
