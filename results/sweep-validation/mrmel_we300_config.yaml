@@ -61,7 +61,7 @@ ppo:
   max_grad_norm: 0.5
   normalize_reward: true
 train:
-  av_decisions: 600000
+  av_decisions: 1500000
   seed: 0
   checkpoint_freq: 100000
   eval_freq: 300000
