@@ -157,13 +157,9 @@ def _dispatch(args: argparse.Namespace) -> int:
         return 0
     if args.command == "plot" and args.kind == "curves":
         from mrmel_sb3.experiments.compare import compare, read_rows
-        from mrmel_sb3.experiments.plots import plot_learning_curves
+        from mrmel_sb3.experiments.plots import plot_learning_curves, reference_lines
 
-        refs = None
-        if args.reference:
-            refs = {
-                (m, pen): (b.emission, b.throughput) for (m, _, pen), b in compare(read_rows(args.reference)).items()
-            }
+        refs = reference_lines(compare(read_rows(args.reference))) if args.reference else None
         print(f"wrote {plot_learning_curves(args.runs, args.out, references=refs, colour_by=args.colour_by)}")
         return 0
     if args.command == "plot" and args.kind == "benefits":

@@ -365,9 +365,15 @@ class MRMELPolicy(MRMELActorCriticBase):
             return None
         return th.nonzero(active, as_tuple=True)[0]
 
-    def _inactive_actions(self, n: int, like: th.Tensor) -> th.Tensor:
-        """What an inactive row emits: residual 0 and a valid expert part (ignored by the env)."""
-        out = th.zeros((n, self.residual_dim + self.n_experts), dtype=like.dtype, device=like.device)
+    @staticmethod
+    def _rows(obs: PyTorchObs, rows: th.Tensor) -> PyTorchObs:
+        """These rows of an observation batch (flat or Dict)."""
+        return {k: v[rows] for k, v in obs.items()} if isinstance(obs, dict) else obs[rows]
+
+    def _inactive_actions(self, obs: PyTorchObs) -> th.Tensor:
+        """What every row would emit if inactive: residual 0 and a valid expert part (ignored by the env)."""
+        like = next(iter(obs.values())) if isinstance(obs, dict) else obs
+        out = th.zeros((len(like), self.residual_dim + self.n_experts), dtype=th.float32, device=like.device)
         if self.gating == "hard":
             out[:, self.residual_dim] = 1.0
         else:
@@ -383,18 +389,15 @@ class MRMELPolicy(MRMELActorCriticBase):
 
     def forward(self, obs: PyTorchObs, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         rows = self._active_rows(obs)
-        if rows is not None:
-            first = obs[next(iter(obs))] if isinstance(obs, dict) else obs
-            n = len(first)
-            actions = self._inactive_actions(n, first.float())
-            values = th.zeros((n, 1), dtype=actions.dtype, device=actions.device)
-            log_prob = th.zeros(n, dtype=actions.dtype, device=actions.device)
-            if len(rows):
-                sub = {k: v[rows] for k, v in obs.items()} if isinstance(obs, dict) else obs[rows]
-                a, v, lp = self._forward_all(sub, deterministic)
-                actions[rows], values[rows], log_prob[rows] = a.reshape(len(rows), -1), v, lp
-            return actions.reshape((-1, *self.action_space.shape)), values, log_prob  # type: ignore[misc]
-        return self._forward_all(obs, deterministic)
+        if rows is None:
+            return self._forward_all(obs, deterministic)
+        actions = self._inactive_actions(obs)
+        values = th.zeros((len(actions), 1), dtype=actions.dtype, device=actions.device)
+        log_prob = th.zeros(len(actions), dtype=actions.dtype, device=actions.device)
+        if len(rows):
+            a, v, lp = self._forward_all(self._rows(obs, rows), deterministic)
+            actions[rows], values[rows], log_prob[rows] = a.reshape(len(rows), -1), v, lp
+        return actions.reshape((-1, *self.action_space.shape)), values, log_prob  # type: ignore[misc]
 
     def _forward_all(self, obs: PyTorchObs, deterministic: bool) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         latent_pi, latent_vf = self._latents(obs)
@@ -413,11 +416,10 @@ class MRMELPolicy(MRMELActorCriticBase):
         rows = self._active_rows(observation)
         if rows is None:
             return self.get_distribution(observation).get_actions(deterministic=deterministic)
-        first = observation[next(iter(observation))] if isinstance(observation, dict) else observation
-        actions = self._inactive_actions(len(first), first.float())
+        actions = self._inactive_actions(observation)
         if len(rows):
-            sub = {k: v[rows] for k, v in observation.items()} if isinstance(observation, dict) else observation[rows]
-            actions[rows] = self.get_distribution(sub).get_actions(deterministic=deterministic).reshape(len(rows), -1)
+            chosen = self.get_distribution(self._rows(observation, rows)).get_actions(deterministic=deterministic)
+            actions[rows] = chosen.reshape(len(rows), -1)
         return actions
 
     def get_distribution(self, obs: PyTorchObs) -> MRMELDistribution:

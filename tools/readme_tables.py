@@ -115,11 +115,9 @@ def sweep() -> str:
 def _compare_table(csvs: list[Path]) -> str:
     """The ``mrmel-sb3 compare`` markdown table of these evaluation CSVs."""
     sys.path.insert(0, str(ROOT))
-    from mrmel_sb3.experiments.compare import compare, read_rows, table
+    from mrmel_sb3.experiments.compare import compare, markdown, read_rows
 
-    header, body = table(compare(read_rows(csvs)))
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    return "\n".join([*lines, *("| " + " | ".join(cells) + " |" for cells in body)]) + "\n"
+    return markdown(compare(read_rows(csvs)))
 
 
 def reproduction_seed0() -> str:

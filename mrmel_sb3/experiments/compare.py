@@ -302,9 +302,17 @@ def write_table(
         for (method, city, pen), b in results.items():
             writer.writerow([method, city, pen, f"{b.emission:.4f}", f"{b.emission_ci:.4f}", f"{b.throughput:.4f}",
                              f"{b.throughput_ci:.4f}", b.n_scenarios, b.n_seeds, b.n_zeroed])  # fmt: skip
+    md_path = out_dir / f"{stem}.md"
+    md_path.write_text(markdown(results))
+    return csv_path, md_path
+
+
+def markdown(results: dict[tuple[str, str, float], Benefit]) -> str:
+    """The table as markdown text (what ``table.md`` holds).
+
+    :param results: output of :func:`compare`
+    """
     header, body = table(results)
     md = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     md += ["| " + " | ".join(row) + " |" for row in body]
-    md_path = out_dir / f"{stem}.md"
-    md_path.write_text("\n".join(md) + "\n")
-    return csv_path, md_path
+    return "\n".join(md) + "\n"

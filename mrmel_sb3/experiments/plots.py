@@ -236,6 +236,15 @@ def read_curves(run_dirs: Sequence[str | Path]) -> list[dict[str, Any]]:
     return rows
 
 
+def reference_lines(results: Mapping[tuple[str, str, float], Any]) -> dict[tuple[str, float], tuple[float, float]]:
+    """``references`` for :func:`plot_learning_curves` from :func:`~mrmel_sb3.experiments.compare.compare`
+    results: ``(method, penetration) -> (emission %, throughput %)``.
+
+    :param results: ``(method, city, penetration) -> Benefit``
+    """
+    return {(method, pen): (b.emission, b.throughput) for (method, _, pen), b in results.items()}
+
+
 def plot_learning_curves(
     run_dirs: Sequence[str | Path],
     out_file: str | Path,

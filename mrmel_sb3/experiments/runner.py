@@ -18,7 +18,7 @@ from mrmel_sb3.callbacks import ActiveDecisionBudget, ExpertUsageCallback
 from mrmel_sb3.ecodriving.callbacks import SimMetricsCallback
 from mrmel_sb3.experiments import factory
 from mrmel_sb3.experiments.checkpoints import CheckpointEveryCallback, latest_checkpoint, load_env_state
-from mrmel_sb3.experiments.compare import PAPER_ORDER, aggregate_benefit, mean_by_key
+from mrmel_sb3.experiments.compare import PAPER_ORDER, Benefit, aggregate_benefit, mean_by_key
 from mrmel_sb3.experiments.config import ExperimentConfig, from_dict, load_config
 from mrmel_sb3.experiments.evaluation import make_tasks, run_tasks, write_rows
 
@@ -119,9 +119,10 @@ class HeldOutEvalCallback(BaseCallback):
         rows = run_tasks(make_tasks(self.scenarios, method=cfg.method, controller="model", model_path=str(path),
                                     experts=cfg.experts, gating=cfg.gating, hold_steps=cfg.hold_steps, **common),
                          workers=workers, progress=False)  # fmt: skip
+        benefits = {pen: aggregate_benefit(mean_by_key([r for r in rows if r["penetration"] == pen]), self._baseline)
+                    for pen in cfg.env.penetration}  # fmt: skip
         logged: dict[str, float] = {}
-        for pen in cfg.env.penetration:
-            b = aggregate_benefit(mean_by_key([r for r in rows if r["penetration"] == pen]), self._baseline)
+        for pen, b in benefits.items():
             logged[f"eval/p{pen:g}/emission_benefit_pct"] = b.emission
             logged[f"eval/p{pen:g}/throughput_benefit_pct"] = b.throughput
         # the overall figure is the mean of the per-penetration benefits (each with its own throughput rule),
@@ -133,11 +134,15 @@ class HeldOutEvalCallback(BaseCallback):
         for key, value in logged.items():
             self.logger.record(key, value)
         self._pending = True
-        self._append_curve(cfg, rows)
+        self._append_curve(cfg, benefits)
         return logged
 
-    def _append_curve(self, cfg: ExperimentConfig, rows: list[dict[str, Any]]) -> None:
-        """One row per penetration in ``eval_curve.csv``: the learning curve ``plot curves`` draws."""
+    def _append_curve(self, cfg: ExperimentConfig, benefits: dict[float, Benefit]) -> None:
+        """One row per penetration in ``eval_curve.csv``: the learning curve ``plot curves`` draws.
+
+        :param cfg: experiment config
+        :param benefits: the evaluation's benefit per penetration
+        """
         import csv
 
         path = self.run.root / CURVE_FILE
@@ -148,8 +153,7 @@ class HeldOutEvalCallback(BaseCallback):
             if new:
                 writer.writerow(["method", "av_decisions", "timesteps", "penetration", "emission_benefit_pct",
                                  "throughput_benefit_pct", "n_scenarios"])  # fmt: skip
-            for pen in cfg.env.penetration:
-                b = aggregate_benefit(mean_by_key([r for r in rows if r["penetration"] == pen]), self._baseline or {})
+            for pen, b in benefits.items():
                 writer.writerow([cfg.method, decisions, self.num_timesteps, pen, f"{b.emission:.4f}",
                                  f"{b.throughput:.4f}", b.n_scenarios])  # fmt: skip
 
@@ -159,18 +163,14 @@ def _eval_details(rows: list[dict[str, Any]]) -> dict[str, float]:
 
     Shares are weighted by each episode's vehicles; traffic metrics are episode means (NaN left out).
     """
-    from mrmel_sb3.experiments.evaluation import parse_shares
+    from mrmel_sb3.experiments.usage import weighted_shares
 
     out: dict[str, float] = {}
     for pen in sorted({float(r["penetration"]) for r in rows}):
         sub = [r for r in rows if float(r["penetration"]) == pen]
         prefix = f"eval/p{pen:g}"
-        weights = [max(float(r["vehicles"]), 1.0) for r in sub]
-        shares = [parse_shares(str(r.get("expert_shares", ""))) for r in sub]
-        for name in shares[0] if shares and shares[0] else ():
-            out[f"{prefix}/expert_share/{name}"] = sum(w * s.get(name, 0.0) for w, s in zip(weights, shares)) / sum(
-                weights
-            )
+        for name, share in weighted_shares(sub).items():
+            out[f"{prefix}/expert_share/{name}"] = share
         for metric in ("co2_per_vehicle", "travel_time", "throughput", "stops_per_vehicle", "collisions"):
             values = [float(r[metric]) for r in sub if math.isfinite(float(r[metric]))]
             if values:
@@ -507,6 +507,7 @@ def reproduce(args: argparse.Namespace) -> None:
         plot_benefit_distribution,
         plot_expert_usage,
         plot_learning_curves,
+        reference_lines,
     )
     from mrmel_sb3.experiments.usage import expert_usage_table, plot_usage_by_feature, write_usage_table
 
@@ -585,8 +586,9 @@ def reproduce(args: argparse.Namespace) -> None:
         figures.append(plot_usage_by_feature(usage, out / "expert_usage.png"))
     curve_runs = [run_dir for _, _, run_dir, _ in jobs if run_dir is not None and (run_dir / CURVE_FILE).is_file()]
     if curve_runs:
-        base_csvs = [out / "eval" / f"{m}.csv" for m in ("idm", "glosa", "sumo") if m in configs]
-        refs = {(m, pen): (b.emission, b.throughput) for (m, _, pen), b in compare(read_rows(base_csvs)).items()}
+        # the fixed controllers' cells of the table, as the curves' reference lines
+        fixed = {m for m, c in configs.items() if not c.trains}
+        refs = reference_lines({k: b for k, b in results.items() if k[0] in fixed})
         figures.append(plot_learning_curves(curve_runs, out / "learning_curves.png", references=refs))
     minutes = (time.time() - started) / 60
     stamp = time.strftime("%Y-%m-%d")

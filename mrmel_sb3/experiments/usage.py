@@ -37,6 +37,25 @@ def _bins(values: np.ndarray) -> tuple[np.ndarray, list[str]]:
     return index, labels
 
 
+def _weights_and_shares(rows: Sequence[Mapping[str, Any]]) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """The experts, each row's vehicle weight and its shares as a ``(rows, experts)`` matrix."""
+    shares = [parse_shares(str(r.get("expert_shares", ""))) for r in rows]
+    experts = list(shares[0]) if shares else []
+    weight = np.asarray([max(float(r.get("vehicles") or 1.0), 1.0) for r in rows])
+    return experts, weight, np.asarray([[s.get(e, 0.0) for e in experts] for s in shares])
+
+
+def weighted_shares(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
+    """Expert shares of these evaluation rows pooled, each episode weighted by its vehicles.
+
+    :param rows: evaluation rows with ``expert_shares`` (``{}`` when they have none)
+    """
+    experts, weight, matrix = _weights_and_shares(rows)
+    if not experts:
+        return {}
+    return dict(zip(experts, np.average(matrix, axis=0, weights=weight).tolist()))
+
+
 def expert_usage_table(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """Expert shares per method, penetration and scenario-feature tercile.
 
@@ -53,10 +72,7 @@ def expert_usage_table(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]
     for r in rows:
         groups[(str(r["method"]), float(r["penetration"]))].append(r)
     for (method, pen), group in sorted(groups.items()):
-        shares = [parse_shares(str(r["expert_shares"])) for r in group]
-        experts = list(shares[0])
-        weight = np.asarray([max(float(r.get("vehicles") or 1.0), 1.0) for r in group])
-        matrix = np.asarray([[s.get(e, 0.0) for e in experts] for s in shares])
+        experts, weight, matrix = _weights_and_shares(group)
         for feature in FEATURES:
             if feature == "all":
                 index, labels = np.zeros(len(group), dtype=int), ["all"]
