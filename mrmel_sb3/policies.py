@@ -15,6 +15,7 @@ layers × 256 (:data:`PAPER_POLICY_KWARGS`) and a learning rate of 1e-4 (:data:`
 from __future__ import annotations
 
 from collections.abc import Sequence
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -74,6 +75,7 @@ class MRMELActorCriticBase(ActorCriticPolicy):
         expert_mask_key: str | None,
         nominal_key: str,
         expert_prior: Sequence[float] | None = None,
+        residual_per_expert: bool = False,
     ) -> tuple[type[BaseFeaturesExtractor], MRMELDistribution]:
         """Check the arguments and read d, K and the gating from the action space (before SB3's ``__init__``).
 
@@ -98,13 +100,19 @@ class MRMELActorCriticBase(ActorCriticPolicy):
         self.residual_entropy_weight = residual_entropy_weight
         self.expert_entropy_weight = expert_entropy_weight
         self.nominal_key = nominal_key
+        self.residual_per_expert = bool(residual_per_expert)
         self.expert_prior = self._check_prior(expert_prior)
         self.expert_mask_key = self._resolve_mask_key(observation_space, expert_mask_key)
         if self.gating == "soft":
             self._check_nominal_space(observation_space)
         # Built first so bad weights fail before any network is made.
         mrmel_dist = MRMELDistribution(
-            self.residual_dim, self.n_experts, self.gating, residual_entropy_weight, expert_entropy_weight
+            self.residual_dim,
+            self.n_experts,
+            self.gating,
+            residual_entropy_weight,
+            expert_entropy_weight,
+            self.residual_per_expert,
         )
         self._entropy_sums = np.zeros(2)  # residual, expert: summed minibatch means since the last read
         self._entropy_batches = 0
@@ -164,12 +172,17 @@ class MRMELActorCriticBase(ActorCriticPolicy):
         super()._build(lr_schedule)
         # Only the residual has a std: keep d entries and rebuild the optimiser over the new parameter.
         self.log_std = nn.Parameter(self.log_std.data[: self.residual_dim].clone(), requires_grad=True)
+        head = self.action_net
+        assert isinstance(head, nn.Linear)
+        if self.residual_per_expert:
+            # K residual means: a wider head, initialised as SB3 initialises its own
+            head = self.action_net = nn.Linear(head.in_features, self.residual_dim * self.n_experts + self.n_experts)
+            if self.ortho_init:
+                head.apply(partial(self.init_weights, gain=0.01))
         if self.expert_prior is not None:
             # the gate starts at the prior: the head's weights are ~0 (gain 0.01), its bias sets the logits
-            head = self.action_net
-            assert isinstance(head, nn.Linear)
             bias = head.bias.data
-            bias[self.residual_dim :] = th.log(th.as_tensor(self.expert_prior, dtype=bias.dtype))
+            bias[-self.n_experts :] = th.log(th.as_tensor(self.expert_prior, dtype=bias.dtype))
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -182,6 +195,7 @@ class MRMELActorCriticBase(ActorCriticPolicy):
             expert_mask_key=self.expert_mask_key,
             nominal_key=self.nominal_key,
             expert_prior=self.expert_prior,
+            residual_per_expert=self.residual_per_expert,
         )
         return data
 
@@ -256,6 +270,9 @@ class MRMELPolicy(MRMELActorCriticBase):
     :param expert_prior: initial expert-choice probabilities (K positive numbers in the pool's order,
         normalised): the gate starts there instead of uniform. A uniform gate re-drawn every step mixes
         every expert, and its argmax (deterministic evaluation) is an arbitrary expert per state
+    :param residual_per_expert: one residual mean per expert, so the residual depends on the chosen
+        expert (our variant; the paper has one residual). The flat action keeps its layout: its residual
+        is the chosen expert's
     :param active_index: many-agent envs with empty slots (the eco-driving env): index of the ``active``
         flag in the (flat, or ``active_key`` entry of the Dict) observation. Rollout-time inference
         (``forward``, ``predict``) then runs the networks on the active rows only; an inactive row gets
@@ -290,6 +307,7 @@ class MRMELPolicy(MRMELActorCriticBase):
         expert_mask_key: str | None = "auto",
         nominal_key: str = NOMINAL_KEY,
         expert_prior: Sequence[float] | None = None,
+        residual_per_expert: bool = False,
         active_index: int | None = None,
         active_key: str | None = None,
         n_critics: int | None = None,
@@ -307,6 +325,7 @@ class MRMELPolicy(MRMELActorCriticBase):
             expert_mask_key,
             nominal_key,
             expert_prior,
+            residual_per_expert,
         )
         super().__init__(
             observation_space,

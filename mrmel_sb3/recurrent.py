@@ -59,6 +59,8 @@ class MRMELLstmPolicy(MRMELActorCriticBase, RecurrentActorCriticPolicy):
     :param expert_entropy_weight: weight of the expert-choice entropy
     :param expert_mask_key: Dict-observation key with K availability bits; ``"auto"`` / ``None`` as in MRMELPolicy
     :param nominal_key: Dict-observation key with the K×d nominal actions (soft gating)
+    :param expert_prior: initial expert-choice probabilities, as in MRMELPolicy
+    :param residual_per_expert: one residual mean per expert, as in MRMELPolicy
     """
 
     def __init__(
@@ -90,6 +92,7 @@ class MRMELLstmPolicy(MRMELActorCriticBase, RecurrentActorCriticPolicy):
         expert_mask_key: str | None = "auto",
         nominal_key: str = NOMINAL_KEY,
         expert_prior: Sequence[float] | None = None,
+        residual_per_expert: bool = False,
     ) -> None:
         features_extractor_class, mrmel_dist = self._setup_mrmel(
             observation_space,
@@ -102,6 +105,7 @@ class MRMELLstmPolicy(MRMELActorCriticBase, RecurrentActorCriticPolicy):
             expert_mask_key,
             nominal_key,
             expert_prior,
+            residual_per_expert,
         )
         super().__init__(
             observation_space,

@@ -110,6 +110,7 @@ class PolicySection:
     residual_entropy_weight: float = 1.0
     expert_entropy_weight: float = 1.0
     expert_prior: list[float] | None = None
+    residual_per_expert: bool = False
 
     def validate(self, path: str) -> None:
         _check(all(n >= 1 for n in self.net_arch), f"{path}.net_arch", self.net_arch, "layer sizes must be >= 1")

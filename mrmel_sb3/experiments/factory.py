@@ -191,6 +191,7 @@ def make_model(cfg: ExperimentConfig, env: Any, tensorboard_log: str | None, see
             "residual_entropy_weight": p.residual_entropy_weight,
             "expert_entropy_weight": p.expert_entropy_weight,
             "expert_prior": p.expert_prior,
+            "residual_per_expert": p.residual_per_expert,
             # rollout-time inference on the occupied slots only (most slots are empty)
             "active_index": active_index if active_index >= 0 else None,
         },
