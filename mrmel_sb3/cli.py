@@ -6,6 +6,7 @@ Every user error ends as one line ``mrmel-sb3: error: ...`` and exit status 2, n
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -26,6 +27,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="run folder (default: <train.output_dir>/<method>)")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in the run folder")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.add_argument("--backend", choices=("local", "ray"), default=None,
+                   help="where the simulations run: local worker processes or Ray actors (default: the config's env.backend, local)")  # fmt: skip
+    p.add_argument("--ray-address", default=None,
+                   help="Ray cluster address for --backend ray: auto, HOST:6379 or ray://HOST:10001 (default: a local instance on 127.0.0.1)")  # fmt: skip
 
     p = sub.add_parser("evaluate", help="evaluate a trained model or a built-in controller on a scenario set")
     p.add_argument(
@@ -179,6 +184,10 @@ def _dispatch(args: argparse.Namespace) -> int:
     from mrmel_sb3.experiments import runner
 
     if args.command == "train":
+        if args.backend is not None:
+            args.overrides.append(f"env.backend={args.backend}")
+        if args.ray_address is not None:
+            args.overrides.append(f"env.ray_address={json.dumps(args.ray_address)}")  # quoted: a str for YAML
         runner.train_from_config(args.config, args.overrides, out=args.out, resume=args.resume,
                                  progress_bar=not args.no_progress)  # fmt: skip
         return 0

@@ -78,6 +78,8 @@ from mrmel_sb3.ecodriving.reward import RewardConfig
 from mrmel_sb3.ecodriving.simulation import ACTION_HIGH, ACTION_LOW, SlotSimulation
 
 logger = logging.getLogger(__name__)
+#: where the simulations run: worker processes on this machine, or Ray actors in a cluster
+BACKENDS = ("local", "ray")
 _IN_PROCESS: weakref.WeakSet[EcoDrivingVecEnv] = weakref.WeakSet()  # in-process envs (libsumo: one per process)
 
 
@@ -90,6 +92,60 @@ def _peek_scenario(sim: SlotSimulation, after_episode: bool = False) -> dict[str
     finally:
         sim._sampler_rng = saved
     return {"scenario_key": sim.scenario_key, "scenario_name": sim.scenario_name, "after_episode": after_episode}
+
+
+class _PackedObs:
+    """Observations of one simulation on the wire: the occupied rows only (most slots are empty and all zeros).
+
+    A 512-slot step pickled 99 KB, 92 KB of it the observation array; packed, a step carries the
+    occupied slots' rows and their indices, so the bytes follow the AVs, not the slots.
+    """
+
+    __slots__ = ("n", "rows", "values")
+
+    def __init__(self, obs: np.ndarray) -> None:
+        self.n = len(obs)
+        self.rows = np.flatnonzero(obs.any(axis=1)).astype(np.int32)
+        self.values = obs[self.rows]
+
+    def unpack(self) -> np.ndarray:
+        out = np.zeros((self.n, self.values.shape[1]), dtype=self.values.dtype)
+        out[self.rows] = self.values
+        return out
+
+
+class _PackedInfos:
+    """Per-slot infos on the wire: an empty slot's ``{"terminal_observation": zeros}`` as one bit.
+
+    The other infos (a vehicle's last observation, ``episode``, the simulation's metrics) go as they are.
+    """
+
+    __slots__ = ("empty", "other", "width")
+
+    def __init__(self, infos: list[dict[str, Any]], empty_obs: np.ndarray) -> None:
+        self.width = len(empty_obs)
+        self.empty = np.fromiter(
+            (len(i) == 1 and i.get("terminal_observation") is empty_obs for i in infos), dtype=bool, count=len(infos)
+        )
+        self.other = {k: info for k, info in enumerate(infos) if info and not self.empty[k]}
+
+    def unpack(self) -> list[dict[str, Any]]:
+        zeros = np.zeros((len(self.empty), self.width), dtype=np.float32)  # one fresh row per empty slot
+        other = self.other
+        return [
+            {"terminal_observation": zeros[k]} if e else other.get(k, {}) for k, e in enumerate(self.empty.tolist())
+        ]
+
+
+def _unpack(payload: Any) -> Any:
+    """A reply's payload with its packed observations and infos restored (tuples and a fault's ``"step"``)."""
+    if isinstance(payload, _PackedObs | _PackedInfos):
+        return payload.unpack()
+    if isinstance(payload, tuple):
+        return tuple(_unpack(x) for x in payload)
+    if isinstance(payload, dict) and "step" in payload:
+        return {**payload, "step": _unpack(payload["step"])}
+    return payload
 
 
 class _Host:
@@ -121,8 +177,8 @@ class _Host:
                     sim.excluded_scenarios = set(data)
                 self.emit(("starting", _peek_scenario(sim)))
                 if cmd == "reset":
-                    return self._guarded(lambda: (sim.reset(seed=data),))
-                return self._guarded(lambda: (sim.restart_episode(),))
+                    return self._guarded(lambda: (_PackedObs(sim.reset(seed=data)),))
+                return self._guarded(lambda: (_PackedObs(sim.restart_episode()),))
             if cmd == "inject":
                 from mrmel_sb3.ecodriving.faults import inject_fault
 
@@ -135,16 +191,21 @@ class _Host:
     def _step(self, actions: np.ndarray) -> tuple[str, Any]:
         sim = self.sim
         assert sim is not None
-        reply = self._guarded(lambda: sim.step(actions))
+
+        def step() -> tuple[Any, ...]:
+            obs, rewards, dones, infos = sim.step(actions)
+            return _PackedObs(obs), rewards, dones, _PackedInfos(infos, sim._empty_obs)
+
+        reply = self._guarded(step)
         if reply[0] != "ok" or not sim.finished:
             return reply
         # horizon or gridlock: start the next episode here (a step's results survive a failing start)
         _, rewards, dones, infos, _ = reply[1]
         self.emit(("starting", _peek_scenario(sim, after_episode=True)))
 
-        def start_next() -> tuple[np.ndarray]:
+        def start_next() -> tuple[_PackedObs]:
             sim._start_episode()
-            return (sim._obs.copy(),)
+            return (_PackedObs(sim._obs),)
 
         start = self._guarded(start_next)
         if start[0] == "fault":
@@ -278,6 +339,11 @@ class EcoDrivingVecEnv(VecEnv):
         seconds is killed and restarted like a dead one (``None``: wait forever)
     :param collision_action: SUMO's ``--collision.action`` (see
         :class:`~mrmel_sb3.ecodriving.simulation.SlotSimulation`; default ``"warn"``)
+    :param backend: ``"local"`` (worker processes on this machine) or ``"ray"`` (each simulation a Ray
+        actor, placed anywhere in a cluster; see :mod:`~mrmel_sb3.ecodriving.ray_backend`). Both give the
+        same observations, rewards and metrics for the same seeds, and handle a dead worker alike
+    :param ray_address: Ray address for ``backend="ray"`` (``None``: a local instance bound to 127.0.0.1,
+        shut down by :meth:`close`; ``"auto"``: the cluster this machine belongs to; ``"ray://host:10001"``)
     """
 
     def __init__(
@@ -301,7 +367,15 @@ class EcoDrivingVecEnv(VecEnv):
         max_scenario_failures: int = 3,
         step_timeout: float | None = None,
         collision_action: str = "warn",
+        backend: str = "local",
+        ray_address: str | None = None,
     ) -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"EcoDrivingVecEnv: backend={backend!r} is invalid; allowed: {list(BACKENDS)}")
+        if backend == "ray" and start_method is not None:
+            raise ValueError(
+                f"EcoDrivingVecEnv: start_method={start_method!r} is for local workers; backend='ray' runs Ray actors"
+            )
         if not isinstance(n_sims, int | np.integer) or n_sims < 1:
             raise ValueError(f"EcoDrivingVecEnv: n_sims={n_sims!r} is invalid; must be an integer >= 1")
         if not isinstance(slots_per_sim, int | np.integer) or slots_per_sim < 1:
@@ -335,6 +409,7 @@ class EcoDrivingVecEnv(VecEnv):
         self.render_mode = render_mode
         self.gui = bool(gui) or render_mode == "human"
         self.start_method = start_method
+        self.backend = backend
         self.base_seed = int(seed)
         self.max_scenario_failures = int(max_scenario_failures)
         self.step_timeout = None if step_timeout is None else float(step_timeout)
@@ -370,7 +445,19 @@ class EcoDrivingVecEnv(VecEnv):
         self.processes: list[Any] = []
         self.remotes: list[Any] = []
         self._ctx: Any = None
-        if start_method == "inprocess":
+        self._ray_started = False
+        if backend == "ray":
+            from mrmel_sb3.ecodriving.ray_backend import init_ray
+
+            self._ray_started = init_ray(ray_address)
+            import ray
+
+            self._ray_kwargs = ray.put(self._kwargs)  # the scenario set goes to the object store once
+            self.processes = [None] * self.n_sims
+            self.remotes = [None] * self.n_sims
+            for k in range(self.n_sims):
+                self._spawn(k)
+        elif start_method == "inprocess":
             if any(not getattr(env, "closed", True) for env in _IN_PROCESS):
                 warnings.warn(
                     "EcoDrivingVecEnv: another start_method='inprocess' env is open in this process; libsumo runs one "
@@ -403,6 +490,11 @@ class EcoDrivingVecEnv(VecEnv):
 
     # -- plumbing -----------------------------------------------------------------------------------
     def _spawn(self, k: int) -> None:
+        if self.backend == "ray":
+            from mrmel_sb3.ecodriving.ray_backend import spawn_actor
+
+            self.remotes[k], self.processes[k] = spawn_actor(self._ray_kwargs, k)
+            return
         remote, work_remote = self._ctx.Pipe()
         process = self._ctx.Process(target=_worker, args=(work_remote, remote, self._kwargs[k]), daemon=True)
         process.start()
@@ -439,6 +531,8 @@ class EcoDrivingVecEnv(VecEnv):
 
     def _death_reason(self, k: int) -> str:
         process = self.processes[k]
+        if getattr(process, "death", None):  # a Ray actor: what Ray said
+            return str(process.death)
         process.join(1)
         code = process.exitcode
         if code is not None and code < 0:
@@ -539,7 +633,7 @@ class EcoDrivingVecEnv(VecEnv):
         while True:
             status, payload = self._recv(k, self.step_timeout) if self._sent[k] else ("dead", "worker process is gone")
             if status != "starting":
-                return status, payload
+                return status, _unpack(payload)
             if payload["after_episode"]:  # the running scenario ran to its end: not failing in a row
                 self._failures.pop(self._scenario[k][0], None)
             self._scenario[k] = (payload["scenario_key"], payload["scenario_name"])
@@ -717,6 +811,10 @@ class EcoDrivingVecEnv(VecEnv):
             process.join(timeout=10)
             if process.is_alive():
                 process.terminate()
+        if self._ray_started:
+            import ray
+
+            ray.shutdown()
         self.closed = True
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
@@ -840,12 +938,24 @@ class EcoDrivingVecEnv(VecEnv):
         """Make simulation ``sim`` fail for real at its next step (tests, chaos drills).
 
         :param sim: simulation index
-        :param kind: ``"kill"`` (SIGKILL its worker process), ``"traci"`` (libsumo raises ``TraCIException``
+        :param kind: ``"kill"`` (SIGKILL its worker process; with Ray, ``ray.kill`` of its actor), ``"traci"`` (libsumo raises ``TraCIException``
             in the next step) or ``"fatal"`` (``FatalTraCIError``); see :func:`~mrmel_sb3.ecodriving.faults.inject_fault`
         """
         if kind == "kill":
             if not self.processes:
                 raise ValueError("EcoDrivingVecEnv.inject_fault: kind='kill' needs worker processes, not 'inprocess'")
+            if self.backend == "ray":  # as when a node is lost: Ray kills the actor, the env finds out itself
+                import ray
+
+                actor = self.processes[sim].actor
+                ray.kill(actor, no_restart=True)
+                for _ in range(600):  # ray.kill is asynchronous: return once the actor is gone
+                    try:
+                        ray.get(actor.pid.remote(), timeout=30)
+                    except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError):
+                        return
+                    time.sleep(0.05)
+                return
             os.kill(self.processes[sim].pid, signal.SIGKILL)
             self.processes[sim].join(5)
             return

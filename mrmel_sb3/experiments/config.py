@@ -77,6 +77,8 @@ class EnvSection:
     n_sims: int = 2
     slots_per_sim: int = 32
     emission_model: str = "sumo"
+    backend: str = "local"
+    ray_address: str | None = None
     reward: RewardSection = field(default_factory=RewardSection)
 
     def validate(self, path: str) -> None:
@@ -97,6 +99,7 @@ class EnvSection:
         _check(self.slots_per_sim >= 1, f"{path}.slots_per_sim", self.slots_per_sim, "must be >= 1")
         _check(self.emission_model in EMISSION_MODEL_NAMES, f"{path}.emission_model", self.emission_model,
                f"allowed: {list(EMISSION_MODEL_NAMES)}")  # fmt: skip
+        _check(self.backend in ("local", "ray"), f"{path}.backend", self.backend, "allowed: ['local', 'ray']")
         self.reward.validate(f"{path}.reward")
 
 

@@ -120,6 +120,8 @@ def make_env(cfg: ExperimentConfig, scenarios: Any, seed: int, n_sims: int | Non
         warmup=cfg.env.warmup,
         seed=seed,
         emission_model=cfg.env.emission_model,
+        backend=cfg.env.backend,
+        ray_address=cfg.env.ray_address,
         reward_config=RewardConfig(
             w_emission=r.w_emission,
             w_stop=r.w_stop,
