@@ -130,11 +130,8 @@ def build(side: str, cfg: Any, train_set: Any) -> tuple[Any, Any]:
 
     raw = factory.make_env(cfg, factory.with_penetrations(train_set, cfg.env.penetration), seed=cfg.train.seed)
     if side in ("mrmel", "mrmel_all_slots"):
-        model = factory.make_model(cfg, factory.wrap_env(cfg, raw), None, seed=cfg.train.seed)
-        if side == "mrmel_all_slots":  # rebuild policy and buffer (same seed, same weights) without the flag
-            model.policy_kwargs["active_index"] = None
-            model._setup_model()
-            assert model.policy.active_index is None
+        model = factory.make_model(cfg, factory.wrap_env(cfg, raw), None, seed=cfg.train.seed,
+                                   active_slots_only=side == "mrmel")  # fmt: skip
         return raw, model
     env = VecNormalize(raw, norm_obs=False, norm_reward=cfg.ppo.normalize_reward, gamma=cfg.ppo.gamma)
     p, o = cfg.policy, cfg.ppo

@@ -155,13 +155,17 @@ def wrap_env(cfg: ExperimentConfig, raw: Any) -> Any:
                               norm_reward=cfg.ppo.normalize_reward, gamma=cfg.ppo.gamma)  # fmt: skip
 
 
-def make_model(cfg: ExperimentConfig, env: Any, tensorboard_log: str | None, seed: int) -> Any:
+def make_model(
+    cfg: ExperimentConfig, env: Any, tensorboard_log: str | None, seed: int, active_slots_only: bool = True
+) -> Any:
     """``PPO(MRMELPolicy, env)`` with the config's numbers and the active-agent rollout buffer.
 
     :param cfg: experiment config
     :param env: the wrapped env from :func:`wrap_env`
     :param tensorboard_log: TensorBoard folder
     :param seed: seed of the model
+    :param active_slots_only: rollout-time inference on the occupied slots only (``False``: on every slot,
+        as plain PPO does; for benchmarks)
     """
     from stable_baselines3 import PPO
 
@@ -195,7 +199,7 @@ def make_model(cfg: ExperimentConfig, env: Any, tensorboard_log: str | None, see
             "expert_prior": p.expert_prior,
             "residual_per_expert": p.residual_per_expert,
             # rollout-time inference on the occupied slots only (most slots are empty)
-            "active_index": active_index if active_index >= 0 else None,
+            "active_index": active_index if active_index >= 0 and active_slots_only else None,
         },
         tensorboard_log=tensorboard_log,
         seed=seed,
