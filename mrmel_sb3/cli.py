@@ -98,7 +98,10 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser("reproduce", help="train and evaluate every method, then write results/ (table, figures)")
     p.add_argument("--budget", type=int, default=None,
                    help="training budget per method in AV decisions (active slot-steps; default: the reproduction's)")  # fmt: skip
-    p.add_argument("--methods", nargs="+", default=None, help="subset of methods (default: all of configs/)")
+    p.add_argument("--methods", nargs="+", default=None,
+                   help="methods to train and evaluate (default: the paper's table, the paper's MRMEL and the recipe's)")  # fmt: skip
+    p.add_argument("--variants", action="store_true",
+                   help="add our MRMEL variants that lost on validation (expert hold, soft gating)")  # fmt: skip
     p.add_argument("--configs", default=None, help="folder of the YAML configs (default: the packaged ones)")
     p.add_argument("--train-seeds", type=int, default=1,
                    help="independently trained models of each --seeded-methods method (default: %(default)s)")  # fmt: skip

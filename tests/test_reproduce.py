@@ -126,3 +126,13 @@ def test_quickstart_prints_a_benefit_table(tmp_path: Path, monkeypatch: pytest.M
     printed = out.split("before any controller:", 1)[1].splitlines()[2:6]
     expected = [f"  {name:40s} {rows['mrmel'][i]:>16s} {rows['sumo'][i]:>18s}" for i, name in enumerate(header[1:], 1)]
     assert printed == expected
+
+
+def test_default_methods_are_the_papers_table_and_variants_are_opt_in() -> None:
+    from mrmel_sb3.experiments.runner import VARIANTS, reproduce_methods
+
+    default = reproduce_methods(None)
+    assert default[0] == "idm" and {"sumo", "glosa", "mrtl", "mrmel_paper", "mrmel"} <= set(default)
+    assert not set(VARIANTS) & set(default)
+    assert reproduce_methods(None, variants=True) == [*default, *VARIANTS]
+    assert reproduce_methods(["mrmel", "idm"]) == ["idm", "mrmel"]  # the baseline first, once

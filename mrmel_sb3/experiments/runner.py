@@ -464,8 +464,10 @@ REPRODUCE_SETTINGS: tuple[str, ...] = (
 REPRODUCE_BUDGET = 400_000
 #: Methods trained ``--train-seeds`` times (MRMEL and the strongest learned baseline).
 DEFAULT_SEEDED_METHODS: tuple[str, ...] = ("mrmel", "mrtl")
-#: Training / evaluation order of a reproduction: the table's (the paper's), after the baseline.
-METHOD_ORDER = tuple(m for m in PAPER_ORDER if m != "idm")
+#: MRMEL variants of ours that lost to the recipe on validation: in the table with ``reproduce --variants``.
+VARIANTS: tuple[str, ...] = ("mrmel_hold", "mrmel_soft")
+#: Training / evaluation order of a default reproduction: the table's (the paper's), after the baseline.
+METHOD_ORDER = tuple(m for m in PAPER_ORDER if m != "idm" and m not in VARIANTS)
 
 
 def default_configs_dir() -> Path:
@@ -493,6 +495,17 @@ def _evaluate_method(cfg: ExperimentConfig, run_dir: Path | None, out_csv: Path,
     return write_rows(run_tasks(tasks, workers=workers), out_csv)
 
 
+def reproduce_methods(methods: Sequence[str] | None, variants: bool = False) -> list[str]:
+    """The methods a reproduction trains and evaluates, the all-human baseline ``idm`` first.
+
+    :param methods: ``--methods`` (default: :data:`METHOD_ORDER`)
+    :param variants: ``--variants``: add :data:`VARIANTS`
+    """
+    out = list(methods) if methods else list(METHOD_ORDER)
+    out += [m for m in VARIANTS if variants and m not in out]
+    return ["idm", *[m for m in out if m != "idm"]]  # the baseline every benefit is relative to
+
+
 def reproduce(args: argparse.Namespace) -> None:
     """``mrmel-sb3 reproduce``: train every method, evaluate, tabulate and plot into ``results/``.
 
@@ -515,9 +528,7 @@ def reproduce(args: argparse.Namespace) -> None:
     budget = args.budget if args.budget is not None else REPRODUCE_BUDGET
     if budget < 1:
         raise ValueError(f"--budget={budget} is invalid; must be >= 1 AV decision")
-    methods = list(args.methods) if args.methods else ["idm", *METHOD_ORDER]
-    if "idm" not in methods:
-        methods.insert(0, "idm")  # the baseline every benefit is relative to
+    methods = reproduce_methods(args.methods, getattr(args, "variants", False))
     # one held-out evaluation half-way through training and one at its end: the learning curves
     overrides = [*REPRODUCE_SETTINGS, f"train.av_decisions={budget}", f"train.eval_freq={max(1, budget // 2)}",
                  *args.overrides]  # fmt: skip
