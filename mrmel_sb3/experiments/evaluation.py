@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import functools
 import multiprocessing as mp
-import os
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -269,20 +268,11 @@ def run_tasks(
 def _run_ray(
     tasks: Sequence[Any], address: str | None, bar: Any, fn: Callable[[Any], Any] = run_task
 ) -> list[dict[str, Any]]:
-    # No usage reporting to the outside world from a research cluster (and none is reachable here).
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    try:
-        import ray
-    except ImportError:
-        raise ImportError("evaluate --backend ray needs Ray: pip install 'mrmel-sb3[ray]'") from None
-    started = False
-    if not ray.is_initialized():
-        if address is None:
-            ray.init(include_dashboard=False, num_cpus=os.cpu_count(), log_to_driver=False,
-                     _node_ip_address="127.0.0.1")  # fmt: skip
-        else:
-            ray.init(address=address, log_to_driver=False)
-        started = True
+    from mrmel_sb3.ecodriving.ray_backend import init_ray
+
+    started = init_ray(address)
+    import ray
+
     try:
         # A Ray worker is not a local pool worker: pin its torch threads in the task itself (Ray's own
         # OMP_NUM_THREADS default does not apply where the cluster's environment sets that variable).
