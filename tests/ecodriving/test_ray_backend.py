@@ -96,6 +96,27 @@ def test_killed_actor_is_a_fault_and_restarts(ray_instance, tiny_context_factory
         env.close()
 
 
+def test_a_scenario_whose_actor_keeps_dying_is_excluded(ray_instance, tiny_context_factory, scenario_cache):
+    env = EcoDrivingVecEnv(_scenarios(tiny_context_factory), n_sims=1, slots_per_sim=4, seed=5,
+                           cache_dir=scenario_cache, backend="ray", max_scenario_failures=2, **FAST)  # fmt: skip
+    try:
+        env.reset()
+        with pytest.warns(RuntimeWarning, match="excluded from sampling"):
+            for _ in range(8):  # each kill blames the scenario running; two in a row exclude it
+                env.inject_fault(0, "kill")
+                env.step(np.zeros((env.num_envs, 1)))
+                if env.excluded_scenarios:
+                    break
+        (key, excluded), = env.excluded_scenarios.items()
+        assert excluded["failures"] == 2 and env.fault_log[-1].get("excluded")
+        left = ({"a", "b"} - {excluded["scenario"]}).pop()
+        for _ in range(100):  # the other scenario only, from a healthy actor
+            env.step(np.zeros((env.num_envs, 1)))
+        assert env.get_attr("scenario_name") == [left] * env.num_envs
+    finally:
+        env.close()
+
+
 def test_bad_backend_is_refused(tiny_context_factory) -> None:
     with pytest.raises(ValueError, match=r"backend='cluster' is invalid; allowed: \['local', 'ray'\]"):
         EcoDrivingVecEnv(_scenarios(tiny_context_factory), backend="cluster")
