@@ -107,7 +107,7 @@ def test_a_scenario_whose_actor_keeps_dying_is_excluded(ray_instance, tiny_conte
                 env.step(np.zeros((env.num_envs, 1)))
                 if env.excluded_scenarios:
                     break
-        (key, excluded), = env.excluded_scenarios.items()
+        ((_, excluded),) = env.excluded_scenarios.items()
         assert excluded["failures"] == 2 and env.fault_log[-1].get("excluded")
         left = ({"a", "b"} - {excluded["scenario"]}).pop()
         for _ in range(100):  # the other scenario only, from a healthy actor
