@@ -244,6 +244,7 @@ PAPER_ORDER = (
     "rrl_const_dec",
     "mrmel_paper",
     "mrmel",
+    "mrmel_per_expert",
     "mrmel_hold",
     "mrmel_soft",
 )
