@@ -87,8 +87,13 @@ def _curves_table(folder: Path, labels: dict[str, str] | None = None) -> str:
         cells = [f"{float(refs[(method, p)][k]):.2f}" for p in (0.3, 1.0)
                  for k in ("emission_benefit_pct", "throughput_benefit_pct")]  # fmt: skip
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    for curve in sorted(folder.glob("*_eval_curve.csv")):
-        run = curve.name[: -len("_eval_curve.csv")]
+
+    def run_of(curve: Path) -> str:
+        return curve.name[: -len("_eval_curve.csv")]
+
+    # by label: the sessions' runs stay together (session 4's labels start "session 4: ")
+    for curve in sorted(folder.glob("*_eval_curve.csv"), key=lambda c: (labels or {}).get(run_of(c), run_of(c))):
+        run = run_of(curve)
         by_step: dict[int, dict[float, dict[str, str]]] = {}
         for r in _read(curve):
             by_step.setdefault(int(r["av_decisions"]), {})[float(r["penetration"])] = r
