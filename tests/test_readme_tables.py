@@ -21,7 +21,7 @@ def test_readme_tables_equal_what_the_command_makes():
     text = (ROOT / "README.md").read_text()
     names = [m.group("name") for m in tool.BLOCK.finditer(text)]
     assert {"task-check", "quickstart", "sweep", "reproduction", "reproduction-seed0", "reproduction-times",
-            "training-throughput"} <= set(names)  # fmt: skip
+            "training-throughput", "default-reproduction", "default-reproduction-times"} <= set(names)  # fmt: skip
     assert tool.stale_blocks(text) == [], "run python tools/readme_tables.py"
 
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import re
 import sys
 from collections.abc import Callable
@@ -175,6 +176,21 @@ def reproduction_times() -> str:
     return "\n".join(lines) + "\n"
 
 
+def default_reproduction_times() -> str:
+    """The default ``mrmel-sb3 reproduce`` timed alone (``results/reproduction-default/times.csv``: each
+    run's training wall time from its ``done.json``; ``wall.json``: the whole command, evaluation and
+    figures included)."""
+    folder = ROOT / "results/reproduction-default"
+    rows = _read(folder / "times.csv")
+    wall = json.loads((folder / "wall.json").read_text())
+    lines = ["| run | AV decisions | training (min) |", "| --- | ---: | ---: |"]
+    lines += [f"| {r['run']} | {int(r['av_decisions']):,} | {float(r['train_minutes']):.1f} |" for r in rows]
+    lines.append(f"| trainings summed | | {sum(float(r['train_minutes']) for r in rows):.1f} |")
+    lines.append(f"| **`{wall['command']}`, alone on the machine: trainings, evaluations, table and figures** | | "
+                 f"**{wall['wall_seconds'] / 60:.1f} min wall** |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
 def _include(path: str) -> Callable[[], str]:
     def make() -> str:
         return (ROOT / path).read_text()
@@ -191,6 +207,8 @@ GENERATORS: dict[str, Callable[[], str]] = {
     "reproduction": _include("results/reproduction/table.md"),
     "reproduction-seed0": reproduction_seed0,
     "reproduction-times": reproduction_times,
+    "default-reproduction": _include("results/reproduction-default/table.md"),
+    "default-reproduction-times": default_reproduction_times,
 }
 
 
