@@ -14,6 +14,7 @@ from pathlib import Path
 
 def _parser() -> argparse.ArgumentParser:
     from mrmel_sb3.ecodriving.emissions import EMISSION_MODEL_NAMES
+    from mrmel_sb3.ecodriving.ray_backend import BACKENDS
     from mrmel_sb3.version import __version__
 
     parser = argparse.ArgumentParser(prog="mrmel-sb3", description="MRMEL for Stable-Baselines3: eco-driving on SUMO")
@@ -27,7 +28,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="run folder (default: <train.output_dir>/<method>)")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in the run folder")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    p.add_argument("--backend", choices=("local", "ray"), default=None,
+    p.add_argument("--backend", choices=BACKENDS, default=None,
                    help="where the simulations run: local worker processes or Ray actors (default: the config's env.backend, local)")  # fmt: skip
     p.add_argument("--ray-address", default=None,
                    help="Ray cluster address for --backend ray: auto, HOST:6379 or ray://HOST:10001 (default: a local instance on 127.0.0.1)")  # fmt: skip
@@ -51,7 +52,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="CO2 model: sumo (HBEFA4, default) or neuralmoves (the paper's MOVES surrogates)")  # fmt: skip
     p.add_argument("--workers", type=int, default=1, help="local worker processes (default: %(default)s)")
     p.add_argument(
-        "--backend", choices=("local", "ray"), default="local", help="where to run the episodes (default: %(default)s)"
+        "--backend", choices=BACKENDS, default="local", help="where to run the episodes (default: %(default)s)"
     )
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local instance)")
     p.add_argument("--out", required=True, help="per-scenario CSV to write")

@@ -24,7 +24,10 @@ import contextlib
 import os
 from typing import Any
 
-__all__ = ["RayProcess", "RayRemote", "init_ray", "spawn_actor"]
+__all__ = ["BACKENDS", "RayProcess", "RayRemote", "init_ray", "spawn_actor"]
+
+#: where simulations and evaluation episodes run: worker processes on this machine, or Ray in a cluster
+BACKENDS = ("local", "ray")
 
 
 def init_ray(address: str | None, num_cpus: int | None = None) -> bool:

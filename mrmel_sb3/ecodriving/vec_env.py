@@ -74,12 +74,11 @@ from mrmel_sb3.ecodriving.emissions import EmissionInputs, EmissionModel
 from mrmel_sb3.ecodriving.faults import ScenarioFailure, is_fault, one_line
 from mrmel_sb3.ecodriving.metrics import EpisodeMetrics
 from mrmel_sb3.ecodriving.observation import ObservationLayout
+from mrmel_sb3.ecodriving.ray_backend import BACKENDS
 from mrmel_sb3.ecodriving.reward import RewardConfig
 from mrmel_sb3.ecodriving.simulation import ACTION_HIGH, ACTION_LOW, SlotSimulation
 
 logger = logging.getLogger(__name__)
-#: where the simulations run: worker processes on this machine, or Ray actors in a cluster
-BACKENDS = ("local", "ray")
 _IN_PROCESS: weakref.WeakSet[EcoDrivingVecEnv] = weakref.WeakSet()  # in-process envs (libsumo: one per process)
 
 

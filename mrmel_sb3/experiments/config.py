@@ -18,6 +18,7 @@ from typing import Any
 import yaml
 
 from mrmel_sb3.ecodriving.emissions import EMISSION_MODEL_NAMES
+from mrmel_sb3.ecodriving.ray_backend import BACKENDS
 from mrmel_sb3.registry import BUILTIN_EXPERTS
 
 #: Expert names a config may list: the registry's built-ins (see :mod:`mrmel_sb3.registry`).
@@ -99,7 +100,7 @@ class EnvSection:
         _check(self.slots_per_sim >= 1, f"{path}.slots_per_sim", self.slots_per_sim, "must be >= 1")
         _check(self.emission_model in EMISSION_MODEL_NAMES, f"{path}.emission_model", self.emission_model,
                f"allowed: {list(EMISSION_MODEL_NAMES)}")  # fmt: skip
-        _check(self.backend in ("local", "ray"), f"{path}.backend", self.backend, "allowed: ['local', 'ray']")
+        _check(self.backend in BACKENDS, f"{path}.backend", self.backend, f"allowed: {list(BACKENDS)}")
         self.reward.validate(f"{path}.reward")
 
 

@@ -25,6 +25,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from mrmel_sb3.ecodriving.emissions import EMISSION_MODEL_NAMES
+from mrmel_sb3.ecodriving.ray_backend import BACKENDS, init_ray
 
 CONTROLLERS = ("baseline", "sumo", "idm", "glosa", "model")
 #: Slots per simulation in evaluation when a config does not say (training and evaluation use the same).
@@ -245,8 +246,8 @@ def run_tasks(
         the cluster this machine belongs to; ``ray://host:10001`` connects a client)
     :param progress: show a progress bar
     """
-    if backend not in ("local", "ray"):
-        raise ValueError(f"evaluate: backend={backend!r} is invalid; allowed: ['local', 'ray']")
+    if backend not in BACKENDS:
+        raise ValueError(f"evaluate: backend={backend!r} is invalid; allowed: {list(BACKENDS)}")
     if workers < 1:
         raise ValueError(f"evaluate: workers={workers} is invalid; must be >= 1")
     bar = tqdm(total=len(tasks), desc="episodes", disable=not progress)
@@ -268,8 +269,6 @@ def run_tasks(
 def _run_ray(
     tasks: Sequence[Any], address: str | None, bar: Any, fn: Callable[[Any], Any] = run_task
 ) -> list[dict[str, Any]]:
-    from mrmel_sb3.ecodriving.ray_backend import init_ray
-
     started = init_ray(address)
     import ray
 
