@@ -158,6 +158,12 @@ def training_throughput() -> str:
     return "\n".join(lines) + "\n"
 
 
+def _run_times(rows: list[dict[str, str]]) -> list[str]:
+    """Header and one line per run of a ``times.csv``: its AV decisions and training minutes."""
+    lines = ["| run | AV decisions | training (min) |", "| --- | ---: | ---: |"]
+    return lines + [f"| {r['run']} | {int(r['av_decisions']):,} | {float(r['train_minutes']):.1f} |" for r in rows]
+
+
 def reproduction_times() -> str:
     """Wall times of the headline reproduction's runs (``results/reproduction/times.csv``: each run's
     training from its config's write to its ``done.json``, and when its evaluation CSV was written)."""
@@ -166,8 +172,7 @@ def reproduction_times() -> str:
     evals = sorted(float(r["eval_done"]) for r in rows if r["eval_done"])
     end = max(evals) if evals else max(float(r["train_end"]) for r in rows)
     seed0 = [r for r in rows if not re.search(r"_s\d+$", r["run"])]
-    lines = ["| run | AV decisions | training (min) |", "| --- | ---: | ---: |"]
-    lines += [f"| {r['run']} | {int(r['av_decisions']):,} | {float(r['train_minutes']):.1f} |" for r in rows]
+    lines = _run_times(rows)
     lines.append(f"| **all runs, training in two parallel halves, then evaluation** | | "
                  f"**{(end - start) / 60:.0f} min wall** |")  # fmt: skip
     lines.append(f"| the one-run-per-method runs (what the default `reproduce` trains), training summed, each "
@@ -183,8 +188,7 @@ def default_reproduction_times() -> str:
     folder = ROOT / "results/reproduction-default"
     rows = _read(folder / "times.csv")
     wall = json.loads((folder / "wall.json").read_text())
-    lines = ["| run | AV decisions | training (min) |", "| --- | ---: | ---: |"]
-    lines += [f"| {r['run']} | {int(r['av_decisions']):,} | {float(r['train_minutes']):.1f} |" for r in rows]
+    lines = _run_times(rows)
     lines.append(f"| trainings summed | | {sum(float(r['train_minutes']) for r in rows):.1f} |")
     lines.append(f"| **`{wall['command']}`, alone on the machine: trainings, evaluations, table and figures** | | "
                  f"**{wall['wall_seconds'] / 60:.1f} min wall** |")  # fmt: skip
