@@ -186,10 +186,20 @@ class MRMELDistribution(Distribution):
         self.categorical: Categorical | None = None
         self.mean: th.Tensor | None = None
 
+    @staticmethod
+    def head_width(residual_dim: int, n_experts: int, residual_per_expert: bool) -> int:
+        """Width of the policy head: ``d + K``, or ``K·d + K`` with a residual per expert.
+
+        :param residual_dim: d
+        :param n_experts: K
+        :param residual_per_expert: one residual mean per expert
+        """
+        return residual_dim * (n_experts if residual_per_expert else 1) + n_experts
+
     @property
     def head_dim(self) -> int:
-        """Width of the policy head: ``d + K``, or ``K·d + K`` with a residual per expert."""
-        return self.residual_dim * (self.n_experts if self.residual_per_expert else 1) + self.n_experts
+        """Width of this distribution's policy head (:meth:`head_width`)."""
+        return self.head_width(self.residual_dim, self.n_experts, self.residual_per_expert)
 
     def proba_distribution_net(self, latent_dim: int, log_std_init: float = 0.0) -> tuple[nn.Module, nn.Parameter]:
         """Head producing ``[residual mean(s) | expert logits (K)]`` and the state-independent log-std.

@@ -176,7 +176,8 @@ class MRMELActorCriticBase(ActorCriticPolicy):
         assert isinstance(head, nn.Linear)
         if self.residual_per_expert:
             # K residual means: a wider head, initialised as SB3 initialises its own
-            head = self.action_net = nn.Linear(head.in_features, self.residual_dim * self.n_experts + self.n_experts)
+            width = MRMELDistribution.head_width(self.residual_dim, self.n_experts, True)
+            head = self.action_net = nn.Linear(head.in_features, width)
             if self.ortho_init:
                 head.apply(partial(self.init_weights, gain=0.01))
         if self.expert_prior is not None:
