@@ -271,11 +271,13 @@ def plot_learning_curves(
     pens = sorted({float(r["penetration"]) for r in rows})
     key_of = "method" if colour_by == "method" else "run"
     keys = sorted({str(r[key_of]) for r in rows})
-    colours = {m: plt.get_cmap("tab10")(i % 10) for i, m in enumerate(keys)}
+    cmap = plt.get_cmap("tab10" if len(keys) <= 10 else "tab20")  # a sweep of 11-20 runs: no colour twice
+    colours = {m: cmap(i % cmap.N) for i, m in enumerate(keys)}
     from matplotlib.ticker import EngFormatter
 
     markers = "osD^v<>P*X"
-    fig, axes = plt.subplots(2, len(pens), figsize=(5.5 * len(pens), 7), squeeze=False, sharex=True)
+    # 2 in more on the right for the legend, beside the panels rather than over the curves
+    fig, axes = plt.subplots(2, len(pens), figsize=(5.5 * len(pens) + 2.0, 7), squeeze=False, sharex=True)
     for j, pen in enumerate(pens):
         groups = _group_runs([r for r in rows if float(r["penetration"]) == pen])
         seen: dict[str, int] = defaultdict(int)
@@ -303,9 +305,9 @@ def plot_learning_curves(
         for i in range(2):
             axes[i][j].axhline(0.0, color="black", lw=0.8, ls=":")
             axes[i][j].grid(alpha=0.3)
-    axes[0][-1].legend(fontsize=7, loc="best")
+    axes[0][-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
     fig.suptitle(title or "held-out benefit over training (against all-human driving)")
-    fig.tight_layout()
+    fig.tight_layout()  # counts the legend beside the last panel in, so the panels make room for it
     out = Path(out_file)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120)
