@@ -50,6 +50,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--method", default=None, help="method name written in the CSV")
     p.add_argument("--emission-model", choices=EMISSION_MODEL_NAMES, default=None,
                    help="CO2 model: sumo (HBEFA4, default) or neuralmoves (the paper's MOVES surrogates)")  # fmt: skip
+    p.add_argument("--residual-scale", type=float, default=1.0,
+                   help="factor on a trained model's residual; 0 applies its chosen experts alone, an ablation (default: %(default)s)")  # fmt: skip
     p.add_argument("--workers", type=int, default=1, help="local worker processes (default: %(default)s)")
     p.add_argument(
         "--backend", choices=BACKENDS, default="local", help="where to run the episodes (default: %(default)s)"

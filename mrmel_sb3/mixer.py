@@ -263,7 +263,9 @@ class ExpertMixer:
             stacklevel=2,
         )
 
-    def combine(self, actions: np.ndarray | dict[str, np.ndarray], nominal: np.ndarray) -> MixedAction:
+    def combine(
+        self, actions: np.ndarray | dict[str, np.ndarray], nominal: np.ndarray, residual_scale: float = 1.0
+    ) -> MixedAction:
         """Turn the policy's actions into the applied actions.
 
         Hard gating: ``clip(nominal_k + clip(residual, residual bounds), inner bounds)`` with k the argmax
@@ -272,6 +274,8 @@ class ExpertMixer:
 
         :param actions: flat ``(n, d + K)`` actions or a ``{"residual", "expert"}`` dict
         :param nominal: nominal actions ``(n, K, d)`` from :meth:`evaluate` on the same observation
+        :param residual_scale: factor on the (clipped) residual; ``0`` applies the chosen nominal alone (an
+            ablation: what the gate achieves without the residual)
         """
         if isinstance(actions, dict):
             actions = self.action_space.from_dict(actions)
@@ -302,6 +306,8 @@ class ExpertMixer:
             expert = weights.argmax(axis=1)
             used = np.einsum("nk,nkd->nd", weights, nominal)
             residual = np.clip(head - used, self.residual_low, self.residual_high)
+        if residual_scale != 1.0:
+            residual = (residual * residual_scale).astype(np.float32)
         applied = np.clip(used + residual, self.inner_low, self.inner_high)
         return MixedAction(applied=applied, expert=expert, weights=weights, nominal=used, residual=residual)
 
@@ -319,6 +325,8 @@ class MRMELController:
     :param hold_steps: the ``hold_steps`` the model was trained with (the mixer must append the mask)
     :param active_index: with a hold, the index of the active flag in a flat observation (a row without
         an agent holds nothing); ``None``: every row is an agent
+    :param residual_scale: factor on the residual (``0``: the chosen nominal alone, an ablation of the
+        residual; see :meth:`ExpertMixer.combine`)
     """
 
     def __init__(
@@ -329,6 +337,7 @@ class MRMELController:
         vec_normalize: Any = None,
         hold_steps: int = 1,
         active_index: int | None = None,
+        residual_scale: float = 1.0,
     ) -> None:
         if model.action_space != mixer.action_space:
             raise ValueError(
@@ -340,9 +349,12 @@ class MRMELController:
                 f"MRMELController: hold_steps={hold_steps!r} needs a mixer with append_expert_mask=True "
                 "(the hold reaches the policy through the mask)"
             )
+        if not (np.isfinite(residual_scale) and residual_scale >= 0):
+            raise ValueError(f"MRMELController: residual_scale={residual_scale!r} is invalid; must be finite and >= 0")
         self.model = model
         self.mixer = mixer
         self.deterministic = deterministic
+        self.residual_scale = float(residual_scale)
         self.vec_normalize = vec_normalize
         self.hold_steps = int(hold_steps)
         self.active_index = active_index
@@ -365,7 +377,7 @@ class MRMELController:
         if self.vec_normalize is not None:
             policy_obs = self.vec_normalize.normalize_obs(policy_obs)
         actions, _ = self.model.predict(policy_obs, deterministic=self.deterministic)
-        self.last = self.mixer.combine(actions, nominal)
+        self.last = self.mixer.combine(actions, nominal, self.residual_scale)
         active = None if self.active_index is None else np.asarray(obs)[:, self.active_index] > 0.5
         self.usage += (self.last.weights if active is None else self.last.weights[active]).sum(axis=0)
         if self.hold is not None:

@@ -358,6 +358,10 @@ TABLE: list[Any] = [
         id="flag-penetration-negative",
     ),
     pytest.param(
+        Row("cli", _evaluate_idm("--residual-scale", "0"), ("--residual-scale=0.0 is invalid for 'idm'", "trained model")),
+        id="flag-residual-scale-no-model",
+    ),
+    pytest.param(
         Row("cli", _evaluate_idm("--n-scenarios", "0"), ("--n-scenarios=0 is invalid", "must be >= 1")),
         id="flag-n-scenarios",
     ),

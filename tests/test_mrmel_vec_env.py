@@ -442,3 +442,30 @@ def test_controller_applies_what_the_vec_env_applies(gating: str, normalize: boo
         assert len(chosen) >= 2, chosen  # not a trivial policy that always picks one expert
     else:
         assert mixtures > 0  # the gate blends experts (not a one-hot in disguise)
+
+
+@pytest.mark.parametrize("gating", ["hard", "soft"])
+def test_controller_residual_scale_ablation(gating: str) -> None:
+    """``residual_scale=0`` applies the chosen (hard) or blended (soft) nominal alone, with the same gate;
+    ``0.5`` applies half the residual; a negative scale is refused."""
+    from mrmel_sb3 import ExpertMixer, MRMELController
+
+    experts = [ConstantExpert([0.5, -1.5], name="const"), ZeroExpert(2)]
+    inner = DummyVecEnv([lambda: PointMassEnv(dim=2, action_low=[-1.0, -2.0], action_high=[1.0, 3.0])] * 4)
+    env = MRMELVecEnv(inner, experts, gating=gating, residual_bounds=0.8)
+    model = PPO(MRMELPolicy, env, n_steps=8, seed=0, device="cpu", policy_kwargs={"net_arch": [16]})
+    with th.no_grad():
+        model.policy.action_net.weight.normal_(0.0, 0.3, generator=th.Generator().manual_seed(0))
+        model.policy.action_net.bias.fill_(0.2)  # a residual far from zero
+    mixer = ExpertMixer(experts, inner.action_space, inner.observation_space, residual_bounds=0.8, gating=gating)
+    full, none, half = (MRMELController(model, mixer, residual_scale=s) for s in (1.0, 0.0, 0.5))
+    env.reset()
+    raw = env.raw_observation
+    a_full, a_none = full(raw), none(raw)
+    half(raw)
+    np.testing.assert_array_equal(none.last.expert, full.last.expert)
+    np.testing.assert_allclose(a_none, np.clip(full.last.nominal, inner.action_space.low, inner.action_space.high))
+    assert np.abs(a_full - a_none).max() > 0.05  # the residual mattered, so the ablation changed something
+    np.testing.assert_allclose(half.last.residual, 0.5 * full.last.residual, rtol=1e-6)
+    with pytest.raises(ValueError, match=r"residual_scale=-1.0 is invalid; must be finite and >= 0"):
+        MRMELController(model, mixer, residual_scale=-1.0)

@@ -15,6 +15,7 @@ simulation, penetration, scenario source and a hash of them (``settings_hash``) 
 from __future__ import annotations
 
 import functools
+import math
 import multiprocessing as mp
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
@@ -81,6 +82,7 @@ class EvalTask:
     :param model_seed: training seed of the model (rows of independently trained models differ here)
     :param emission_model: emission model name (``sumo`` or ``neuralmoves``)
     :param hold_steps: expert hold the model was trained with (``1``: none)
+    :param residual_scale: factor on the model's residual (``0``: its chosen experts alone, an ablation)
     """
 
     method: str
@@ -101,6 +103,7 @@ class EvalTask:
     model_seed: int = 0
     emission_model: str = "sumo"
     hold_steps: int = 1
+    residual_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -110,6 +113,12 @@ class EvalTask:
         if self.emission_model not in EMISSION_MODEL_NAMES:
             raise ValueError(
                 f"EvalTask: emission_model={self.emission_model!r} is invalid; allowed: {list(EMISSION_MODEL_NAMES)}"
+            )
+        if not (math.isfinite(self.residual_scale) and self.residual_scale >= 0):
+            raise ValueError(f"EvalTask: residual_scale={self.residual_scale!r} is invalid; must be finite and >= 0")
+        if self.residual_scale != 1.0 and self.controller != "model":
+            raise ValueError(
+                f"EvalTask: residual_scale={self.residual_scale!r} needs a trained model; controller={self.controller!r} has no residual"
             )
 
 
@@ -137,7 +146,13 @@ def make_controller(task: EvalTask) -> Callable[[Any], Any] | str | None:
     model = _load_model(str(task.model_path))
     layout = ObservationLayout()
     mixer = make_mixer(task.experts, task.gating, layout, hold_steps=task.hold_steps)
-    return MRMELController(model, mixer, hold_steps=task.hold_steps, active_index=layout.index("active"))
+    return MRMELController(
+        model,
+        mixer,
+        hold_steps=task.hold_steps,
+        active_index=layout.index("active"),
+        residual_scale=task.residual_scale,
+    )
 
 
 def run_task(task: EvalTask) -> dict[str, Any]:
@@ -308,6 +323,7 @@ def make_tasks(
     model_seed: int = 0,
     emission_model: str = "sumo",
     hold_steps: int = 1,
+    residual_scale: float = 1.0,
 ) -> list[EvalTask]:
     """The scenario × penetration × seed product (the baseline runs once per scenario and seed).
 
@@ -328,6 +344,7 @@ def make_tasks(
     :param model_seed: training seed of the model
     :param emission_model: emission model name (``sumo`` or ``neuralmoves``)
     :param hold_steps: the model's expert hold
+    :param residual_scale: factor on the model's residual (``0``: its chosen experts alone)
     """
     pens = [0.0] if controller == "baseline" else list(penetrations)
     return [
@@ -350,6 +367,7 @@ def make_tasks(
             model_seed=model_seed,
             emission_model=emission_model,
             hold_steps=hold_steps,
+            residual_scale=residual_scale,
         )
         for i, ctx in enumerate(scenarios)
         for p in pens

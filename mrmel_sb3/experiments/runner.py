@@ -359,6 +359,11 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
 
     :param args: parsed CLI arguments
     """
+    residual_scale = getattr(args, "residual_scale", 1.0)
+    if args.what in ("idm", "glosa", "sumo") and residual_scale != 1.0:
+        raise ValueError(
+            f"--residual-scale={residual_scale} is invalid for {args.what!r}: it has no residual; use it with a trained model"
+        )
     if args.what in ("idm", "glosa", "sumo"):
         # without --config, the controller's packaged config: the same tasks, slots and horizon as the
         # packaged configs of the learned methods, so their rows compare
@@ -397,7 +402,7 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
     tasks = make_tasks(scenarios, method=method, city=city, controller=controller, penetrations=pens, seeds=seeds,
                        horizon=horizon, warmup=env_cfg.warmup, model_path=model_path, experts=experts,
                        gating=gating, n_slots=env_cfg.slots_per_sim, scenario_source=_source(env_cfg), emission_model=emission_model,
-                       hold_steps=hold_steps, model_seed=model_seed)  # fmt: skip
+                       hold_steps=hold_steps, model_seed=model_seed, residual_scale=residual_scale)  # fmt: skip
     rows = run_tasks(tasks, backend=args.backend, workers=args.workers, ray_address=args.ray_address)
     return write_rows(rows, args.out)
 
