@@ -324,7 +324,8 @@ class EcoDrivingVecEnv(VecEnv):
     :param emission_model: ``"sumo"`` (default, HBEFA4), ``"neuralmoves"`` (the paper's MOVES surrogates), an
         :class:`EmissionModel` or a function (picklable for worker processes)
     :param start_method: multiprocessing start method (default ``forkserver`` where available, else
-        ``spawn``), or ``"inprocess"`` to run a single simulation (``n_sims=1``) in this process
+        ``spawn``), or ``"inprocess"`` to run a single simulation (``n_sims=1``) in this process; with
+        ``backend="ray"`` it must stay ``None`` (and :attr:`start_method` is ``None``)
     :param layout: observation layout (default :class:`ObservationLayout`)
     :param cache_dir: builder cache directory
     :param lane_change_guard: apply IntersectionZoo's lane-change guard
@@ -394,14 +395,15 @@ class EcoDrivingVecEnv(VecEnv):
                 f"EcoDrivingVecEnv: scenarios={scenarios!r} is invalid; need a ScenarioSet or a non-empty sequence"
             )
         methods = mp.get_all_start_methods()
-        if start_method is None:
-            start_method = "forkserver" if "forkserver" in methods else "spawn"
-        if start_method == "inprocess" and n_sims != 1:
-            raise ValueError(f"EcoDrivingVecEnv: start_method='inprocess' needs n_sims=1, got n_sims={n_sims}")
-        if start_method != "inprocess" and start_method not in methods:
-            raise ValueError(
-                f"EcoDrivingVecEnv: start_method={start_method!r} is invalid; allowed 'inprocess', {', '.join(methods)}"
-            )
+        if backend != "ray":  # Ray actors have no start method: it stays None
+            if start_method is None:
+                start_method = "forkserver" if "forkserver" in methods else "spawn"
+            if start_method == "inprocess" and n_sims != 1:
+                raise ValueError(f"EcoDrivingVecEnv: start_method='inprocess' needs n_sims=1, got n_sims={n_sims}")
+            if start_method != "inprocess" and start_method not in methods:
+                raise ValueError(
+                    f"EcoDrivingVecEnv: start_method={start_method!r} is invalid; allowed 'inprocess', {', '.join(methods)}"
+                )
         self.n_sims = int(n_sims)
         self.slots_per_sim = int(slots_per_sim)
         self.layout = layout if layout is not None else ObservationLayout()

@@ -77,6 +77,7 @@ def test_killed_actor_is_a_fault_and_restarts(ray_instance, tiny_context_factory
     env = EcoDrivingVecEnv(_scenarios(tiny_context_factory), n_sims=2, slots_per_sim=6, seed=5,
                            cache_dir=scenario_cache, backend="ray", **FAST)  # fmt: skip
     try:
+        assert env.start_method is None  # Ray actors have no multiprocessing start method
         env.reset()
         old_pid = env.worker_pids[1]
         _rollout(env, 5)
