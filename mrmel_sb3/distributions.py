@@ -35,6 +35,7 @@ KL divergence (for TRPO)
 
 from __future__ import annotations
 
+import math
 from typing import Self
 
 import torch as th
@@ -151,6 +152,8 @@ class MRMELDistribution(Distribution):
     :param expert_entropy_weight: weight of the expert-choice (or gate) entropy in :meth:`entropy`
     :param residual_per_expert: one residual mean per expert (the head emits ``K·d + K`` values); the
         residual then depends on the chosen expert
+    :param gate_temperature: the expert logits are the head's outputs divided by it; below 1 the same
+        parameter step moves the gate further (a sharper, faster-learning gate), above 1 less far
     """
 
     #: both parts as one torch distribution, set by :meth:`proba_distribution`; SB3's ``kl_divergence``
@@ -165,6 +168,7 @@ class MRMELDistribution(Distribution):
         residual_entropy_weight: float = 1.0,
         expert_entropy_weight: float = 1.0,
         residual_per_expert: bool = False,
+        gate_temperature: float = 1.0,
     ) -> None:
         super().__init__()
         if gating not in GATINGS:
@@ -175,6 +179,11 @@ class MRMELDistribution(Distribution):
         ):
             if not value >= 0:
                 raise ValueError(f"MRMELDistribution: {label}={value} is invalid; must be >= 0")
+        if not (math.isfinite(gate_temperature) and gate_temperature > 0):
+            raise ValueError(
+                f"MRMELDistribution: gate_temperature={gate_temperature} is invalid; must be finite and > 0"
+            )
+        self.gate_temperature = float(gate_temperature)
         self.residual_dim = residual_dim
         self.n_experts = n_experts
         self.gating = gating
@@ -227,7 +236,8 @@ class MRMELDistribution(Distribution):
         """
         split = self.head_dim - self.n_experts
         mean = head_output[..., :split]
-        logits = masked_logits(head_output[..., split:], expert_mask)
+        raw = head_output[..., split:]
+        logits = masked_logits(raw if self.gate_temperature == 1.0 else raw / self.gate_temperature, expert_mask)
         # The head's outputs are valid by construction: skip torch's per-call argument validation (hot path).
         self.categorical = Categorical(logits=logits, validate_args=False)
         per_expert = self.residual_per_expert

@@ -76,6 +76,7 @@ class MRMELActorCriticBase(ActorCriticPolicy):
         nominal_key: str,
         expert_prior: Sequence[float] | None = None,
         residual_per_expert: bool = False,
+        gate_temperature: float = 1.0,
     ) -> tuple[type[BaseFeaturesExtractor], MRMELDistribution]:
         """Check the arguments and read d, K and the gating from the action space (before SB3's ``__init__``).
 
@@ -113,7 +114,9 @@ class MRMELActorCriticBase(ActorCriticPolicy):
             residual_entropy_weight,
             expert_entropy_weight,
             self.residual_per_expert,
+            gate_temperature,
         )
+        self.gate_temperature = mrmel_dist.gate_temperature
         self._entropy_sums = np.zeros(2)  # residual, expert: summed minibatch means since the last read
         self._entropy_batches = 0
         return features_extractor_class, mrmel_dist
@@ -182,8 +185,10 @@ class MRMELActorCriticBase(ActorCriticPolicy):
                 head.apply(partial(self.init_weights, gain=0.01))
         if self.expert_prior is not None:
             # the gate starts at the prior: the head's weights are ~0 (gain 0.01), its bias sets the logits
+            # (times the temperature, which divides them)
             bias = head.bias.data
-            bias[-self.n_experts :] = th.log(th.as_tensor(self.expert_prior, dtype=bias.dtype))
+            prior = th.as_tensor(self.expert_prior, dtype=bias.dtype)
+            bias[-self.n_experts :] = th.log(prior) * self.gate_temperature
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -197,6 +202,7 @@ class MRMELActorCriticBase(ActorCriticPolicy):
             nominal_key=self.nominal_key,
             expert_prior=self.expert_prior,
             residual_per_expert=self.residual_per_expert,
+            gate_temperature=self.gate_temperature,
         )
         return data
 
@@ -274,6 +280,8 @@ class MRMELPolicy(MRMELActorCriticBase):
     :param residual_per_expert: one residual mean per expert, so the residual depends on the chosen
         expert (our variant; the paper has one residual). The flat action keeps its layout: its residual
         is the chosen expert's
+    :param gate_temperature: the expert logits are the head's outputs divided by it (the prior still sets
+        the initial probabilities); below 1 each update moves the gate further
     :param active_index: many-agent envs with empty slots (the eco-driving env): index of the ``active``
         flag in the (flat, or ``active_key`` entry of the Dict) observation. Rollout-time inference
         (``forward``, ``predict``) then runs the networks on the active rows only; an inactive row gets
@@ -309,6 +317,7 @@ class MRMELPolicy(MRMELActorCriticBase):
         nominal_key: str = NOMINAL_KEY,
         expert_prior: Sequence[float] | None = None,
         residual_per_expert: bool = False,
+        gate_temperature: float = 1.0,
         active_index: int | None = None,
         active_key: str | None = None,
         n_critics: int | None = None,
@@ -327,6 +336,7 @@ class MRMELPolicy(MRMELActorCriticBase):
             nominal_key,
             expert_prior,
             residual_per_expert,
+            gate_temperature,
         )
         super().__init__(
             observation_space,

@@ -61,6 +61,7 @@ class MRMELLstmPolicy(MRMELActorCriticBase, RecurrentActorCriticPolicy):
     :param nominal_key: Dict-observation key with the K×d nominal actions (soft gating)
     :param expert_prior: initial expert-choice probabilities, as in MRMELPolicy
     :param residual_per_expert: one residual mean per expert, as in MRMELPolicy
+    :param gate_temperature: divides the expert logits, as in MRMELPolicy
     """
 
     def __init__(
@@ -93,6 +94,7 @@ class MRMELLstmPolicy(MRMELActorCriticBase, RecurrentActorCriticPolicy):
         nominal_key: str = NOMINAL_KEY,
         expert_prior: Sequence[float] | None = None,
         residual_per_expert: bool = False,
+        gate_temperature: float = 1.0,
     ) -> None:
         features_extractor_class, mrmel_dist = self._setup_mrmel(
             observation_space,
@@ -106,6 +108,7 @@ class MRMELLstmPolicy(MRMELActorCriticBase, RecurrentActorCriticPolicy):
             nominal_key,
             expert_prior,
             residual_per_expert,
+            gate_temperature,
         )
         super().__init__(
             observation_space,

@@ -41,3 +41,40 @@ def test_gate_starts_at_the_prior_and_round_trips(tmp_path, gating):
 def test_bad_prior_is_refused(prior):
     with pytest.raises(ValueError, match=r"expert_prior=.* is invalid; need 3 positive numbers"):
         PPO(MRMELPolicy, _env(), policy_kwargs={"expert_prior": prior}, device="cpu")
+
+
+def test_gate_temperature_keeps_the_prior_and_scales_the_logits(tmp_path):
+    """``gate_temperature`` divides the logits: the prior still sets the start, the same bias step moves
+    the logits 1/τ as far, and the temperature survives save/load."""
+    env = _env()
+    obs = env.reset()
+    hot = PPO(
+        MRMELPolicy, env, policy_kwargs={"expert_prior": [7, 2, 1], "gate_temperature": 0.25}, device="cpu", seed=0
+    )
+    cold = PPO(MRMELPolicy, _env(), policy_kwargs={"expert_prior": [7, 2, 1]}, device="cpu", seed=0)
+    np.testing.assert_allclose(_probs(hot, obs), [[0.7, 0.2, 0.1]] * 3, atol=0.01)
+
+    def log_ratio(model: PPO) -> np.ndarray:
+        p = _probs(model, obs)
+        return np.log(p[:, 0] / p[:, 1])
+
+    before_hot, before_cold = log_ratio(hot), log_ratio(cold)
+    with th.no_grad():
+        hot.policy.action_net.bias[-3] += 0.5
+        cold.policy.action_net.bias[-3] += 0.5
+    np.testing.assert_allclose(log_ratio(hot) - before_hot, 4 * (log_ratio(cold) - before_cold), rtol=1e-4)
+    hot.save(tmp_path / "m.zip")
+    loaded = PPO.load(tmp_path / "m.zip", device="cpu")
+    assert loaded.policy.gate_temperature == 0.25 and loaded.policy.action_dist.gate_temperature == 0.25
+    np.testing.assert_allclose(_probs(loaded, obs), _probs(hot, obs), atol=1e-6)
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("inf")])
+def test_bad_gate_temperature_is_refused(bad):
+    from sb3_contrib import RecurrentPPO
+
+    from mrmel_sb3.recurrent import MRMELLstmPolicy
+
+    for algo, policy in ((PPO, MRMELPolicy), (RecurrentPPO, MRMELLstmPolicy)):
+        with pytest.raises(ValueError, match=rf"gate_temperature={bad} is invalid; must be finite and > 0"):
+            algo(policy, _env(), policy_kwargs={"gate_temperature": bad}, device="cpu")

@@ -8,6 +8,7 @@ key=value`` overrides use the same paths, values parsed as YAML scalars.
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from collections.abc import Mapping, Sequence
@@ -115,6 +116,7 @@ class PolicySection:
     expert_entropy_weight: float = 1.0
     expert_prior: list[float] | None = None
     residual_per_expert: bool = False
+    gate_temperature: float = 1.0
 
     def validate(self, path: str) -> None:
         _check(all(n >= 1 for n in self.net_arch), f"{path}.net_arch", self.net_arch, "layer sizes must be >= 1")
@@ -124,6 +126,8 @@ class PolicySection:
         _check(self.activation in ACTIVATIONS, f"{path}.activation", self.activation, f"allowed: {list(ACTIVATIONS)}")
         for name in ("residual_entropy_weight", "expert_entropy_weight"):
             _check(getattr(self, name) >= 0, f"{path}.{name}", getattr(self, name), "must be >= 0")
+        _check(math.isfinite(self.gate_temperature) and self.gate_temperature > 0, f"{path}.gate_temperature",
+               self.gate_temperature, "must be finite and > 0")  # fmt: skip
 
 
 @dataclass(frozen=True)
