@@ -64,7 +64,7 @@ ppo:
   max_grad_norm: 0.5
   normalize_reward: true
 train:
-  av_decisions: 400000
+  av_decisions: 1200000
   seed: 2
   checkpoint_freq: 100000
   eval_freq: 400000
