@@ -22,11 +22,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mrmel_sb3.ecodriving.reward import RewardConfig  # noqa: E402
-from mrmel_sb3.ecodriving.simulation import SlotSimulation  # noqa: E402
-from mrmel_sb3.experiments import factory  # noqa: E402
-from mrmel_sb3.experiments.config import load_config  # noqa: E402
-from mrmel_sb3.experiments.evaluation import EvalTask, make_controller  # noqa: E402
+from mrmel_sb3.ecodriving.reward import RewardConfig
+from mrmel_sb3.ecodriving.simulation import SlotSimulation
+from mrmel_sb3.experiments import factory
+from mrmel_sb3.experiments.config import load_config
+from mrmel_sb3.experiments.evaluation import EvalTask, make_controller
 
 
 def episode(context: Any, controller: Any, cfg: Any, penetration: float, seed: int) -> dict[str, float]:

@@ -52,6 +52,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="CO2 model: sumo (HBEFA4, default) or neuralmoves (the paper's MOVES surrogates)")  # fmt: skip
     p.add_argument("--residual-scale", type=float, default=1.0,
                    help="factor on a trained model's residual; 0 applies its chosen experts alone, an ablation (default: %(default)s)")  # fmt: skip
+    p.add_argument("--min-confidence", type=float, default=0.0,
+                   help="hard gating: use the pool's first expert where the gate's most likely one has a lower probability (default: %(default)s, never)")  # fmt: skip
     p.add_argument("--workers", type=int, default=1, help="local worker processes (default: %(default)s)")
     p.add_argument(
         "--backend", choices=BACKENDS, default="local", help="where to run the episodes (default: %(default)s)"

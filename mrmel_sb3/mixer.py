@@ -327,6 +327,10 @@ class MRMELController:
         an agent holds nothing); ``None``: every row is an agent
     :param residual_scale: factor on the residual (``0``: the chosen nominal alone, an ablation of the
         residual; see :meth:`ExpertMixer.combine`)
+    :param min_confidence: hard gating, deterministic: where the gate's most likely expert has a
+        probability below this, ``fallback_expert`` is used instead (the gate departs from the fallback
+        only where it is sure); ``0`` never falls back
+    :param fallback_expert: index of the expert to fall back to (default the pool's first)
     """
 
     def __init__(
@@ -338,6 +342,8 @@ class MRMELController:
         hold_steps: int = 1,
         active_index: int | None = None,
         residual_scale: float = 1.0,
+        min_confidence: float = 0.0,
+        fallback_expert: int = 0,
     ) -> None:
         if model.action_space != mixer.action_space:
             raise ValueError(
@@ -351,10 +357,30 @@ class MRMELController:
             )
         if not (np.isfinite(residual_scale) and residual_scale >= 0):
             raise ValueError(f"MRMELController: residual_scale={residual_scale!r} is invalid; must be finite and >= 0")
+        if not 0.0 <= min_confidence <= 1.0:
+            raise ValueError(f"MRMELController: min_confidence={min_confidence!r} is invalid; must be in [0, 1]")
+        if min_confidence > 0:
+            if not 0 <= fallback_expert < mixer.n_experts:
+                raise ValueError(
+                    f"MRMELController: fallback_expert={fallback_expert!r} is invalid; allowed 0..{mixer.n_experts - 1}"
+                )
+            policy = model.policy
+            if (
+                mixer.gating != "hard"
+                or not deterministic
+                or not hasattr(policy, "expert_probabilities")
+                or getattr(policy, "residual_per_expert", False)
+            ):
+                raise ValueError(
+                    f"MRMELController: min_confidence={min_confidence!r} needs hard gating, deterministic=True and an "
+                    "MRMELPolicy with one residual (the fallback keeps the residual)"
+                )
         self.model = model
         self.mixer = mixer
         self.deterministic = deterministic
         self.residual_scale = float(residual_scale)
+        self.min_confidence = float(min_confidence)
+        self.fallback_expert = int(fallback_expert)
         self.vec_normalize = vec_normalize
         self.hold_steps = int(hold_steps)
         self.active_index = active_index
@@ -377,12 +403,26 @@ class MRMELController:
         if self.vec_normalize is not None:
             policy_obs = self.vec_normalize.normalize_obs(policy_obs)
         actions, _ = self.model.predict(policy_obs, deterministic=self.deterministic)
+        if self.min_confidence > 0:
+            actions = self._fall_back(policy_obs, np.array(actions, dtype=np.float32))
         self.last = self.mixer.combine(actions, nominal, self.residual_scale)
         active = None if self.active_index is None else np.asarray(obs)[:, self.active_index] > 0.5
         self.usage += (self.last.weights if active is None else self.last.weights[active]).sum(axis=0)
         if self.hold is not None:
             self.hold.update(self.last.expert, active)
         return self.last.applied
+
+    def _fall_back(self, policy_obs: Any, actions: np.ndarray) -> np.ndarray:
+        # one more actor pass for the probabilities: evaluation only, where it costs little
+        policy = self.model.policy
+        probs = policy.expert_probabilities(policy.obs_to_tensor(policy_obs)[0]).cpu().numpy()
+        unsure = probs.max(axis=1) < self.min_confidence
+        if unsure.any():
+            tail = actions[:, self.mixer.action_space.expert_slice]
+            tail[unsure] = 0.0
+            tail[unsure, self.fallback_expert] = 1.0
+            actions[:, self.mixer.action_space.expert_slice] = tail
+        return actions
 
     def expert_shares(self) -> dict[str, float]:
         """Share of each expert over the agent rows seen so far (the active rows, given ``active_index``).

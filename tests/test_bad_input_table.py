@@ -367,6 +367,14 @@ TABLE: list[Any] = [
         id="flag-residual-scale-no-model",
     ),
     pytest.param(
+        Row("cli", _evaluate_idm("--min-confidence", "0.5"), ("--min-confidence=0.5 is invalid for 'idm'", "trained model")),
+        id="flag-min-confidence-no-model",
+    ),
+    pytest.param(
+        Row("cli", _evaluate_idm("--min-confidence", "2"), ("--min-confidence=2.0 is invalid", "must be in [0, 1]")),
+        id="flag-min-confidence-range",
+    ),
+    pytest.param(
         Row("cli", _evaluate_idm("--n-scenarios", "0"), ("--n-scenarios=0 is invalid", "must be >= 1")),
         id="flag-n-scenarios",
     ),

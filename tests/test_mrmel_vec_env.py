@@ -469,3 +469,37 @@ def test_controller_residual_scale_ablation(gating: str) -> None:
     np.testing.assert_allclose(half.last.residual, 0.5 * full.last.residual, rtol=1e-6)
     with pytest.raises(ValueError, match=r"residual_scale=-1.0 is invalid; must be finite and >= 0"):
         MRMELController(model, mixer, residual_scale=-1.0)
+
+
+def test_controller_min_confidence_falls_back_where_the_gate_is_unsure() -> None:
+    """``min_confidence``: rows whose most likely expert has a lower probability use the fallback expert,
+    the others keep the gate's choice; the residual is unchanged. Refused for soft gating and bad values."""
+    from mrmel_sb3 import ExpertMixer, MRMELController
+
+    experts = [ConstantExpert([0.5, -1.5], name="const"), ZeroExpert(2), ConstantExpert([-0.5, 0.5], name="other")]
+    inner = DummyVecEnv([lambda: PointMassEnv(dim=2, action_low=[-1.0, -2.0], action_high=[1.0, 3.0])] * 8)
+    env = MRMELVecEnv(inner, experts, residual_bounds=0.8)
+    model = PPO(MRMELPolicy, env, n_steps=8, seed=0, device="cpu", policy_kwargs={"net_arch": [16]})
+    with th.no_grad():  # a gate whose confidence varies with the observation
+        model.policy.action_net.weight.normal_(0.0, 2.0, generator=th.Generator().manual_seed(1))
+    mixer = ExpertMixer(experts, inner.action_space, inner.observation_space, residual_bounds=0.8)
+    plain = MRMELController(model, mixer)
+    env.reset()
+    raw = env.raw_observation
+    plain(raw)
+    probs = model.policy.expert_probabilities(model.policy.obs_to_tensor(raw)[0]).numpy()
+    threshold = float(np.median(probs.max(axis=1)))
+    unsure = probs.max(axis=1) < threshold
+    assert unsure.any() and (~unsure).any()
+    fallback = int(plain.last.expert[unsure][0] + 1) % 3  # an expert the gate did not choose there
+    sure = MRMELController(model, mixer, min_confidence=threshold, fallback_expert=fallback)
+    sure(raw)
+    np.testing.assert_array_equal(sure.last.expert[unsure], fallback)
+    np.testing.assert_array_equal(sure.last.expert[~unsure], plain.last.expert[~unsure])
+    np.testing.assert_array_equal(sure.last.residual, plain.last.residual)
+    with pytest.raises(ValueError, match=r"min_confidence=1.5 is invalid; must be in \[0, 1\]"):
+        MRMELController(model, mixer, min_confidence=1.5)
+    with pytest.raises(ValueError, match=r"fallback_expert=3 is invalid; allowed 0..2"):
+        MRMELController(model, mixer, min_confidence=0.5, fallback_expert=3)
+    with pytest.raises(ValueError, match=r"needs hard gating, deterministic=True"):
+        MRMELController(model, mixer, min_confidence=0.5, deterministic=False)

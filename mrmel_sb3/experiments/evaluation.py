@@ -83,6 +83,8 @@ class EvalTask:
     :param emission_model: emission model name (``sumo`` or ``neuralmoves``)
     :param hold_steps: expert hold the model was trained with (``1``: none)
     :param residual_scale: factor on the model's residual (``0``: its chosen experts alone, an ablation)
+    :param min_confidence: fall back to the pool's first expert where the gate's most likely expert has a
+        lower probability (``0``: never)
     """
 
     method: str
@@ -104,6 +106,7 @@ class EvalTask:
     emission_model: str = "sumo"
     hold_steps: int = 1
     residual_scale: float = 1.0
+    min_confidence: float = 0.0
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -116,6 +119,12 @@ class EvalTask:
             )
         if not (math.isfinite(self.residual_scale) and self.residual_scale >= 0):
             raise ValueError(f"EvalTask: residual_scale={self.residual_scale!r} is invalid; must be finite and >= 0")
+        if not 0.0 <= self.min_confidence <= 1.0:
+            raise ValueError(f"EvalTask: min_confidence={self.min_confidence!r} is invalid; must be in [0, 1]")
+        if self.min_confidence > 0 and self.controller != "model":
+            raise ValueError(
+                f"EvalTask: min_confidence={self.min_confidence!r} needs a trained model; controller={self.controller!r} has no gate"
+            )
         if self.residual_scale != 1.0 and self.controller != "model":
             raise ValueError(
                 f"EvalTask: residual_scale={self.residual_scale!r} needs a trained model; controller={self.controller!r} has no residual"
@@ -324,6 +333,7 @@ def make_tasks(
     emission_model: str = "sumo",
     hold_steps: int = 1,
     residual_scale: float = 1.0,
+    min_confidence: float = 0.0,
 ) -> list[EvalTask]:
     """The scenario × penetration × seed product (the baseline runs once per scenario and seed).
 
@@ -345,6 +355,7 @@ def make_tasks(
     :param emission_model: emission model name (``sumo`` or ``neuralmoves``)
     :param hold_steps: the model's expert hold
     :param residual_scale: factor on the model's residual (``0``: its chosen experts alone)
+    :param min_confidence: the gate's fallback threshold (:class:`EvalTask`)
     """
     pens = [0.0] if controller == "baseline" else list(penetrations)
     return [
@@ -368,6 +379,7 @@ def make_tasks(
             emission_model=emission_model,
             hold_steps=hold_steps,
             residual_scale=residual_scale,
+            min_confidence=min_confidence,
         )
         for i, ctx in enumerate(scenarios)
         for p in pens

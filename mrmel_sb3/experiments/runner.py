@@ -364,6 +364,13 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
         raise ValueError(
             f"--residual-scale={residual_scale} is invalid for {args.what!r}: it has no residual; use it with a trained model"
         )
+    min_confidence = getattr(args, "min_confidence", 0.0)
+    if not 0.0 <= min_confidence <= 1.0:
+        raise ValueError(f"--min-confidence={min_confidence} is invalid; must be in [0, 1]")
+    if args.what in ("idm", "glosa", "sumo") and min_confidence > 0:
+        raise ValueError(
+            f"--min-confidence={min_confidence} is invalid for {args.what!r}: it has no gate; use it with a trained model"
+        )
     if args.what in ("idm", "glosa", "sumo"):
         # without --config, the controller's packaged config: the same tasks, slots and horizon as the
         # packaged configs of the learned methods, so their rows compare
@@ -402,7 +409,8 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
     tasks = make_tasks(scenarios, method=method, city=city, controller=controller, penetrations=pens, seeds=seeds,
                        horizon=horizon, warmup=env_cfg.warmup, model_path=model_path, experts=experts,
                        gating=gating, n_slots=env_cfg.slots_per_sim, scenario_source=_source(env_cfg), emission_model=emission_model,
-                       hold_steps=hold_steps, model_seed=model_seed, residual_scale=residual_scale)  # fmt: skip
+                       hold_steps=hold_steps, model_seed=model_seed, residual_scale=residual_scale,
+                       min_confidence=min_confidence)  # fmt: skip
     rows = run_tasks(tasks, backend=args.backend, workers=args.workers, ray_address=args.ray_address)
     return write_rows(rows, args.out)
 
