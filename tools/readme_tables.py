@@ -196,8 +196,9 @@ def default_reproduction_times() -> str:
 
 
 def sweep32() -> str:
-    """Session 5's validation on 32 tasks (``results/sweep-validation-32``): every run's final held-out
-    evaluation, then each setting's mean over its training seeds (``<run>_setting.txt``: setting, seed)."""
+    """Session 5's validation on 32 tasks (``results/sweep-validation-32``): every held-out evaluation of
+    every run, then each setting's mean of its final models over training seeds (``<run>_setting.txt``:
+    setting, seed)."""
     folder = ROOT / "results/sweep-validation-32"
     refs = _table(folder / "references_validation.csv")
     head = ["| validation, 32 tasks, 1 traffic seed (% of all-human) | 30 % emission | 30 % throughput | 100 % emission | 100 % throughput |",
@@ -205,28 +206,27 @@ def sweep32() -> str:
     keys = [(p, k) for p in (0.3, 1.0) for k in ("emission_benefit_pct", "throughput_benefit_pct")]
     refs_lines = [f"| {label} | " + " | ".join(f"{float(refs[(m, p)][k]):.2f}" for p, k in keys) + " |"
                   for m, label in (("sumo", "AVs left to SUMO (no control)"), ("glosa", "GLOSA"))]  # fmt: skip
-    settings: dict[str, list[tuple[int, int, list[float]]]] = {}
+    settings: dict[str, list[tuple[int, list[tuple[int, list[float]]]]]] = {}
     for curve in folder.glob("*_eval_curve.csv"):
         run = curve.name[: -len("_eval_curve.csv")]
         setting, seed = (folder / f"{run}_setting.txt").read_text().split("\n")[:2]
-        rows = _read(curve)
-        last = max(int(r["av_decisions"]) for r in rows)
-        final = {float(r["penetration"]): r for r in rows if int(r["av_decisions"]) == last}
-        settings.setdefault(setting, []).append((int(seed), last, [float(final[p][k]) for p, k in keys]))
+        by_step: dict[int, dict[float, dict[str, str]]] = {}
+        for r in _read(curve):
+            by_step.setdefault(int(r["av_decisions"]), {})[float(r["penetration"])] = r
+        points = [(step, [float(pens[p][k]) for p, k in keys]) for step, pens in sorted(by_step.items())]
+        settings.setdefault(setting, []).append((int(seed), points))
     runs, means = list(head), list(head)
-    runs[0] = runs[0].replace("(% of all-human)", "(% of all-human), final model per training seed")
-    means[0] = means[0].replace("(% of all-human)", "(% of all-human), mean over training seeds")
+    runs[0] = runs[0].replace("(% of all-human)", "(% of all-human), every held-out evaluation per training seed")
+    means[0] = means[0].replace("(% of all-human)", "(% of all-human), final models, mean over training seeds")
     runs += refs_lines
     means += refs_lines
     for setting in sorted(settings):
-        for seed, last, vals in sorted(settings[setting]):
-            runs.append(
-                f"| {setting}, seed {seed}, {last / 1e6:.2f} M AV decisions | "
-                + " | ".join(f"{v:.2f}" for v in vals)
-                + " |"
-            )
+        for train_seed, points in sorted(settings[setting]):
+            for step, vals in points:
+                runs.append(f"| {setting}, seed {train_seed}, {step / 1e6:.2f} M AV decisions | "
+                            + " | ".join(f"{v:.2f}" for v in vals) + " |")  # fmt: skip
         n = len(settings[setting])
-        mean = [sum(v[2][i] for v in settings[setting]) / n for i in range(4)]
+        mean = [sum(points[-1][1][i] for _, points in settings[setting]) / n for i in range(4)]
         means.append(f"| {setting} ({n} seed{'s' if n > 1 else ''}) | " + " | ".join(f"{v:.2f}" for v in mean) + " |")
     return "\n".join(runs) + "\n\n" + "\n".join(means) + "\n"
 
