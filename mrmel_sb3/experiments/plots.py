@@ -75,7 +75,7 @@ def plot_expert_usage(log_dir: str | Path, out_file: str | Path, title: str | No
         keep = np.array([int(s) in to_x for s in steps], dtype=bool)
         return np.array([to_x[int(s)] for s in steps[keep]]), keep
 
-    fig, ax = plt.subplots(figsize=(8, 4.2))
+    fig, ax = plt.subplots(figsize=(8, 4.8))
     markers = "osD^v<>P*X"
     for i, (name, (steps, values)) in enumerate(sorted(shares.items())):
         x, keep = xs(steps)
@@ -98,7 +98,9 @@ def plot_expert_usage(log_dir: str | Path, out_file: str | Path, title: str | No
         ax2.set_ylabel("mean episode return")
         handles.append(line)
         labels.append(line.get_label())
-    ax.legend(handles, labels, loc="upper left", bbox_to_anchor=(1.12, 1.0), fontsize=8, frameon=False)
+    # below the axes: beside them it covered the return axis's label when its ticks were wide (-1200)
+    ax.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=min(len(labels), 4),
+              fontsize=8, frameon=False)  # fmt: skip
     ax.set_title(title or "Expert usage during training")
     fig.tight_layout()
     return _save(fig, out_file)
