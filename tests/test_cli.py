@@ -282,9 +282,11 @@ def assert_png(path: Path, height: int, width: int) -> None:
 def test_plot_usage(run: Path, tmp_path: Path, figures: list) -> None:
     out = tmp_path / "usage.png"
     assert cli("plot", "usage", run / "tb", "--out", out) == 0
-    assert_png(out, int(4.2 * 120), 8 * 120)
+    assert_png(out, int(4.8 * 120), 8 * 120)
     (fig,) = figures
     ax = fig.axes[0]
+    fig.canvas.draw()  # the legend sits below the axes, clear of the return axis's label on the right
+    assert ax.get_legend().get_window_extent().y1 <= ax.get_window_extent().y0
     shares = {line.get_label(): line for line in ax.get_lines()}
     assert sorted(shares) == sorted(EXPERTS)  # one curve per expert, named after it
     logged = scalars(run / "tb")
