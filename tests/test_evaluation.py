@@ -158,3 +158,40 @@ def test_evaluated_model_drives_as_in_training(
         assert compared > 0  # AVs were driven, not only empty slots
     finally:
         raw.close()
+
+
+def test_evaluation_controller_takes_the_tasks_ablation_options(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``EvalTask.residual_scale`` and ``EvalTask.min_confidence`` (``evaluate --residual-scale`` and
+    ``--min-confidence``) reach the controller that evaluation builds, and change what it applies."""
+    import numpy as np
+
+    from mrmel_sb3.experiments import factory
+    from mrmel_sb3.experiments.config import load_config
+    from mrmel_sb3.experiments.evaluation import make_controller
+
+    monkeypatch.setenv("MRMEL_SB3_CACHE", str(tmp_path / "cache"))
+    config = Path(__file__).resolve().parents[1] / "configs" / "mrmel.yaml"
+    cfg = load_config(config, ["env.n_sims=1", "env.slots_per_sim=6", "env.horizon=60", "policy.net_arch=[16]",
+                               "env.penetration=[1.0]", "ppo.batch_size=64"])  # fmt: skip
+    scenarios = ScenarioSet.from_profile("salt-lake-city", 1, seed=3, length_scale=0.3)
+    raw = factory.make_env(cfg, factory.with_penetrations(scenarios, [1.0]), seed=0)
+    try:
+        env = factory.wrap_env(cfg, raw)
+        factory.make_model(cfg, env, None, seed=0).save(tmp_path / "model.zip")
+    finally:
+        raw.close()
+
+    def controller(**options: float):
+        task = EvalTask("m", "slc", 0, scenarios[0].to_dict(), 1.0, 0, 60.0, 25.0, "model",
+                        str(tmp_path / "model.zip"), tuple(cfg.experts), cfg.gating, **options)  # fmt: skip
+        return make_controller(task)
+
+    plain, ablated = controller(), controller(residual_scale=0.0, min_confidence=0.99)
+    assert (plain.residual_scale, plain.min_confidence) == (1.0, 0.0)
+    assert (ablated.residual_scale, ablated.min_confidence) == (0.0, 0.99)
+    obs = np.zeros((6, raw.layout.size), dtype=np.float32)
+    obs[:, raw.layout.index("active")] = 1.0
+    ablated(obs)
+    # the gate starts at its prior (GLOSA 0.6 < 0.99): every row falls back to the first expert, residual 0
+    np.testing.assert_array_equal(ablated.last.expert, 0)
+    np.testing.assert_array_equal(ablated.last.residual, 0.0)

@@ -161,6 +161,7 @@ def make_controller(task: EvalTask) -> Callable[[Any], Any] | str | None:
         hold_steps=task.hold_steps,
         active_index=layout.index("active"),
         residual_scale=task.residual_scale,
+        min_confidence=task.min_confidence,
     )
 
 
