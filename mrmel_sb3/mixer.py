@@ -418,10 +418,9 @@ class MRMELController:
         probs = policy.expert_probabilities(policy.obs_to_tensor(policy_obs)[0]).cpu().numpy()
         unsure = probs.max(axis=1) < self.min_confidence
         if unsure.any():
-            tail = actions[:, self.mixer.action_space.expert_slice]
+            tail = actions[:, self.mixer.action_space.expert_slice]  # a view: writes reach ``actions``
             tail[unsure] = 0.0
             tail[unsure, self.fallback_expert] = 1.0
-            actions[:, self.mixer.action_space.expert_slice] = tail
         return actions
 
     def expert_shares(self) -> dict[str, float]:

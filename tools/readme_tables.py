@@ -78,16 +78,30 @@ def quickstart() -> str:
     return "\n".join(lines) + "\n"
 
 
+#: the four benefit cells of a row: (penetration, column) in the tables' order
+_CELLS = [(p, k) for p in (0.3, 1.0) for k in ("emission_benefit_pct", "throughput_benefit_pct")]
+
+
+def _reference_lines(refs: dict[tuple[str, float], dict[str, str]]) -> list[str]:
+    """The SUMO and GLOSA rows of a validation table."""
+    return [f"| {label} | " + " | ".join(f"{float(refs[(m, p)][k]):.2f}" for p, k in _CELLS) + " |"
+            for m, label in (("sumo", "AVs left to SUMO (no control)"), ("glosa", "GLOSA"))]  # fmt: skip
+
+
+def _curve_points(curve: Path) -> list[tuple[int, list[float]]]:
+    """``(AV decisions, the four benefits)`` of every held-out evaluation in an ``eval_curve.csv``."""
+    by_step: dict[int, dict[float, dict[str, str]]] = {}
+    for r in _read(curve):
+        by_step.setdefault(int(r["av_decisions"]), {})[float(r["penetration"])] = r
+    return [(step, [float(pens[p][k]) for p, k in _CELLS]) for step, pens in sorted(by_step.items())]
+
+
 def _curves_table(folder: Path, labels: dict[str, str] | None = None) -> str:
     """References (``references_validation.csv``) and every ``<run>_eval_curve.csv`` of a folder, one line
     per held-out evaluation; ``labels`` names the runs (default: the file names)."""
-    refs = _table(folder / "references_validation.csv")
     lines = ["| validation, 1 seed (% of all-human) | 30 % emission | 30 % throughput | 100 % emission | 100 % throughput |",
              "| --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
-    for method, label in (("sumo", "AVs left to SUMO (no control)"), ("glosa", "GLOSA")):
-        cells = [f"{float(refs[(method, p)][k]):.2f}" for p in (0.3, 1.0)
-                 for k in ("emission_benefit_pct", "throughput_benefit_pct")]  # fmt: skip
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += _reference_lines(_table(folder / "references_validation.csv"))
 
     def run_of(curve: Path) -> str:
         return curve.name[: -len("_eval_curve.csv")]
@@ -95,17 +109,9 @@ def _curves_table(folder: Path, labels: dict[str, str] | None = None) -> str:
     # by label: the sessions' runs stay together (session 4's labels start "session 4: ")
     for curve in sorted(folder.glob("*_eval_curve.csv"), key=lambda c: (labels or {}).get(run_of(c), run_of(c))):
         run = run_of(curve)
-        by_step: dict[int, dict[float, dict[str, str]]] = {}
-        for r in _read(curve):
-            by_step.setdefault(int(r["av_decisions"]), {})[float(r["penetration"])] = r
-        name = (labels or {}).get(run, f"{next(iter(next(iter(by_step.values())).values()))['method']} `{run}`")
-        for step, pens in sorted(by_step.items()):
-            cells = [
-                f"{float(pens[p][k]):.2f}"
-                for p in (0.3, 1.0)
-                for k in ("emission_benefit_pct", "throughput_benefit_pct")
-            ]
-            lines.append(f"| {name}, {step / 1e6:.2f} M AV decisions | " + " | ".join(cells) + " |")
+        name = (labels or {}).get(run, f"{_read(curve)[0]['method']} `{run}`")
+        for step, vals in _curve_points(curve):
+            lines.append(f"| {name}, {step / 1e6:.2f} M AV decisions | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -200,20 +206,14 @@ def sweep32() -> str:
     every run, then each setting's mean of its final models over training seeds (``<run>_setting.txt``:
     setting, seed)."""
     folder = ROOT / "results/sweep-validation-32"
-    refs = _table(folder / "references_validation.csv")
     head = ["| validation, 32 tasks, 1 traffic seed (% of all-human) | 30 % emission | 30 % throughput | 100 % emission | 100 % throughput |",
             "| --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
-    keys = [(p, k) for p in (0.3, 1.0) for k in ("emission_benefit_pct", "throughput_benefit_pct")]
-    refs_lines = [f"| {label} | " + " | ".join(f"{float(refs[(m, p)][k]):.2f}" for p, k in keys) + " |"
-                  for m, label in (("sumo", "AVs left to SUMO (no control)"), ("glosa", "GLOSA"))]  # fmt: skip
+    refs_lines = _reference_lines(_table(folder / "references_validation.csv"))
     settings: dict[str, list[tuple[int, list[tuple[int, list[float]]]]]] = {}
     for curve in folder.glob("*_eval_curve.csv"):
         run = curve.name[: -len("_eval_curve.csv")]
         setting, seed = (folder / f"{run}_setting.txt").read_text().split("\n")[:2]
-        by_step: dict[int, dict[float, dict[str, str]]] = {}
-        for r in _read(curve):
-            by_step.setdefault(int(r["av_decisions"]), {})[float(r["penetration"])] = r
-        points = [(step, [float(pens[p][k]) for p, k in keys]) for step, pens in sorted(by_step.items())]
+        points = _curve_points(curve)
         settings.setdefault(setting, []).append((int(seed), points))
     runs, means = list(head), list(head)
     runs[0] = runs[0].replace("(% of all-human)", "(% of all-human), every held-out evaluation per training seed")
