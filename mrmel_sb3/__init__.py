@@ -19,6 +19,7 @@ _EXPORTS: dict[str, str] = {
     "ActiveAgentDictRolloutBuffer": "mrmel_sb3.buffers",
     "ActiveAgentRolloutBuffer": "mrmel_sb3.buffers",
     "ActiveDecisionBudget": "mrmel_sb3.callbacks",
+    "CounterfactualGatePPO": "mrmel_sb3.counterfactual",
     "ExpertUsageCallback": "mrmel_sb3.callbacks",
     "MRMELDistribution": "mrmel_sb3.distributions",
     "ConstantExpert": "mrmel_sb3.experts",
@@ -48,6 +49,7 @@ __all__ = [
     "ActiveDecisionBudget",
     "ActiveVecNormalize",
     "ConstantExpert",
+    "CounterfactualGatePPO",
     "Expert",
     "ExpertHold",
     "ExpertMixer",
@@ -84,6 +86,7 @@ def __dir__() -> list[str]:
 if TYPE_CHECKING:
     from mrmel_sb3.buffers import ActiveAgentDictRolloutBuffer, ActiveAgentRolloutBuffer
     from mrmel_sb3.callbacks import ActiveDecisionBudget, ExpertUsageCallback
+    from mrmel_sb3.counterfactual import CounterfactualGatePPO
     from mrmel_sb3.distributions import MRMELDistribution
     from mrmel_sb3.experts import ConstantExpert, Expert, FunctionExpert, ZeroExpert
     from mrmel_sb3.hold import ExpertHold

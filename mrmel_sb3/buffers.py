@@ -30,14 +30,19 @@ from stable_baselines3.common.type_aliases import DictRolloutBufferSamples, Roll
 class _ActiveSamplesMixin:
     """Shared logic: find the active samples and draw minibatches among them only."""
 
-    active_index: int
+    active_index: int | None
     active_key: str | None
     buffer_size: int
     n_envs: int
     generator_ready: bool
     observations: Any
 
-    def _setup_active(self, observation_space: spaces.Space, active_index: int, active_key: str | None) -> None:
+    def _setup_active(self, observation_space: spaces.Space, active_index: int | None, active_key: str | None) -> None:
+        #: fraction of active samples in the last rollout (for logging)
+        self.active_fraction = float("nan")
+        if active_index is None:  # every sample is an agent's (single-agent envs): only the indexed batches
+            self.active_index, self.active_key = None, active_key
+            return
         if isinstance(observation_space, spaces.Dict):
             if active_key is None or active_key not in observation_space.spaces:
                 raise ValueError(
@@ -56,11 +61,11 @@ class _ActiveSamplesMixin:
             )
         self.active_index = active_index
         self.active_key = active_key
-        #: fraction of active samples in the last rollout (for logging)
-        self.active_fraction = float("nan")
 
     def _flat_active_mask(self) -> np.ndarray:
         # Called after swap_and_flatten: observations are (buffer_size * n_envs, ...).
+        if self.active_index is None:
+            return np.ones(self.buffer_size * self.n_envs, dtype=bool)
         obs = self.observations[self.active_key] if self.active_key is not None else self.observations
         return obs[:, self.active_index] > 0.5
 
@@ -83,6 +88,19 @@ class _ActiveSamplesMixin:
         return np.random.permutation(np.flatnonzero(mask))
 
     def _active_batches(self, batch_size: int | None) -> Generator[Any, None, None]:
+        for _, samples in self.get_indexed(batch_size):
+            yield samples
+
+    def get_indexed(self, batch_size: int | None = None) -> Generator[tuple[np.ndarray, Any], None, None]:
+        """Like ``get()``, with each minibatch's flat sample indices (stable across epochs of one rollout).
+
+        An algorithm that keeps per-sample quantities of its own across epochs (e.g.
+        :class:`~mrmel_sb3.CounterfactualGatePPO`'s old log-probability of each part of the action) indexes
+        them with these.
+
+        :param batch_size: minibatch size (``None``: one batch of every active sample)
+        :return: pairs ``(indices, samples)``
+        """
         # SB3's get(), restricted to the active samples.
         assert self.full, "the rollout buffer must be full before sampling"  # type: ignore[attr-defined]
         if not self.generator_ready:
@@ -98,7 +116,8 @@ class _ActiveSamplesMixin:
         if batch_size is None:
             batch_size = len(indices)
         for start in range(0, len(indices), max(batch_size, 1)):
-            yield self._get_samples(indices[start : start + batch_size])  # type: ignore[attr-defined]
+            batch = indices[start : start + batch_size]
+            yield batch, self._get_samples(batch)  # type: ignore[attr-defined]
 
 
 class ActiveAgentRolloutBuffer(_ActiveSamplesMixin, RolloutBuffer):
@@ -114,7 +133,8 @@ class ActiveAgentRolloutBuffer(_ActiveSamplesMixin, RolloutBuffer):
     :param gae_lambda: GAE lambda
     :param gamma: discount factor
     :param n_envs: number of envs (slots)
-    :param active_index: index of the active flag in the flat observation (default: last entry)
+    :param active_index: index of the active flag in the flat observation (default: last entry); ``None``:
+        every sample is active (a plain buffer with :meth:`get_indexed`)
     :param active_key: Dict observations only: the key whose Box holds the flag at ``active_index``
     """
 
@@ -136,7 +156,7 @@ class ActiveAgentRolloutBuffer(_ActiveSamplesMixin, RolloutBuffer):
         gae_lambda: float = 1,
         gamma: float = 0.99,
         n_envs: int = 1,
-        active_index: int = -1,
+        active_index: int | None = -1,
         active_key: str | None = None,
     ) -> None:
         self._setup_active(observation_space, active_index, active_key)
@@ -156,7 +176,8 @@ class ActiveAgentDictRolloutBuffer(_ActiveSamplesMixin, DictRolloutBuffer):
     :param gae_lambda: GAE lambda
     :param gamma: discount factor
     :param n_envs: number of envs (slots)
-    :param active_index: index of the active flag within ``observation[active_key]``
+    :param active_index: index of the active flag within ``observation[active_key]``; ``None``: every sample
+        is active
     :param active_key: the key whose Box holds the flag
     """
 
@@ -169,7 +190,7 @@ class ActiveAgentDictRolloutBuffer(_ActiveSamplesMixin, DictRolloutBuffer):
         gae_lambda: float = 1,
         gamma: float = 0.99,
         n_envs: int = 1,
-        active_index: int = -1,
+        active_index: int | None = -1,
         active_key: str | None = "observation",
     ) -> None:
         self._setup_active(observation_space, active_index, active_key)

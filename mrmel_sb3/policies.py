@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from functools import partial
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
@@ -42,6 +42,18 @@ PAPER_PPO_KWARGS: dict[str, Any] = {"learning_rate": 1e-4}
 _OFF_POLICY_ATTRIBUTES = frozenset(
     {"actor", "actor_target", "critic", "critic_target", "q_net", "q_net_target", "quantile_net", "quantile_net_target"}
 )
+
+
+class GateCreditEvaluation(NamedTuple):
+    """One minibatch as :meth:`MRMELPolicy.evaluate_gate_credit` evaluates it (rows = samples)."""
+
+    values: th.Tensor  #: V(s), shape (n, 1)
+    gate_log_prob: th.Tensor  #: log π(k | s) of the chosen expert, (n,)
+    residual_log_prob: th.Tensor  #: log N(residual | s), (n,)
+    entropy: th.Tensor  #: weighted entropy of both parts, (n,)
+    expert: th.Tensor  #: chosen expert index, (n,)
+    probs: th.Tensor  #: gate probabilities, (n, K)
+    action_values: th.Tensor  #: Q(s, nominal_j + residual) for every expert j, (n, K)
 
 
 def _off_policy_error(who: str, what: str) -> AttributeError:
@@ -155,18 +167,18 @@ class MRMELActorCriticBase(ActorCriticPolicy):
             )
         return key
 
-    def _check_nominal_space(self, observation_space: spaces.Space) -> None:
+    def _check_nominal_space(self, observation_space: spaces.Space, needs: str = "soft gating") -> None:
         who = type(self).__name__
         expected = (self.n_experts * self.residual_dim,)
         if not isinstance(observation_space, spaces.Dict) or self.nominal_key not in observation_space.spaces:
             raise ValueError(
-                f"{who}: soft gating needs the nominal actions in observation[{self.nominal_key!r}]; "
-                "use MRMELVecEnv(..., gating='soft') which appends them"
+                f"{who}: {needs} needs the nominal actions in observation[{self.nominal_key!r}]; "
+                "use MRMELVecEnv(..., gating='soft') or MRMELVecEnv(..., append_nominal_actions=True)"
             )
         shape = observation_space.spaces[self.nominal_key].shape
         if shape != expected:
             raise ValueError(
-                f"{who}: observation[{self.nominal_key!r}] has shape {shape}; soft gating needs {expected} (K×d)"
+                f"{who}: observation[{self.nominal_key!r}] has shape {shape}; {needs} needs {expected} (K×d)"
             )
 
     def _build(self, lr_schedule: Schedule) -> None:
@@ -289,6 +301,11 @@ class MRMELPolicy(MRMELActorCriticBase):
         an active-agent buffer (:class:`~mrmel_sb3.ActiveAgentRolloutBuffer`) never trains on. With 5 %
         of 256 slots occupied this skips 95 % of the rollout's matrix products
     :param active_key: Dict observations: the key whose Box holds the flag (default ``"observation"``)
+    :param gate_critic: add an action-value head ``Q(s, a)`` over the critic's features and the applied
+        action, for :class:`~mrmel_sb3.CounterfactualGatePPO`'s credit of the expert choice (hard gating
+        with one residual; needs the nominal actions in the observation: ``MRMELVecEnv(...,
+        append_nominal_actions=True)``). Rollouts and predictions do not use it
+    :param gate_critic_arch: hidden layers of that head
     :param n_critics: refused; off-policy algorithms (DDPG) pass it, and MRMEL is on-policy
     """
 
@@ -320,10 +337,14 @@ class MRMELPolicy(MRMELActorCriticBase):
         gate_temperature: float = 1.0,
         active_index: int | None = None,
         active_key: str | None = None,
+        gate_critic: bool = False,
+        gate_critic_arch: Sequence[int] = (256, 256),
         n_critics: int | None = None,
     ) -> None:
         if n_critics is not None:  # DDPG passes it: refuse with the on-policy message, not a TypeError
             raise _off_policy_error(type(self).__name__, "does not take 'n_critics'")
+        self.gate_critic = bool(gate_critic)
+        self.gate_critic_arch = [int(n) for n in gate_critic_arch]
         features_extractor_class, mrmel_dist = self._setup_mrmel(
             observation_space,
             action_space,
@@ -360,6 +381,72 @@ class MRMELPolicy(MRMELActorCriticBase):
         self.action_dist = mrmel_dist
         self.active_index, self.active_key = self._check_active(observation_space, active_index, active_key)
 
+    def _build(self, lr_schedule: Schedule) -> None:
+        super()._build(lr_schedule)
+        if not self.gate_critic:
+            return
+        who = type(self).__name__
+        if self.gating != "hard" or self.residual_per_expert:
+            raise ValueError(
+                f"{who}: gate_critic=True needs hard gating with one residual; got gating={self.gating!r}, "
+                f"residual_per_expert={self.residual_per_expert}"
+            )
+        if not self.gate_critic_arch or min(self.gate_critic_arch) < 1:
+            raise ValueError(
+                f"{who}: gate_critic_arch={self.gate_critic_arch!r} is invalid; need positive layer widths"
+            )
+        self._check_nominal_space(self.observation_space, needs="gate_critic=True")
+        layers: list[nn.Module] = []
+        width = self.features_dim + self.residual_dim
+        for hidden in self.gate_critic_arch:
+            layers += [nn.Linear(width, hidden), self.activation_fn()]
+            width = hidden
+        layers.append(nn.Linear(width, 1))
+        self.action_value_net = nn.Sequential(*layers)
+        if self.ortho_init:
+            for module, gain in zip(layers[::2], [np.sqrt(2)] * len(self.gate_critic_arch) + [1.0]):
+                module.apply(partial(self.init_weights, gain=gain))
+        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
+
+    def evaluate_gate_credit(self, obs: PyTorchObs, actions: th.Tensor) -> GateCreditEvaluation:
+        """Everything :class:`~mrmel_sb3.CounterfactualGatePPO` needs of a minibatch, in one forward pass.
+
+        :param obs: observation batch (a Dict with the nominal actions)
+        :param actions: flat actions ``(n, d + K)`` as stored in the rollout
+        :return: values, both parts' log-probabilities, the weighted entropy, the chosen experts, the gate's
+            probabilities and ``Q(s, nominal_j + residual)`` of every expert j, shape ``(n, K)``
+        """
+        if not self.gate_critic:
+            raise ValueError(f"{type(self).__name__}: evaluate_gate_credit needs gate_critic=True")
+        features = self.extract_features(obs)
+        pi_features: th.Tensor
+        vf_features: th.Tensor
+        pi_features, vf_features = (features, features) if self.share_features_extractor else features  # type: ignore[assignment]
+        latent_pi = self.mlp_extractor.forward_actor(pi_features)
+        latent_vf = self.mlp_extractor.forward_critic(vf_features)
+        dist = self._get_mrmel_distribution(latent_pi, obs)
+        self._record_entropies(dist)
+        assert dist.gaussian is not None and dist.categorical is not None
+        d, k = self.residual_dim, self.n_experts
+        residual = actions[:, :d]
+        expert = actions[:, d:].argmax(dim=-1)
+        # the residual the env applies (clipped to its bounds), on top of each expert's nominal action
+        space: Any = self.action_space
+        low = th.as_tensor(space.low[:d], dtype=residual.dtype)
+        high = th.as_tensor(space.high[:d], dtype=residual.dtype)
+        nominal = obs[self.nominal_key].float().reshape(-1, k, d)  # type: ignore[index]
+        applied = nominal + th.clamp(residual, low, high).unsqueeze(1)
+        q_input = th.cat([vf_features.unsqueeze(1).expand(-1, k, -1), applied], dim=-1)
+        return GateCreditEvaluation(
+            values=self.value_net(latent_vf),
+            gate_log_prob=dist.categorical.log_prob(expert),
+            residual_log_prob=dist.gaussian.log_prob(residual).sum(dim=-1),
+            entropy=dist.entropy(),
+            expert=expert,
+            probs=dist.categorical.probs,
+            action_values=self.action_value_net(q_input).squeeze(-1),
+        )
+
     def _check_active(
         self, observation_space: spaces.Space, index: int | None, key: str | None
     ) -> tuple[int | None, str | None]:
@@ -382,7 +469,12 @@ class MRMELPolicy(MRMELActorCriticBase):
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(active_index=self.active_index, active_key=self.active_key)
+        data.update(
+            active_index=self.active_index,
+            active_key=self.active_key,
+            gate_critic=self.gate_critic,
+            gate_critic_arch=self.gate_critic_arch,
+        )
         return data
 
     def _active_rows(self, obs: PyTorchObs) -> th.Tensor | None:

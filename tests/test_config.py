@@ -23,6 +23,7 @@ PAPER_METHODS = {
     "mrmel_paper",
     "mrmel_hold",
     "mrmel_per_expert",
+    "mrmel_cf",
 }
 
 
@@ -50,6 +51,7 @@ def test_every_paper_method_has_a_valid_config() -> None:
     }
     assert found["mrmel_hold"].hold_steps == 10 and found["mrmel"].hold_steps == 1
     assert found["mrmel_per_expert"].policy.residual_per_expert and not found["mrmel"].policy.residual_per_expert
+    assert found["mrmel_cf"].ppo.gate_credit == "counterfactual" and found["mrmel"].ppo.gate_credit == "joint"
     # The configs run on the built-in real dataset, not on a synthetic profile.
     assert raw["env"]["dataset"] == "salt-lake-city" and raw["env"]["profile"] is None
     assert found["mrmel"].env.dataset == "salt-lake-city" and found["mrmel"].env.profile is None
@@ -75,6 +77,11 @@ def test_overrides_apply_with_yaml_values() -> None:
         (["gating=medium"], r"gating='medium' is invalid"),
         (["hold_steps=0"], r"hold_steps=0 is invalid; must be an integer >= 1"),
         (["gating=soft", "hold_steps=4"], r"hold_steps=4 is invalid; needs gating: hard"),
+        (["ppo.gate_credit=oracle"], r"ppo\.gate_credit='oracle' is invalid; allowed: \['joint', 'counterfactual'\]"),
+        (
+            ["ppo.gate_credit=counterfactual", "gating=soft"],
+            r"ppo\.gate_credit='counterfactual' is invalid; needs gating: hard",
+        ),
         (["env.horizon=10"], r"env\.horizon=10\.0 is invalid; must exceed env\.warmup"),
         (["env.profile=salt-lake-city"], r"env\.profile='salt-lake-city' is invalid; give exactly one"),
         (["env.dataset=null"], r"env\.profile=None is invalid; give exactly one"),

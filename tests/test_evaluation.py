@@ -113,13 +113,18 @@ def test_bad_backend_and_workers(tasks: list[EvalTask]) -> None:
         EvalTask("m", "c", 0, {}, 0.3, 0, 90.0, 25.0, "pid")
 
 
-@pytest.mark.parametrize(("gating", "hold"), [("hard", 1), ("soft", 1), ("hard", 3)], ids=["hard", "soft", "hold3"])
+@pytest.mark.parametrize(
+    ("gating", "hold", "credit"),
+    [("hard", 1, "joint"), ("soft", 1, "joint"), ("hard", 3, "joint"), ("hard", 1, "counterfactual")],
+    ids=["hard", "soft", "hold3", "counterfactual"],
+)
 def test_evaluated_model_drives_as_in_training(
-    gating: str, hold: int, tmp_path, monkeypatch: pytest.MonkeyPatch
+    gating: str, hold: int, credit: str, tmp_path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Evaluation equals training: for the same saved model and the same raw observations, the controller
     that evaluation builds (``make_controller``: ``PPO.load`` + ``make_mixer``) applies exactly the actions
-    the training env stack (``factory.wrap_env``) applies (deterministic policy, hard and soft gating)."""
+    the training env stack (``factory.wrap_env``) applies (deterministic policy, hard and soft gating, a
+    hold, and a model of the counterfactual gate credit, which observes the nominal actions)."""
     import numpy as np
     import torch as th
 
@@ -130,7 +135,7 @@ def test_evaluated_model_drives_as_in_training(
 
     monkeypatch.setenv("MRMEL_SB3_CACHE", str(tmp_path / "cache"))
     config = Path(__file__).resolve().parents[1] / "configs" / "mrmel.yaml"
-    cfg = load_config(config, [f"gating={gating}", f"hold_steps={hold}", "env.n_sims=1", "env.slots_per_sim=6", "env.horizon=60",
+    cfg = load_config(config, [f"gating={gating}", f"hold_steps={hold}", f"ppo.gate_credit={credit}", "env.n_sims=1", "env.slots_per_sim=6", "env.horizon=60",
                                "policy.net_arch=[16]", "env.penetration=[1.0]", "ppo.batch_size=64"])  # fmt: skip
     scenarios = ScenarioSet.from_profile("salt-lake-city", 1, seed=3, length_scale=0.3)
     raw = factory.make_env(cfg, factory.with_penetrations(scenarios, [1.0]), seed=0)

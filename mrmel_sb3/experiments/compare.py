@@ -247,6 +247,7 @@ PAPER_ORDER = (
     "mrmel_per_expert",
     "mrmel_hold",
     "mrmel_soft",
+    "mrmel_cf",
 )
 
 

@@ -26,6 +26,7 @@ from mrmel_sb3.registry import BUILTIN_EXPERTS
 EXPERT_NAMES = BUILTIN_EXPERTS
 CONTROLLERS = ("idm", "glosa", "sumo")
 ACTIVATIONS = ("tanh", "relu", "elu", "leaky_relu")
+GATE_CREDITS = ("joint", "counterfactual")
 
 
 class ConfigError(ValueError):
@@ -145,8 +146,15 @@ class PPOSection:
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     normalize_reward: bool = True
+    #: credit of the expert choice: ``joint`` (PPO, the paper: one advantage for the whole action) or
+    #: ``counterfactual`` (:class:`~mrmel_sb3.CounterfactualGatePPO`: the chosen expert's action value
+    #: against the other experts', hard gating only)
+    gate_credit: str = "joint"
 
     def validate(self, path: str) -> None:
+        _check(
+            self.gate_credit in GATE_CREDITS, f"{path}.gate_credit", self.gate_credit, f"allowed: {list(GATE_CREDITS)}"
+        )
         _check(self.learning_rate > 0, f"{path}.learning_rate", self.learning_rate, "must be > 0")
         for name in ("n_steps", "batch_size", "n_epochs"):
             _check(getattr(self, name) >= 1, f"{path}.{name}", getattr(self, name), "must be >= 1")
@@ -232,6 +240,10 @@ class ExperimentConfig:
                f"{p}hold_steps", self.hold_steps, "must be an integer >= 1 (1: choose an expert every step)")  # fmt: skip
         _check(self.hold_steps == 1 or self.gating == "hard", f"{p}hold_steps", self.hold_steps,
                "needs gating: hard (soft gating has no choice to hold)")  # fmt: skip
+        if self.ppo.gate_credit == "counterfactual":
+            _check(self.gating == "hard" and self.hold_steps == 1 and not self.policy.residual_per_expert,
+                   f"{p}ppo.gate_credit", self.ppo.gate_credit,
+                   "needs gating: hard, hold_steps: 1 and policy.residual_per_expert: false")  # fmt: skip
         if self.controller is not None:
             _check(self.controller in CONTROLLERS, f"{p}controller", self.controller, f"allowed: {list(CONTROLLERS)}")
             _check(not self.experts, f"{p}experts", self.experts, "must be empty for a fixed controller")

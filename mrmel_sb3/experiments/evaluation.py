@@ -151,10 +151,13 @@ def make_controller(task: EvalTask) -> Callable[[Any], Any] | str | None:
     from mrmel_sb3.ecodriving.observation import ObservationLayout
     from mrmel_sb3.experiments.factory import make_mixer
     from mrmel_sb3.mixer import MRMELController
+    from mrmel_sb3.policies import NOMINAL_KEY
 
     model = _load_model(str(task.model_path))
     layout = ObservationLayout()
-    mixer = make_mixer(task.experts, task.gating, layout, hold_steps=task.hold_steps)
+    # what the model observes: a model of the counterfactual gate credit also sees the nominal actions
+    nominal = NOMINAL_KEY in getattr(model.observation_space, "spaces", {}) and task.gating == "hard"
+    mixer = make_mixer(task.experts, task.gating, layout, hold_steps=task.hold_steps, nominal_actions=nominal)
     return MRMELController(
         model,
         mixer,

@@ -46,7 +46,11 @@ def action_space() -> spaces.Box:
 
 
 def make_mixer(
-    names: list[str] | tuple[str, ...], gating: str = "hard", layout: Any = None, hold_steps: int = 1
+    names: list[str] | tuple[str, ...],
+    gating: str = "hard",
+    layout: Any = None,
+    hold_steps: int = 1,
+    nominal_actions: bool = False,
 ) -> ExpertMixer:
     """The mixer a model of these experts was trained with (for evaluation outside the VecEnv).
 
@@ -54,12 +58,14 @@ def make_mixer(
     :param gating: ``hard`` or ``soft``
     :param layout: observation layout (default when ``None``)
     :param hold_steps: the model's expert hold (a hold appends the expert mask, as in training)
+    :param nominal_actions: append the nominal actions to the observation (a model trained with the
+        counterfactual gate credit observes them)
     """
     from mrmel_sb3.ecodriving.observation import ObservationLayout
 
     layout = layout if layout is not None else ObservationLayout()
     return ExpertMixer(make_experts(names, layout), action_space(), layout.observation_space(), gating=gating,  # type: ignore[arg-type]
-                       append_expert_mask=hold_steps != 1)  # fmt: skip
+                       append_expert_mask=hold_steps != 1, append_nominal_actions=nominal_actions)  # fmt: skip
 
 
 def scenario_sets(env: EnvSection) -> tuple[Any, Any, str]:
@@ -149,10 +155,25 @@ def wrap_env(cfg: ExperimentConfig, raw: Any) -> Any:
     layout = raw.layout
     mixed = MRMELVecEnv(raw, make_experts(cfg.experts, layout), gating=cfg.gating,  # type: ignore[arg-type]
                         active_key=layout.index("active"), experts_on_active_only=True,
-                        hold_steps=cfg.hold_steps)  # fmt: skip
-    # a hold appends the expert mask: the observation is then a Dict with the state under "observation"
+                        hold_steps=cfg.hold_steps,
+                        append_nominal_actions=cfg.ppo.gate_credit == "counterfactual")  # fmt: skip
+    # a hold appends the expert mask (the counterfactual credit, the nominal actions): the observation is then a Dict with the state under "observation"
     return ActiveVecNormalize(mixed, active_index=layout.index("active"), active_key=OBS_KEY, norm_obs=False,
                               norm_reward=cfg.ppo.normalize_reward, gamma=cfg.ppo.gamma)  # fmt: skip
+
+
+def algorithm_class(cfg: ExperimentConfig) -> Any:
+    """The SB3 algorithm a config trains with: ``PPO``, or :class:`~mrmel_sb3.CounterfactualGatePPO`.
+
+    :param cfg: experiment config
+    """
+    if cfg.ppo.gate_credit == "counterfactual":
+        from mrmel_sb3.counterfactual import CounterfactualGatePPO
+
+        return CounterfactualGatePPO
+    from stable_baselines3 import PPO
+
+    return PPO
 
 
 def make_model(
@@ -167,15 +188,13 @@ def make_model(
     :param active_slots_only: rollout-time inference on the occupied slots only (``False``: on every slot,
         as plain PPO does; for benchmarks)
     """
-    from stable_baselines3 import PPO
-
     from mrmel_sb3.buffers import ActiveAgentDictRolloutBuffer, ActiveAgentRolloutBuffer
     from mrmel_sb3.policies import MRMELPolicy
 
     p, o = cfg.policy, cfg.ppo
     active_index = env.unwrapped.layout.index("active") if hasattr(env, "unwrapped") else -1
-    dict_obs = isinstance(env.observation_space, spaces.Dict)  # the expert mask of a hold
-    return PPO(
+    dict_obs = isinstance(env.observation_space, spaces.Dict)  # the expert mask of a hold, the nominal actions
+    return algorithm_class(cfg)(
         MRMELPolicy,
         env,
         learning_rate=o.learning_rate,

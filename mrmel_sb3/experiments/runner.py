@@ -199,7 +199,6 @@ def train(cfg: ExperimentConfig, run_dir: str | Path, resume: bool = False, prog
     :param progress_bar: show SB3's progress bar
     :return: path of the final model
     """
-    from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
 
     if not cfg.trains:
@@ -238,7 +237,9 @@ def train(cfg: ExperimentConfig, run_dir: str | Path, resume: bool = False, prog
                 raw.set_state(state)
             mixed = factory.wrap_env(cfg, raw).venv
             env = VecNormalize.load(str(checkpoint / "vecnormalize.pkl"), mixed) if (checkpoint / "vecnormalize.pkl").is_file() else factory.wrap_env(cfg, raw)  # fmt: skip
-            model = PPO.load(checkpoint / "model.zip", env=env, device="cpu", tensorboard_log=str(run.tensorboard))
+            model = factory.algorithm_class(cfg).load(
+                checkpoint / "model.zip", env=env, device="cpu", tensorboard_log=str(run.tensorboard)
+            )
             print(f"resuming {cfg.method} from {checkpoint.name} at {getattr(model, 'av_decisions', 0)} AV decisions")
         else:
             env = factory.wrap_env(cfg, raw)
