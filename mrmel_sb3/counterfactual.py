@@ -9,12 +9,21 @@ the choice's credit is mostly noise.
 This algorithm splits the PPO surrogate into its two factors, ``π(k | s) · N(r | s)``:
 
 - the **residual** keeps PPO's GAE advantage;
-- the **expert choice** gets a counterfactual advantage, as COMA credits one agent's action (Foerster et
-  al., 2018): ``A_k = Q(s, a_k) − Σ_j π(j | s) Q(s, a_j)`` with ``a_j = nominal_j(s) + r`` the action that
-  expert j would have applied with the same residual r. ``Q`` is an action-value head of the policy
-  (:class:`~mrmel_sb3.MRMELPolicy` with ``gate_critic=True``), regressed on the rollout's λ-returns of the
-  applied action. ``A_k`` is scaled by the GAE advantages' standard deviation, so that both parts'
-  credits stay in the same units (a flat, untrained ``Q`` then moves the gate little).
+- the **expert choice** is credited against ``b(s, r) = Σ_j π(j | s) Q(s, a_j)``, with
+  ``a_j = nominal_j(s) + r`` the action that expert j would have applied with the same residual r. ``Q``
+  is an action-value head of the policy (:class:`~mrmel_sb3.MRMELPolicy` with ``gate_critic=True``),
+  regressed on the rollout's λ-returns of the applied action. Two credits (``credit``):
+
+  - ``"counterfactual"``: ``A_k = Q(s, a_k) − b(s, r)``, as COMA credits one agent's action (Foerster et
+    al., 2018). Low variance, but biased wherever ``Q`` is wrong, and ``Q`` is least accurate for the
+    experts the gate rarely takes;
+  - ``"baseline"``: ``A_k = G_λ − b(s, r)``, the λ-return of the step against the counterfactual
+    baseline. ``b`` does not depend on k, and r is drawn independently of k, so the gate's expected
+    gradient is unbiased whatever ``Q`` is (an action-dependent baseline of a factorised policy, Wu et al.,
+    2018); ``Q`` only removes the residual's share of the return's noise.
+
+  Either is scaled by the GAE advantages' standard deviation, so that both parts' credits stay in the
+  same units (a flat, untrained ``Q`` then moves the gate little in ``counterfactual`` mode).
 
 Each part has its own clipped ratio. The rest is SB3's PPO (value loss, entropy, KL early stop, logging);
 ``train/gate_advantage_std`` and ``train/action_value_loss`` are logged as well.
@@ -35,7 +44,10 @@ from stable_baselines3.common.utils import explained_variance
 from torch.nn import functional as F
 
 from mrmel_sb3.buffers import ActiveAgentRolloutBuffer
-from mrmel_sb3.policies import MRMELPolicy
+from mrmel_sb3.policies import GateCreditEvaluation, MRMELPolicy
+
+#: the expert choice's advantage (see the module docstring)
+CREDITS = ("counterfactual", "baseline")
 
 
 class CounterfactualGatePPO(PPO):
@@ -48,12 +60,19 @@ class CounterfactualGatePPO(PPO):
     :param policy: ``MRMELPolicy`` (class or registered name)
     :param env: an :class:`~mrmel_sb3.MRMELVecEnv` with hard gating and ``append_nominal_actions=True``
     :param args: the rest of PPO's arguments
+    :param credit: the expert choice's advantage: ``"counterfactual"`` (``Q(s, a_k) − b(s, r)``) or
+        ``"baseline"`` (``G_λ − b(s, r)``, unbiased)
     :param kwargs: the rest of PPO's keyword arguments
     """
 
     policy: MRMELPolicy
 
-    def __init__(self, policy: type[MRMELPolicy] | str, env: Any, *args: Any, **kwargs: Any) -> None:
+    def __init__(
+        self, policy: type[MRMELPolicy] | str, env: Any, *args: Any, credit: str = "counterfactual", **kwargs: Any
+    ) -> None:
+        if credit not in CREDITS:
+            raise ValueError(f"CounterfactualGatePPO: credit={credit!r} is invalid; allowed: {list(CREDITS)}")
+        self.credit = credit
         if policy not in (MRMELPolicy, "MRMELPolicy"):
             raise ValueError(
                 f"CounterfactualGatePPO: policy={policy!r} is not supported; use MRMELPolicy "
@@ -87,6 +106,19 @@ class CounterfactualGatePPO(PPO):
         self.policy.pop_entropy_stats()  # that pass is not a training minibatch
         # the buffer's stand-in sample of an empty rollout is neutral for PPO's loss, not for the gate's
         return None if buffer.active_fraction == 0 else old
+
+    def gate_advantages(self, evaluation: GateCreditEvaluation, returns: th.Tensor) -> th.Tensor:
+        """The expert choice's advantages (unscaled, no gradient): the chosen expert's action value
+        (``counterfactual``) or the step's λ-return (``baseline``), minus ``Σ_j π(j|s) Q(s, a_j)``.
+
+        :param evaluation: the minibatch as :meth:`MRMELPolicy.evaluate_gate_credit` evaluated it
+        :param returns: the λ-returns of the minibatch, shape ``(n,)``
+        """
+        with th.no_grad():
+            q = evaluation.action_values.detach()
+            rows = th.arange(len(evaluation.expert))
+            chosen = q[rows, evaluation.expert] if self.credit == "counterfactual" else returns
+            return chosen - (evaluation.probs.detach() * q).sum(dim=-1)
 
     def train(self) -> None:
         """Update the policy on the rollout: each part of the action with its own advantage and ratio."""
@@ -123,12 +155,9 @@ class CounterfactualGatePPO(PPO):
                     advantages = (advantages - advantages.mean()) / scale
                 rows = th.arange(len(ev.expert))
                 q_taken = ev.action_values[rows, ev.expert]
-                with th.no_grad():
-                    q = ev.action_values.detach()
-                    # the chosen expert against the gate's expectation over all experts, same residual
-                    gate_adv = q[rows, ev.expert] - (ev.probs.detach() * q).sum(dim=-1)
-                    if self.normalize_advantage:
-                        gate_adv = gate_adv / scale
+                gate_adv = self.gate_advantages(ev, data.returns)
+                if self.normalize_advantage:
+                    gate_adv = gate_adv / scale
                 old_g = old_gate[th.as_tensor(indices)]
                 ratio_g = th.exp(ev.gate_log_prob - old_g)
                 ratio_r = th.exp(ev.residual_log_prob - (data.old_log_prob - old_g))

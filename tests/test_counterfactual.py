@@ -15,7 +15,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from test_bad_input import one_line_error
 
 from mrmel_sb3 import ConstantExpert, CounterfactualGatePPO, MRMELPolicy, MRMELVecEnv, ZeroExpert
-from mrmel_sb3.policies import NOMINAL_KEY
+from mrmel_sb3.policies import NOMINAL_KEY, GateCreditEvaluation
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -64,6 +64,18 @@ def test_the_gate_moves_to_the_expert_with_the_highest_action_value(slope: float
     assert m.logger.name_to_value["train/gate_advantage_std"] > 0
 
 
+@pytest.mark.parametrize("credit", ["counterfactual", "baseline"])
+def test_gate_advantages_are_the_chosen_value_or_return_against_the_gates_expectation(credit: str) -> None:
+    m = model(env(), credit=credit)
+    q = th.tensor([[1.0, 2.0, 4.0], [0.0, -1.0, 3.0]])
+    probs = th.tensor([[0.5, 0.25, 0.25], [0.2, 0.2, 0.6]])
+    ev = GateCreditEvaluation(th.zeros(2, 1), th.zeros(2), th.zeros(2), th.zeros(2), th.tensor([2, 1]), probs, q)
+    returns = th.tensor([10.0, -5.0])
+    expected_baseline = th.tensor([2.0, 1.6])  # Σ_j π_j Q_j
+    chosen = th.tensor([4.0, -1.0]) if credit == "counterfactual" else returns
+    np.testing.assert_allclose(m.gate_advantages(ev, returns).numpy(), (chosen - expected_baseline).numpy(), rtol=1e-6)
+
+
 def test_the_two_parts_log_probabilities_add_up_to_the_rollouts_joint_one() -> None:
     """The split ratios rest on log π(k|s) + log N(r|s) = the stored joint log-probability, over indexed
     minibatches that cover every sample once (lr 0: the policy after learn is the one that collected)."""
@@ -101,8 +113,10 @@ def test_save_load_round_trip_and_plain_ppo_load_predict_the_same(tmp_path: Path
     m.save(tmp_path / "cf.zip")
     obs = venv.reset()
     expected, _ = m.predict(obs, deterministic=True)
+    m.credit = "baseline"
+    m.save(tmp_path / "cf.zip")
     again = CounterfactualGatePPO.load(tmp_path / "cf.zip", env=venv, device="cpu")
-    assert isinstance(again, CounterfactualGatePPO) and again.policy.gate_critic
+    assert isinstance(again, CounterfactualGatePPO) and again.policy.gate_critic and again.credit == "baseline"
     np.testing.assert_array_equal(again.predict(obs, deterministic=True)[0], expected)
     # evaluation loads with PPO: the policy (with its head) is all it needs to drive
     np.testing.assert_array_equal(PPO.load(tmp_path / "cf.zip", device="cpu").predict(obs, deterministic=True)[0], expected)  # fmt: skip
@@ -111,6 +125,9 @@ def test_save_load_round_trip_and_plain_ppo_load_predict_the_same(tmp_path: Path
 
 def test_bad_setups_are_refused_in_one_line() -> None:
     one_line_error(lambda: CounterfactualGatePPO("MlpPolicy", env()), r"policy='MlpPolicy' is not supported")  # type: ignore[arg-type]
+    one_line_error(
+        lambda: model(env(), credit="oracle"), r"credit='oracle' is invalid; allowed: \['counterfactual', 'baseline'\]"
+    )
     one_line_error(lambda: model(env(nominal=False)), r"gate_critic=True needs the nominal actions")
     one_line_error(lambda: model(env(gating="soft")), r"gate_critic=True needs hard gating")
     one_line_error(lambda: model(env(), rollout_buffer_class=DictRolloutBuffer), r"has no get_indexed\(\)")

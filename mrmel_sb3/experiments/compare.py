@@ -248,6 +248,7 @@ PAPER_ORDER = (
     "mrmel_hold",
     "mrmel_soft",
     "mrmel_cf",
+    "mrmel_cfb",
 )
 
 

@@ -26,7 +26,7 @@ from mrmel_sb3.registry import BUILTIN_EXPERTS
 EXPERT_NAMES = BUILTIN_EXPERTS
 CONTROLLERS = ("idm", "glosa", "sumo")
 ACTIVATIONS = ("tanh", "relu", "elu", "leaky_relu")
-GATE_CREDITS = ("joint", "counterfactual")
+GATE_CREDITS = ("joint", "counterfactual", "baseline")
 
 
 class ConfigError(ValueError):
@@ -146,9 +146,10 @@ class PPOSection:
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     normalize_reward: bool = True
-    #: credit of the expert choice: ``joint`` (PPO, the paper: one advantage for the whole action) or
-    #: ``counterfactual`` (:class:`~mrmel_sb3.CounterfactualGatePPO`: the chosen expert's action value
-    #: against the other experts', hard gating only)
+    #: credit of the expert choice: ``joint`` (PPO, the paper: one advantage for the whole action),
+    #: ``counterfactual`` or ``baseline`` (:class:`~mrmel_sb3.CounterfactualGatePPO`: the chosen expert's
+    #: action value, or the step's return, against the gate's expectation of the experts' action values;
+    #: hard gating only)
     gate_credit: str = "joint"
 
     def validate(self, path: str) -> None:
@@ -240,7 +241,7 @@ class ExperimentConfig:
                f"{p}hold_steps", self.hold_steps, "must be an integer >= 1 (1: choose an expert every step)")  # fmt: skip
         _check(self.hold_steps == 1 or self.gating == "hard", f"{p}hold_steps", self.hold_steps,
                "needs gating: hard (soft gating has no choice to hold)")  # fmt: skip
-        if self.ppo.gate_credit == "counterfactual":
+        if self.ppo.gate_credit != "joint":
             _check(self.gating == "hard" and self.hold_steps == 1 and not self.policy.residual_per_expert,
                    f"{p}ppo.gate_credit", self.ppo.gate_credit,
                    "needs gating: hard, hold_steps: 1 and policy.residual_per_expert: false")  # fmt: skip

@@ -156,7 +156,7 @@ def wrap_env(cfg: ExperimentConfig, raw: Any) -> Any:
     mixed = MRMELVecEnv(raw, make_experts(cfg.experts, layout), gating=cfg.gating,  # type: ignore[arg-type]
                         active_key=layout.index("active"), experts_on_active_only=True,
                         hold_steps=cfg.hold_steps,
-                        append_nominal_actions=cfg.ppo.gate_credit == "counterfactual")  # fmt: skip
+                        append_nominal_actions=cfg.ppo.gate_credit != "joint")  # fmt: skip
     # a hold appends the expert mask (the counterfactual credit, the nominal actions): the observation is then a Dict with the state under "observation"
     return ActiveVecNormalize(mixed, active_index=layout.index("active"), active_key=OBS_KEY, norm_obs=False,
                               norm_reward=cfg.ppo.normalize_reward, gamma=cfg.ppo.gamma)  # fmt: skip
@@ -167,7 +167,7 @@ def algorithm_class(cfg: ExperimentConfig) -> Any:
 
     :param cfg: experiment config
     """
-    if cfg.ppo.gate_credit == "counterfactual":
+    if cfg.ppo.gate_credit != "joint":
         from mrmel_sb3.counterfactual import CounterfactualGatePPO
 
         return CounterfactualGatePPO
@@ -222,6 +222,7 @@ def make_model(
             "active_index": active_index if active_index >= 0 and active_slots_only else None,
         },
         tensorboard_log=tensorboard_log,
+        **({"credit": o.gate_credit} if o.gate_credit != "joint" else {}),
         seed=seed,
         device="cpu",
         verbose=0,
