@@ -3,7 +3,9 @@
 An *expert spec* is one of:
 
 - a built-in name: ``"zero"``, ``"const_acc"``, ``"const_dec"`` (task-independent), ``"glosa"``, ``"idm"``
-  (eco-driving; they need the ``sumo`` extra and are imported only when used);
+  (the human driver), ``"idm_av"`` (IDM with the AV vType's parameters: what SUMO does with an AV left to
+  itself; not in the paper's pool) (eco-driving; they need the ``sumo`` extra and are imported only when
+  used);
 - an import path ``"package.module:Factory"`` (or ``"package.module.Factory"``): a class or function
   called with the spec's keyword arguments, e.g. ``"mrmel_sb3.experts_pendulum:BalanceExpert"``;
 - a mapping ``{"name": <built-in name or import path>, **kwargs}``: keyword arguments for the factory;
@@ -34,7 +36,7 @@ from mrmel_sb3.experts import ConstantExpert, Expert, ZeroExpert
 ExpertSpec = str | Mapping[str, Any] | Expert
 
 #: Built-in expert names, in the paper's order.
-BUILTIN_EXPERTS: tuple[str, ...] = ("glosa", "idm", "const_acc", "const_dec", "zero")
+BUILTIN_EXPERTS: tuple[str, ...] = ("glosa", "idm", "const_acc", "const_dec", "zero", "idm_av")
 #: Keys of a mapping spec that are not keyword arguments of the factory.
 NAME_KEY = "name"
 LABEL_KEY = "label"
@@ -111,12 +113,29 @@ def _idm(context: ExpertContext, kwargs: dict[str, Any]) -> Expert:
     return _call("'idm'", IDMExpert, {"layout": _eco_layout(context), **kwargs})
 
 
+def _idm_av(context: ExpertContext, kwargs: dict[str, Any]) -> Expert:
+    # What SUMO does with an AV left to itself: its IDM with the AV vType's parameters (not in the paper's
+    # pool, whose IDM is the human driver).
+    from mrmel_sb3.ecodriving.builder import AV_PARAMS
+    from mrmel_sb3.ecodriving.experts import IDMExpert
+
+    defaults = {
+        "max_accel": AV_PARAMS["accel"],
+        "comfort_decel": AV_PARAMS["decel"],
+        "time_headway": AV_PARAMS["tau"],
+        "min_gap": AV_PARAMS["min_gap"],
+        "name": "idm_av",
+    }
+    return _call("'idm_av'", IDMExpert, {"layout": _eco_layout(context), **defaults, **kwargs})
+
+
 _BUILTINS: dict[str, Callable[[ExpertContext, dict[str, Any]], Expert]] = {
     "glosa": _glosa,
     "idm": _idm,
     "const_acc": _const_acc,
     "const_dec": _const_dec,
     "zero": _zero,
+    "idm_av": _idm_av,
 }
 
 

@@ -77,7 +77,10 @@ def test_overrides_apply_with_yaml_values() -> None:
         (["gating=medium"], r"gating='medium' is invalid"),
         (["hold_steps=0"], r"hold_steps=0 is invalid; must be an integer >= 1"),
         (["gating=soft", "hold_steps=4"], r"hold_steps=4 is invalid; needs gating: hard"),
-        (["ppo.gate_credit=oracle"], r"ppo\.gate_credit='oracle' is invalid; allowed: \['joint', 'counterfactual', 'baseline'\]"),
+        (
+            ["ppo.gate_credit=oracle"],
+            r"ppo\.gate_credit='oracle' is invalid; allowed: \['joint', 'counterfactual', 'baseline'\]",
+        ),
         (
             ["ppo.gate_credit=counterfactual", "gating=soft"],
             r"ppo\.gate_credit='counterfactual' is invalid; needs gating: hard",

@@ -249,6 +249,8 @@ PAPER_ORDER = (
     "mrmel_soft",
     "mrmel_cf",
     "mrmel_cfb",
+    "mrmel_avidm",
+    "mrmel_duo",
 )
 
 

@@ -1,6 +1,7 @@
 """Record SUMO's own IDM follower behind a scripted leader (helper of ``test_idm_vs_sumo.py``).
 
-Run in a fresh process (libsumo holds one simulation per process): ``python idm_trace.py OUT.npz``.
+Run in a fresh process (libsumo holds one simulation per process): ``python idm_trace.py OUT.npz [av]``
+(``av``: the follower has the AV vType's IDM parameters instead of the human driver's).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 HUMAN = {"accel": 0.74, "decel": 1.67, "tau": 0.3, "minGap": 2.2, "length": 5.0}
+AV = {"accel": 2.6, "decel": 4.5, "tau": 1.0, "minGap": 2.0, "length": 5.0}
 SPEED_LIMIT = 15.0
 STEP = 0.5
 
@@ -30,7 +32,7 @@ def leader_speed(t: float) -> float:
     return 13.0 - 4.0 * np.sin((t - 70) / 6.0) ** 2
 
 
-def main(out: str) -> None:
+def main(out: str, follower: dict[str, float] = HUMAN) -> None:
     from mrmel_sb3.ecodriving.sumo_home import ensure_sumo_home, sumo_binary
 
     ensure_sumo_home()
@@ -55,7 +57,7 @@ def main(out: str) -> None:
             check=True,
             capture_output=True,
         )
-        attrs = " ".join(f'{k}="{v}"' for k, v in HUMAN.items())
+        attrs = " ".join(f'{k}="{v}"' for k, v in follower.items())
         (d / "r.rou.xml").write_text(
             f'<routes><vType id="human" carFollowModel="IDM" {attrs} speedDev="0"/>'
             '<vType id="lead" carFollowModel="IDM" accel="5" decel="9" speedDev="0"/>'
@@ -74,7 +76,7 @@ def main(out: str) -> None:
             libsumo.vehicle.setSpeed("L", leader_speed(t))
             v = libsumo.vehicle.getSpeed("F")
             vl = libsumo.vehicle.getSpeed("L")
-            gap = libsumo.vehicle.getPosition("L")[0] - HUMAN["length"] - libsumo.vehicle.getPosition("F")[0]
+            gap = libsumo.vehicle.getPosition("L")[0] - follower["length"] - libsumo.vehicle.getPosition("F")[0]
             rows.append((t, v, vl, gap))
             libsumo.simulationStep()
         libsumo.close()
@@ -82,4 +84,4 @@ def main(out: str) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1])
+    main(sys.argv[1], AV if sys.argv[2:] == ["av"] else HUMAN)

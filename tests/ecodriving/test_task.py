@@ -220,6 +220,31 @@ def test_idm_expert_matches_sumo_idm_on_a_recorded_leader(tmp_path):
     assert IDMExpert().params == params
 
 
+def test_idm_av_expert_matches_sumo_idm_with_the_av_vtype(tmp_path):
+    """``idm_av`` is what SUMO does with an AV left to itself: its IDM with the AV vType's parameters."""
+    from mrmel_sb3.ecodriving.builder import AV_PARAMS
+    from mrmel_sb3.registry import make_expert
+
+    out = tmp_path / "trace.npz"
+    subprocess.run([sys.executable, str(HERE / "idm_trace.py"), str(out), "av"], check=True, capture_output=True, timeout=600)  # fmt: skip
+    _t, v, v_lead, gap = np.load(out)["trace"].T
+    a_sumo = np.diff(v) / 0.5
+    expert = make_expert("idm_av")
+    assert expert.name == "idm_av" and expert.params == {
+        "max_accel": AV_PARAMS["accel"], "comfort_decel": AV_PARAMS["decel"], "min_gap": AV_PARAMS["min_gap"],
+        "time_headway": AV_PARAMS["tau"], "delta": 4.0,
+    }  # fmt: skip
+    ours = idm_step_acceleration(v[:-1], gap[:-1], v_lead[:-1], np.full(len(a_sumo), 15.0), 0.5, 0.25, **expert.params)
+    err = np.abs(ours - a_sumo)
+    # measured: mean 0.013, 95 % 0.058 m/s² (the AV brakes harder, where SUMO's safe speed bounds it)
+    assert err.mean() < 0.02 and np.quantile(err, 0.95) < 0.1, (err.mean(), np.quantile(err, 0.95))
+    # the human driver's parameters on the same trace are far off: the check can fail
+    human = idm_step_acceleration(
+        v[:-1], gap[:-1], v_lead[:-1], np.full(len(a_sumo), 15.0), 0.5, 0.25, **IDMExpert().params
+    )
+    assert np.abs(human - a_sumo).mean() > 0.05
+
+
 def test_traffic_depends_neither_on_the_cache_folder_nor_on_the_penetration(tmp_path):
     """The same task and seed give the same routes wherever the dataset was extracted, and the same human
     drivers at every penetration (common random numbers)."""
