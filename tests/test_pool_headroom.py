@@ -1,0 +1,47 @@
+"""benchmarks/pool_headroom.py: the per-task oracle of two fixed controllers, on committed evaluation CSVs."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "results" / "sweep-validation-32"
+
+
+def _module():
+    spec = importlib.util.spec_from_file_location("pool_headroom", ROOT / "benchmarks" / "pool_headroom.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _row(scenario: str, co2: float, method: str) -> dict:
+    return {"scenario": scenario, "penetration": "1.0", "seed": "0", "co2_per_vehicle": str(co2), "method": method}
+
+
+def test_the_oracle_takes_the_lower_co2_per_task_and_counts_its_picks() -> None:
+    ph = _module()
+    a = [_row("s1", 100.0, "a"), _row("s2", 90.0, "a"), _row("s3", math.nan, "a")]
+    b = [_row("s2", 95.0, "b"), _row("s1", 80.0, "b"), _row("s3", 70.0, "b")]
+    rows, from_b = ph.oracle_rows(a, b, "oracle")
+    assert [float(r["co2_per_vehicle"]) for r in rows] == [80.0, 90.0, 70.0]  # a NaN (no vehicle done) never wins
+    assert from_b == 2 and {r["method"] for r in rows} == {"oracle"}
+    with pytest.raises(ValueError, match="missing in the other"):
+        ph.oracle_rows(a, b[:2], "oracle")
+
+
+def test_report_on_the_committed_validation_csvs(tmp_path: Path) -> None:
+    ph = _module()
+    out = tmp_path / "report.md"
+    ph.main(["--baseline", str(RESULTS / "ref_idm.csv"), str(RESULTS / "ref_glosa.csv"), str(RESULTS / "ref_sumo.csv"),
+             "--out", str(out)])  # fmt: skip
+    table = {line.split("|")[1].strip(): line for line in out.read_text().splitlines() if line.startswith("| ")}
+    glosa = float(table["glosa"].split("|")[4])
+    oracle = float(table["oracle(glosa, sumo)"].split("|")[4])
+    assert oracle >= glosa  # at 100 % AVs the per-task choice is at least as good as GLOSA's
+    assert "of 64" in table["oracle(glosa, sumo)"]
