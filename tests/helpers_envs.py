@@ -1,4 +1,4 @@
-"""Small gymnasium envs and experts for the core-plugin tests.
+"""Small gymnasium envs and experts for the core-plugin tests, and a loader for the scripts the tests read.
 
 Kept in an importable module (not in conftest) so that ``SubprocVecEnv`` children started with
 ``spawn`` / ``forkserver`` can unpickle the env factories.
@@ -6,6 +6,8 @@ Kept in an importable module (not in conftest) so that ``SubprocVecEnv`` childre
 
 from __future__ import annotations
 
+from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import gymnasium as gym
@@ -282,3 +284,17 @@ class TargetBanditEnv(gym.Env):
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         reward = -abs(float(np.asarray(action).reshape(-1)[0]) - self.target)
         return np.array([1.0, -1.0], dtype=np.float32), reward, True, False, {}
+
+
+def load_script(path: Path) -> ModuleType:
+    """Import a script that is not in a package (``tools/``, ``benchmarks/``) as a module.
+
+    :param path: the script's file
+    """
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

@@ -2,22 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
 from pathlib import Path
 
 import pytest
+from helpers_envs import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "results" / "sweep-validation-32"
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("pool_headroom", ROOT / "benchmarks" / "pool_headroom.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(ROOT / "benchmarks" / "pool_headroom.py")
 
 
 def _row(scenario: str, co2: float, method: str) -> dict:
