@@ -99,11 +99,12 @@ class CounterfactualGatePPO(PPO):
         """
         buffer: Any = self.rollout_buffer
         old = th.zeros(buffer.buffer_size * buffer.n_envs)
-        with th.no_grad():
+        d = self.policy.residual_dim
+        with th.no_grad():  # the actor alone: no critic, no action-value head
             for indices, data in buffer.get_indexed(self.batch_size):
-                evaluation = self.policy.evaluate_gate_credit(data.observations, data.actions)
-                old[th.as_tensor(indices)] = evaluation.gate_log_prob
-        self.policy.pop_entropy_stats()  # that pass is not a training minibatch
+                gate = self.policy.get_distribution(data.observations).categorical
+                assert gate is not None
+                old[th.as_tensor(indices)] = gate.log_prob(data.actions[:, d:].argmax(dim=-1))
         # the buffer's stand-in sample of an empty rollout is neutral for PPO's loss, not for the gate's
         return None if buffer.active_fraction == 0 else old
 

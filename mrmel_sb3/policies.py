@@ -418,12 +418,7 @@ class MRMELPolicy(MRMELActorCriticBase):
         """
         if not self.gate_critic:
             raise ValueError(f"{type(self).__name__}: evaluate_gate_credit needs gate_critic=True")
-        features = self.extract_features(obs)
-        pi_features: th.Tensor
-        vf_features: th.Tensor
-        pi_features, vf_features = (features, features) if self.share_features_extractor else features  # type: ignore[assignment]
-        latent_pi = self.mlp_extractor.forward_actor(pi_features)
-        latent_vf = self.mlp_extractor.forward_critic(vf_features)
+        vf_features, latent_pi, latent_vf = self._features_and_latents(obs)
         dist = self._get_mrmel_distribution(latent_pi, obs)
         self._record_entropies(dist)
         assert dist.gaussian is not None and dist.categorical is not None
@@ -503,11 +498,21 @@ class MRMELPolicy(MRMELActorCriticBase):
         return out
 
     def _latents(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
+        _, latent_pi, latent_vf = self._features_and_latents(obs)
+        return latent_pi, latent_vf
+
+    def _features_and_latents(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """The critic's features (the action-value head reads them) and both latents."""
         features = self.extract_features(obs)
         if self.share_features_extractor:
-            return self.mlp_extractor(features)
+            latent_pi, latent_vf = self.mlp_extractor(features)
+            return features, latent_pi, latent_vf  # type: ignore[return-value]
         pi_features, vf_features = features
-        return self.mlp_extractor.forward_actor(pi_features), self.mlp_extractor.forward_critic(vf_features)
+        return (
+            vf_features,
+            self.mlp_extractor.forward_actor(pi_features),
+            self.mlp_extractor.forward_critic(vf_features),
+        )
 
     def forward(self, obs: PyTorchObs, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         rows = self._active_rows(obs)

@@ -156,7 +156,7 @@ def make_controller(task: EvalTask) -> Callable[[Any], Any] | str | None:
     model = _load_model(str(task.model_path))
     layout = ObservationLayout()
     # what the model observes: a model of the counterfactual gate credit also sees the nominal actions
-    nominal = NOMINAL_KEY in getattr(model.observation_space, "spaces", {}) and task.gating == "hard"
+    nominal = NOMINAL_KEY in getattr(model.observation_space, "spaces", {})
     mixer = make_mixer(task.experts, task.gating, layout, hold_steps=task.hold_steps, nominal_actions=nominal)
     return MRMELController(
         model,
