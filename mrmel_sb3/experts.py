@@ -34,7 +34,12 @@ class Expert(Protocol):
       warns about when it is off);
     - ``reset(n_envs)``: called when the wrapper is reset (all envs), for experts with internal state;
     - ``reset_envs(indices)``: called with the indices of the envs that finished an episode at a step
-      (SB3 VecEnvs reset those automatically), before the expert sees their first observation.
+      (SB3 VecEnvs reset those automatically), before the expert sees their first observation;
+    - ``hands_over = True``: choosing this expert hands the step to the task's own controller (for
+      example SUMO's driver model). The mixer then applies NaN to that env, which the task must accept as
+      "no command" (see :func:`hands_over` and :class:`~mrmel_sb3.MRMELVecEnv`), and no residual. ``act``
+      still returns a finite estimate of what that controller will do: the policy sees it as the expert's
+      nominal action.
     """
 
     @property
@@ -48,6 +53,18 @@ class Expert(Protocol):
         :param obs: raw observation batch of the wrapped VecEnv (an array, or a dict of arrays)
         """
         ...
+
+
+#: attribute a VecEnv sets to ``True`` when a NaN action means "the task's own controller acts this step"
+ACCEPTS_HANDOVER = "accepts_handover"
+
+
+def hands_over(expert: Any) -> bool:
+    """Whether choosing ``expert`` hands the step to the task's own controller (its ``hands_over`` flag).
+
+    :param expert: an expert
+    """
+    return bool(getattr(expert, "hands_over", False))
 
 
 def batch_size(obs: ObsBatch) -> int:

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from mrmel_sb3.experts import Expert, batch_size
+from mrmel_sb3.experts import Expert, batch_size, hands_over
 from mrmel_sb3.hold import ExpertHold
 from mrmel_sb3.policies import MASK_KEY, NOMINAL_KEY
 from mrmel_sb3.registry import ExpertSpec, make_experts
@@ -30,11 +30,13 @@ OBS_KEY = "observation"
 class MixedAction:
     """Result of :meth:`ExpertMixer.combine` for a batch.
 
-    :param applied: action sent to the task, ``clip(nominal + residual)``, shape ``(n, d)``
+    :param applied: action sent to the task, ``clip(nominal + residual)``, shape ``(n, d)``; NaN in the rows
+        whose chosen expert hands the step over to the task's own controller (see :func:`~mrmel_sb3.experts.hands_over`)
     :param expert: chosen (hard) or heaviest (soft) expert per row, shape ``(n,)``
     :param weights: one-hot (hard) or gate weights (soft), shape ``(n, K)``
     :param nominal: nominal action that was used per row (the chosen one, or the gated mix), shape ``(n, d)``
-    :param residual: residual applied after clipping to the residual bounds, shape ``(n, d)``
+    :param residual: residual applied after clipping to the residual bounds, shape ``(n, d)`` (0 where the
+        step was handed over)
     """
 
     applied: np.ndarray
@@ -90,6 +92,12 @@ class ExpertMixer:
             raise ValueError(f"MRMELVecEnv: expert names {duplicates} appear twice; names must be unique")
         if gating not in GATINGS:
             raise ValueError(f"MRMELVecEnv: gating={gating!r} is invalid; allowed: {GATINGS}")
+        handing_over = [e.name for e in built if hands_over(e)]
+        if handing_over and gating != "hard":
+            raise ValueError(
+                f"MRMELVecEnv: experts {handing_over} hand the step over to the task's own controller, which "
+                f"gating={gating!r} cannot weigh into a mixed action; use gating='hard'"
+            )
         for expert in built:
             check = getattr(expert, "check_observation_space", None)
             if check is not None:
@@ -106,6 +114,8 @@ class ExpertMixer:
 
         self.experts: list[Expert] = built
         self.expert_names: tuple[str, ...] = tuple(names)
+        #: per expert, whether choosing it hands the step to the task's own controller (a NaN action)
+        self.hands_over = np.array([hands_over(e) for e in built], dtype=bool)
         self.n_experts = len(experts)
         self.action_dim = int(inner_action_space.shape[0])
         self.inner_low = inner_action_space.low.astype(np.float32)
@@ -309,6 +319,10 @@ class ExpertMixer:
         if residual_scale != 1.0:
             residual = (residual * residual_scale).astype(np.float32)
         applied = np.clip(used + residual, self.inner_low, self.inner_high)
+        if self.hands_over.any():
+            released = self.hands_over[expert]
+            applied[released] = np.nan  # the task's own controller acts, without a residual
+            residual[released] = 0.0
         return MixedAction(applied=applied, expert=expert, weights=weights, nominal=used, residual=residual)
 
 
@@ -411,6 +425,11 @@ class MRMELController:
         if self.hold is not None:
             self.hold.update(self.last.expert, active)
         return self.last.applied
+
+    @property
+    def hands_over(self) -> bool:
+        """Whether some expert of the pool hands steps over to the task (its actions may then hold NaN)."""
+        return bool(self.mixer.hands_over.any())
 
     def _fall_back(self, policy_obs: Any, actions: np.ndarray) -> np.ndarray:
         # one more actor pass for the probabilities: evaluation only, where it costs little

@@ -4,8 +4,9 @@ An *expert spec* is one of:
 
 - a built-in name: ``"zero"``, ``"const_acc"``, ``"const_dec"`` (task-independent), ``"glosa"``, ``"idm"``
   (the human driver), ``"idm_av"`` (IDM with the AV vType's parameters: what SUMO does with an AV left to
-  itself; not in the paper's pool) (eco-driving; they need the ``sumo`` extra and are imported only when
-  used);
+  itself; not in the paper's pool), ``"sumo"`` (hands the step over to SUMO's own driver of the AV,
+  :class:`~mrmel_sb3.ecodriving.experts.SUMODriverExpert`; not in the paper's pool) (eco-driving; they
+  need the ``sumo`` extra and are imported only when used);
 - an import path ``"package.module:Factory"`` (or ``"package.module.Factory"``): a class or function
   called with the spec's keyword arguments, e.g. ``"mrmel_sb3.experts_pendulum:BalanceExpert"``;
 - a mapping ``{"name": <built-in name or import path>, **kwargs}``: keyword arguments for the factory;
@@ -36,7 +37,7 @@ from mrmel_sb3.experts import ConstantExpert, Expert, ZeroExpert
 ExpertSpec = str | Mapping[str, Any] | Expert
 
 #: Built-in expert names, in the paper's order.
-BUILTIN_EXPERTS: tuple[str, ...] = ("glosa", "idm", "const_acc", "const_dec", "zero", "idm_av")
+BUILTIN_EXPERTS: tuple[str, ...] = ("glosa", "idm", "const_acc", "const_dec", "zero", "idm_av", "sumo")
 #: Keys of a mapping spec that are not keyword arguments of the factory.
 NAME_KEY = "name"
 LABEL_KEY = "label"
@@ -129,6 +130,12 @@ def _idm_av(context: ExpertContext, kwargs: dict[str, Any]) -> Expert:
     return _call("'idm_av'", IDMExpert, {"layout": _eco_layout(context), **defaults, **kwargs})
 
 
+def _sumo(context: ExpertContext, kwargs: dict[str, Any]) -> Expert:
+    from mrmel_sb3.ecodriving.experts import SUMODriverExpert
+
+    return _call("'sumo'", SUMODriverExpert, {"layout": _eco_layout(context), **kwargs})
+
+
 _BUILTINS: dict[str, Callable[[ExpertContext, dict[str, Any]], Expert]] = {
     "glosa": _glosa,
     "idm": _idm,
@@ -136,6 +143,7 @@ _BUILTINS: dict[str, Callable[[ExpertContext, dict[str, Any]], Expert]] = {
     "const_dec": _const_dec,
     "zero": _zero,
     "idm_av": _idm_av,
+    "sumo": _sumo,
 }
 
 

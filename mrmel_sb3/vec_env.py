@@ -24,7 +24,7 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
-from mrmel_sb3.experts import Expert
+from mrmel_sb3.experts import ACCEPTS_HANDOVER, Expert
 from mrmel_sb3.hold import ExpertHold
 from mrmel_sb3.mixer import OBS_KEY, ExpertMixer
 from mrmel_sb3.registry import ExpertSpec
@@ -85,7 +85,9 @@ class MRMELVecEnv(VecEnvWrapper):
     :param experts: the pool of experts, K >= 1: expert objects (``name`` and vectorised ``act(obs)``)
         or specs built by :mod:`mrmel_sb3.registry` — ``"zero"``, ``"const_acc"``, ``"const_dec"``,
         ``"glosa"``, ``"idm"``, ``"package.module:Class"``, or ``{"name": ..., **kwargs}`` — so that
-        rl-zoo3's ``vec_env_wrapper`` can name a pool in YAML
+        rl-zoo3's ``vec_env_wrapper`` can name a pool in YAML. An expert with ``hands_over = True`` (e.g.
+        the eco-driving ``"sumo"``) gives the step back to the task when chosen: the inner VecEnv then gets
+        NaN for that env and must declare ``accepts_handover = True``
     :param residual_bounds: bounds of the residual. ``None``: ±(high − low)/2 of the inner action
         space, i.e. half its range either way; a float ``b``: ±b; or a pair ``(low, high)`` of scalars or
         d-vectors
@@ -134,6 +136,12 @@ class MRMELVecEnv(VecEnvWrapper):
             append_expert_mask=append_expert_mask or hold_steps != 1,
             check_finite=check_finite,
         )
+        if self.mixer.hands_over.any() and not getattr(venv.unwrapped, ACCEPTS_HANDOVER, False):
+            names = [n for n, h in zip(self.mixer.expert_names, self.mixer.hands_over) if h]
+            raise ValueError(
+                f"MRMELVecEnv: experts {names} hand the step over to the task's own controller (a NaN action), but "
+                f"{type(venv.unwrapped).__name__} does not accept that; it must set {ACCEPTS_HANDOVER} = True"
+            )
         super().__init__(venv, observation_space=self.mixer.observation_space, action_space=self.mixer.action_space)
         self.active_key = _check_active_key(active_key, venv.observation_space)
         self._raw_obs: Any = None

@@ -56,6 +56,8 @@ def test_every_paper_method_has_a_valid_config() -> None:
     assert raw["env"]["dataset"] == "salt-lake-city" and raw["env"]["profile"] is None
     assert found["mrmel"].env.dataset == "salt-lake-city" and found["mrmel"].env.profile is None
     assert found["sumo"].controller == "sumo" and not found["sumo"].trains
+    # MRMEL choosing between GLOSA and handing the step over to SUMO's own driver (ours)
+    assert found["mrmel_sumo"].experts == ["glosa", "sumo"] and found["mrmel_sumo"].gating == "hard"
 
 
 def test_overrides_apply_with_yaml_values() -> None:
@@ -84,6 +86,10 @@ def test_overrides_apply_with_yaml_values() -> None:
         (
             ["ppo.gate_credit=counterfactual", "gating=soft"],
             r"ppo\.gate_credit='counterfactual' is invalid; needs gating: hard",
+        ),
+        (
+            ["experts=[glosa, sumo]", "policy.expert_prior=null", "gating=soft"],
+            r"gating='soft' is invalid; must be hard with the 'sumo' expert",
         ),
         (["env.horizon=10"], r"env\.horizon=10\.0 is invalid; must exceed env\.warmup"),
         (["env.profile=salt-lake-city"], r"env\.profile='salt-lake-city' is invalid; give exactly one"),

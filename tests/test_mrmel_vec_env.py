@@ -503,3 +503,75 @@ def test_controller_min_confidence_falls_back_where_the_gate_is_unsure() -> None
         MRMELController(model, mixer, min_confidence=0.5, fallback_expert=3)
     with pytest.raises(ValueError, match=r"needs hard gating, deterministic=True"):
         MRMELController(model, mixer, min_confidence=0.5, deterministic=False)
+
+
+# Experts that hand the step over to the task's own controller ----------------------------------------
+class HandOverExpert(ConstantExpert):
+    """Estimates 0.3 but, when chosen, leaves the step to the task (``hands_over``)."""
+
+    hands_over = True
+
+
+class HandOverPointEnv(DummyVecEnv):
+    """A DummyVecEnv whose task drives itself (action 0) where it receives NaN."""
+
+    accepts_handover = True
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self.received = np.array(actions, dtype=np.float32)
+        super().step_async(np.nan_to_num(self.received, nan=0.0))
+
+
+def test_a_chosen_hand_over_expert_sends_nan_and_no_residual() -> None:
+    inner = HandOverPointEnv([lambda: PointMassEnv(dim=1)] * 3)
+    env = MRMELVecEnv(inner, [ConstantExpert(0.5, name="c05"), HandOverExpert(0.3, name="task")])
+    np.testing.assert_array_equal(env.mixer.hands_over, [False, True])
+    obs = env.reset()
+    assert np.all(np.isfinite(obs))
+    # env 0 takes the constant, envs 1 and 2 hand over, all with residual 0.2
+    env.step(np.array([[0.2, 1.0, 0.0], [0.2, 0.0, 1.0], [0.2, 0.0, 1.0]], dtype=np.float32))
+    np.testing.assert_allclose(inner.received[0], [0.7])
+    assert np.isnan(inner.received[1:]).all()
+    np.testing.assert_allclose(env.last_residual[:, 0], [0.2, 0.0, 0.0], rtol=1e-6)
+    assert env.stats.summary()["residual_abs_mean"] == pytest.approx(0.2 / 3)
+    # the nominal the policy would see for the hand-over expert is its finite estimate
+    nominal, _ = env.mixer.evaluate(obs)
+    np.testing.assert_allclose(nominal[:, 1, 0], 0.3)
+
+
+def test_hand_over_needs_an_accepting_env_and_hard_gating(point_vec_1d: DummyVecEnv) -> None:
+    with pytest.raises(ValueError, match=r"experts \['task'\] hand the step over.*DummyVecEnv does not accept"):
+        MRMELVecEnv(point_vec_1d, [ZeroExpert(1), HandOverExpert(0.3, name="task")])
+    inner = HandOverPointEnv([lambda: PointMassEnv(dim=1)] * 2)
+    with pytest.raises(ValueError, match=r"gating='soft' cannot weigh.*use gating='hard'"):
+        MRMELVecEnv(inner, [ZeroExpert(1), HandOverExpert(0.3, name="task")], gating="soft")
+    # an accepting env seen through another wrapper is found
+    MRMELVecEnv(VecMonitor(inner), [ZeroExpert(1), HandOverExpert(0.3, name="task")])
+
+
+def test_controller_hands_over_like_the_vec_env() -> None:
+    from mrmel_sb3 import ExpertMixer, MRMELController
+
+    def experts() -> list[Any]:
+        return [ConstantExpert([0.5, -0.5], name="c05"), HandOverExpert([0.3, 0.3], name="task")]
+
+    inner = HandOverPointEnv([lambda: PointMassEnv(dim=2)] * 8)
+    mixed = MRMELVecEnv(inner, experts())
+    model = PPO(MRMELPolicy, mixed, n_steps=8, batch_size=16, n_epochs=1, seed=0, device="cpu",
+                policy_kwargs={"net_arch": [16]})  # fmt: skip
+    obs = mixed.reset()
+    with th.no_grad():  # a gate that varies with the observation, centred so that both experts are chosen
+        model.policy.action_net.weight.normal_(0.0, 2.0, generator=th.Generator().manual_seed(1))
+        probs = model.policy.expert_probabilities(model.policy.obs_to_tensor(obs)[0])
+        model.policy.action_net.bias[-1] -= th.log(probs[:, 1] / probs[:, 0]).median()
+    mixer = ExpertMixer(experts(), inner.action_space, inner.observation_space)
+    controller = MRMELController(model, mixer)
+    assert controller.hands_over
+    handed = 0
+    for _ in range(20):
+        raw = mixed.raw_observation.copy()
+        actions, _ = model.predict(obs, deterministic=True)
+        obs, _, _, _ = mixed.step(actions)
+        np.testing.assert_array_equal(controller(raw), inner.received)  # NaN where handed over, equal elsewhere
+        handed += int(np.isnan(inner.received).all(axis=1).sum())
+    assert 0 < handed < 160

@@ -68,7 +68,7 @@ def test_eco_driving_experts_by_name_take_the_layout() -> None:
     glosa, idm = make_experts(["glosa", {"name": "idm", "time_headway": 1.5}], layout=layout)
     assert isinstance(glosa, GLOSAExpert) and glosa.layout is layout
     assert isinstance(idm, IDMExpert) and idm.params["time_headway"] == 1.5 and idm.name == "idm"
-    assert set(BUILTIN_EXPERTS) == {"glosa", "idm", "const_acc", "const_dec", "zero", "idm_av"}
+    assert set(BUILTIN_EXPERTS) == {"glosa", "idm", "const_acc", "const_dec", "zero", "idm_av", "sumo"}
 
 
 @pytest.mark.parametrize(
@@ -76,7 +76,7 @@ def test_eco_driving_experts_by_name_take_the_layout() -> None:
     [
         (
             "pid",
-            r"expert 'pid' is unknown; allowed: \['glosa', 'idm', 'const_acc', 'const_dec', 'zero', 'idm_av'\] or an import path",
+            r"expert 'pid' is unknown; allowed: \['glosa', 'idm', 'const_acc', 'const_dec', 'zero', 'idm_av', 'sumo'\] or an import path",
         ),
         ({"value": 0.2}, r"a mapping needs a string 'name' key"),
         ({"name": "const_acc", "valu": 0.2}, r"expert 'const_acc': keyword arguments \['valu'\] are invalid"),
@@ -116,8 +116,10 @@ def test_configs_and_factory_use_the_registry() -> None:
     from mrmel_sb3.experiments.factory import make_experts as factory_make_experts
 
     assert EXPERT_NAMES == BUILTIN_EXPERTS
-    pool = factory_make_experts(["glosa", "idm", "const_acc", "const_dec", "zero", "idm_av"])
+    pool = factory_make_experts(["glosa", "idm", "const_acc", "const_dec", "zero", "idm_av", "sumo"])
     assert [e.name for e in pool] == list(BUILTIN_EXPERTS)
+    # only SUMO's own driver hands the step over (the env must then accept NaN)
+    assert [e.name for e in pool if getattr(e, "hands_over", False)] == ["sumo"]
     with pytest.raises(ValueError, match="expert 'pid' is unknown"):
         factory_make_experts(["pid"])
 

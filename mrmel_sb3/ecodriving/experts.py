@@ -320,6 +320,39 @@ class GLOSAExpert(_LayoutExpert):
         return f"GLOSAExpert(min_speed={self.min_speed:g}, tau={self.tau:g}, name={self.name!r})"
 
 
+class SUMODriverExpert(IDMExpert):
+    """SUMO's own driver of the AV vType: choosing it hands the step over to SUMO (``hands_over = True``).
+
+    When MRMEL chooses this expert for an AV, the AV gets no command for that step and SUMO drives it, as it
+    drives an AV left to itself (the table's "AVs left to SUMO" row), with its junction, signal and leader
+    logic; the residual is not applied. ``act`` returns IDM with the AV vType's parameters (what
+    ``"idm_av"`` returns): SUMO's car-following model, the estimate the policy sees as this expert's
+    nominal action. The env must accept the handover (``EcoDrivingVecEnv(handover=True)``; the experiment
+    configs set it when the pool holds such an expert). Not in the paper's pool.
+
+    :param layout: observation layout (default layout when ``None``)
+    :param name: name used in logs
+    :param kwargs: IDM parameters of the estimate (default: the AV vType's, see :class:`IDMExpert`)
+    """
+
+    hands_over = True
+
+    def __init__(self, layout: ObservationLayout | None = None, name: str = "sumo", **kwargs: Any) -> None:
+        from mrmel_sb3.ecodriving.builder import AV_PARAMS
+
+        params = {
+            "max_accel": AV_PARAMS["accel"],
+            "comfort_decel": AV_PARAMS["decel"],
+            "time_headway": AV_PARAMS["tau"],
+            "min_gap": AV_PARAMS["min_gap"],
+            **kwargs,
+        }
+        super().__init__(layout, name=name, **params)
+
+    def __repr__(self) -> str:
+        return f"SUMODriverExpert(name={self.name!r})"
+
+
 def paper_expert_pool(layout: ObservationLayout | None = None) -> list[Any]:
     """The paper's five nominal policies, in its order: GLOSA, IDM, +0.1, −0.1, zero.
 

@@ -280,7 +280,8 @@ def _make_controller(controller: Controller, layout: Any) -> Callable[[np.ndarra
         )
     act = getattr(controller, "act", None)
     if callable(act):
-        return act
+        # an expert that hands over (``"sumo"``) drives by leaving the AVs to SUMO, not by its estimate
+        return None if getattr(controller, "hands_over", False) else act
     if callable(controller):
         return controller
     raise ValueError(f"run_controller: controller={controller!r} is invalid; use 'idm', 'glosa', a callable or None")
@@ -375,6 +376,8 @@ def _run_controller(
         lane_change_guard=lane_change_guard,
         penetration=penetration,
         auto_restart=False,
+        # a controller whose pool hands steps over to SUMO returns NaN for those AVs
+        handover=bool(getattr(controller, "hands_over", False)),
     )
     act = _make_controller(controller, sim.layout)
     # a stateful controller (an MRMEL model holding its experts) learns which slots' vehicles left

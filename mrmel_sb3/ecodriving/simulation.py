@@ -144,6 +144,9 @@ class SlotSimulation:
         they are counted (with ``"none"`` SUMO skips the detection and every count reads 0, measured);
         ``"teleport"`` (SUMO's default: libsumo then returns sentinel values for the teleported vehicles,
         which are caught and counted) or ``"remove"``
+    :param handover: accept NaN actions: a NaN leaves that slot's AV to SUMO's own driver for the step
+        (what an expert with ``hands_over = True`` asks for, see :func:`mrmel_sb3.experts.hands_over`);
+        ``False``: NaN is refused like any non-finite action
     """
 
     #: read libsumo state with per-vehicle getters (``False``: subscriptions, as through TraCI; same values)
@@ -171,6 +174,7 @@ class SlotSimulation:
         auto_restart: bool = True,
         sumo_leader: bool = False,
         collision_action: str = "warn",
+        handover: bool = False,
     ) -> None:
         if not isinstance(n_slots, int | np.integer) or n_slots < 1:
             raise ValueError(f"SlotSimulation: n_slots={n_slots!r} is invalid; must be an integer >= 1")
@@ -207,6 +211,7 @@ class SlotSimulation:
         self.auto_restart = bool(auto_restart)
         self.sumo_leader = bool(sumo_leader)
         self.collision_action = collision_action
+        self.handover = bool(handover)
         self.finished = False
         self._idm = IDMExpert(self.layout)
         self._rng = np.random.default_rng([self.seed, self.sim_index])  # fleet-reward draws
@@ -735,17 +740,18 @@ class SlotSimulation:
         occ = self._occ
         if len(occ) == 0:
             return
-        a = _clip(actions[occ, 0].astype(np.float64), ACTION_LOW, ACTION_HIGH)
+        raw = actions[occ, 0].astype(np.float64)
+        a = _clip(raw, ACTION_LOW, ACTION_HIGH)
         v = self._slot_speed[occ]
         lanes = self._slot_lane[occ]
         limit = np.where(lanes >= 0, self.tables.lane_speed[np.maximum(lanes, 0)], np.inf)
         target = _clip(v + a * self.step_length, 0.0, limit)
-        apply = np.ones(len(occ), dtype=bool)
+        apply = ~np.isnan(raw)  # NaN: handed over, SUMO's own driver acts (check_actions refuses it otherwise)
         if self.lane_change_guard:
             sumo_v = self._sumo_speed[occ]
             pred = self._pred_idm[occ]
             known = ~np.isnan(pred) & ~np.isnan(sumo_v)
-            skip = known & (np.abs(sumo_v - pred) >= GUARD_THRESHOLD) & (np.abs(sumo_v - v) >= GUARD_THRESHOLD)
+            skip = apply & known & (np.abs(sumo_v - pred) >= GUARD_THRESHOLD) & (np.abs(sumo_v - v) >= GUARD_THRESHOLD)
             apply &= ~skip
             self.metrics_recorder.guard_skips += int(skip.sum())
             # what an IDM driver would reach by the next step
@@ -758,7 +764,7 @@ class SlotSimulation:
             pass
 
     def check_actions(self, actions: np.ndarray, offset: int = 0, who: str = "SlotSimulation") -> np.ndarray:
-        """Validate a ``(n_slots, 1)`` action batch; raise on NaN/inf naming the first bad slot.
+        """Validate a ``(n_slots, 1)`` action batch; raise on inf (and on NaN without ``handover``) naming the first bad slot.
 
         :param actions: actions
         :param offset: index of slot 0 in the caller's numbering
@@ -770,11 +776,12 @@ class SlotSimulation:
             arr = arr[:, None]
         if arr.shape != (self.n_slots, 1):
             raise ValueError(f"{who}: actions of shape {np.shape(actions)} are invalid; expected ({self.n_slots}, 1)")
-        bad = np.flatnonzero(~np.isfinite(arr[:, 0]))
+        bad = np.flatnonzero(np.isinf(arr[:, 0]) if self.handover else ~np.isfinite(arr[:, 0]))
         if len(bad):
             k = int(bad[0])
+            allowed = "finite, or NaN to hand the step over to SUMO" if self.handover else "finite"
             raise ValueError(
-                f"{who}: action for env {offset + k} (sim {self.sim_index}, slot {k}) is {arr[k, 0]}; actions must be finite"
+                f"{who}: action for env {offset + k} (sim {self.sim_index}, slot {k}) is {arr[k, 0]}; actions must be {allowed}"
             )
         return arr
 

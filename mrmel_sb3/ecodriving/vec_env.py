@@ -344,6 +344,9 @@ class EcoDrivingVecEnv(VecEnv):
         same observations, rewards and metrics for the same seeds, and handle a dead worker alike
     :param ray_address: Ray address for ``backend="ray"`` (``None``: a local instance bound to 127.0.0.1,
         shut down by :meth:`close`; ``"auto"``: the cluster this machine belongs to; ``"ray://host:10001"``)
+    :param handover: accept NaN actions as "SUMO's own driver acts for this AV this step" (sets
+        :attr:`accepts_handover`, so that :class:`~mrmel_sb3.MRMELVecEnv` may use experts that hand over,
+        such as ``"sumo"``); ``False``: NaN is refused
     """
 
     def __init__(
@@ -369,6 +372,7 @@ class EcoDrivingVecEnv(VecEnv):
         collision_action: str = "warn",
         backend: str = "local",
         ray_address: str | None = None,
+        handover: bool = False,
     ) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"EcoDrivingVecEnv: backend={backend!r} is invalid; allowed: {list(BACKENDS)}")
@@ -412,6 +416,8 @@ class EcoDrivingVecEnv(VecEnv):
         self.start_method = start_method
         self.backend = backend
         self.base_seed = int(seed)
+        #: whether a NaN action hands that AV to SUMO for the step (see :func:`mrmel_sb3.experts.hands_over`)
+        self.accepts_handover = bool(handover)
         self.max_scenario_failures = int(max_scenario_failures)
         self.step_timeout = None if step_timeout is None else float(step_timeout)
         self.episode_metrics: list[EpisodeMetrics] = []
@@ -438,6 +444,7 @@ class EcoDrivingVecEnv(VecEnv):
             "lane_change_guard": lane_change_guard,
             "penetration": penetration,
             "collision_action": collision_action,
+            "handover": self.accepts_handover,
         }
         # validate arguments here, where the error is readable (the workers would raise it later)
         SlotSimulation(**{**common, "sim_index": 0})
@@ -738,12 +745,13 @@ class EcoDrivingVecEnv(VecEnv):
             raise ValueError(
                 f"EcoDrivingVecEnv: actions of shape {np.shape(actions)} are invalid; expected ({self.num_envs}, 1)"
             )
-        bad = np.flatnonzero(~np.isfinite(arr[:, 0]))
+        bad = np.flatnonzero(np.isinf(arr[:, 0]) if self.accepts_handover else ~np.isfinite(arr[:, 0]))
         if len(bad):
             i = int(bad[0])
+            allowed = "finite, or NaN to hand the step over to SUMO" if self.accepts_handover else "finite"
             raise ValueError(
                 f"EcoDrivingVecEnv: action for env {i} (sim {i // self.slots_per_sim}, slot {i % self.slots_per_sim}) "
-                f"is {arr[i, 0]}; actions must be finite"
+                f"is {arr[i, 0]}; actions must be {allowed}"
             )
         return arr
 

@@ -253,6 +253,8 @@ class ExperimentConfig:
             for i, name in enumerate(self.experts):
                 _check(name in EXPERT_NAMES, f"{p}experts[{i}]", name, f"allowed: {list(EXPERT_NAMES)}")
             _check(len(set(self.experts)) == len(self.experts), f"{p}experts", self.experts, "names must be unique")
+            _check(self.gating == "hard" or "sumo" not in self.experts, f"{p}gating", self.gating,
+                   "must be hard with the 'sumo' expert (it hands the step over to SUMO: nothing to weigh)")  # fmt: skip
             prior = self.policy.expert_prior
             if prior is not None:
                 _check(len(prior) == len(self.experts), f"{p}policy.expert_prior", prior,

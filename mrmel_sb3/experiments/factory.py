@@ -29,7 +29,7 @@ ACTIVATIONS: dict[str, type[th.nn.Module]] = {
 def make_experts(names: list[str] | tuple[str, ...], layout: Any = None) -> list[Any]:
     """Experts by config name, in the given order (built by :mod:`mrmel_sb3.registry`).
 
-    :param names: among ``glosa``, ``idm``, ``const_acc``, ``const_dec``, ``zero``
+    :param names: among :data:`~mrmel_sb3.registry.BUILTIN_EXPERTS`
     :param layout: the eco-driving observation layout (default layout when ``None``)
     """
     for name in names:
@@ -116,6 +116,7 @@ def make_env(cfg: ExperimentConfig, scenarios: Any, seed: int, n_sims: int | Non
     """
     from mrmel_sb3.ecodriving.reward import RewardConfig
     from mrmel_sb3.ecodriving.vec_env import EcoDrivingVecEnv
+    from mrmel_sb3.experts import hands_over
 
     r = cfg.env.reward
     return EcoDrivingVecEnv(
@@ -128,6 +129,8 @@ def make_env(cfg: ExperimentConfig, scenarios: Any, seed: int, n_sims: int | Non
         emission_model=cfg.env.emission_model,
         backend=cfg.env.backend,
         ray_address=cfg.env.ray_address,
+        # a pool with the "sumo" expert hands steps over to SUMO: the env must take NaN as "SUMO drives"
+        handover=any(hands_over(e) for e in make_experts(cfg.experts)),
         reward_config=RewardConfig(
             w_emission=r.w_emission,
             w_stop=r.w_stop,
