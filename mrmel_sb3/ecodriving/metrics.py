@@ -307,7 +307,8 @@ def run_controller(
     :param built_or_context: a ``ScenarioContext`` (built with ``seed``) or a ``BuiltScenario``
     :param controller: ``"idm"``, ``"glosa"``, an expert (``.act``), a function ``obs -> actions`` of shape
         ``(n_slots, 1)`` (e.g. a trained policy's ``predict`` wrapper), or ``None`` to leave the AVs to
-        SUMO's own driver
+        SUMO's own driver. A controller with ``hands_over = True`` may return NaN for an AV to leave it to
+        SUMO for that step (an MRMEL model whose pool holds ``"sumo"``); an expert with it drives as ``None``
     :param seed: episode seed (demand and SUMO)
     :param horizon: episode length including the warm-up (s)
     :param penetration: override the context's AV penetration (``0.0`` gives the all-human baseline;
