@@ -36,7 +36,8 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="evaluate a trained model or a built-in controller on a scenario set")
     p.add_argument(
         "what",
-        help="a run folder / model .zip, or a built-in controller: idm (baseline), glosa, sumo (AVs left to SUMO)",
+        help="a run folder / model .zip, a built-in controller: idm (baseline), glosa, sumo (AVs left to SUMO), "
+        "or expert:<name>, one built-in expert of the pools driving every AV (e.g. expert:idm_av)",
     )
     p.add_argument("--config", default=None, help="config of the trained model (default: the run folder's config.yaml)")
     p.add_argument("--profile", default=None, help="built-in scenario profile (default: the config's)")

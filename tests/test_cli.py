@@ -238,6 +238,29 @@ def test_evaluations_share_the_held_out_scenarios(evaluations: dict[str, Path]) 
     assert scenarios[0] == scenarios[1] == scenarios[2] == scenarios[3]
 
 
+def test_evaluate_one_expert_of_the_pools(
+    run: Path, evaluations: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``evaluate expert:<name>`` drives every AV with one built-in expert, as the pools build it: GLOSA and
+    SUMO's own driver give the rows of the fixed controllers; a bad name and a residual scale are refused."""
+    outcome = ("scenario", "penetration", "seed", "co2_per_vehicle", "throughput", "stops_per_vehicle")
+    for name in ("glosa", "sumo"):
+        path = tmp_path / f"{name}.csv"
+        assert cli("evaluate", f"expert:{name}", "--config", run / "config.yaml", *EVAL, "--workers", "2",
+                   "--out", path) == 0  # fmt: skip
+        rows = read_csv(path)[1]
+        assert {r["method"] for r in rows} == {f"{name}_expert"}
+        assert [tuple(r[k] for k in outcome) for r in rows] == [
+            tuple(r[k] for k in outcome) for r in read_csv(evaluations[name])[1]
+        ]
+    assert "expert 'pid' is unknown; allowed: expert:<one of ['glosa'" in one_line_error(
+        capsys, "evaluate", "expert:pid", "--out", tmp_path / "x.csv"
+    )
+    assert "--residual-scale=0.0 is invalid for 'expert:idm_av'" in one_line_error(
+        capsys, "evaluate", "expert:idm_av", "--residual-scale", "0", "--out", tmp_path / "x.csv"
+    )
+
+
 # compare and plot ----------------------------------------------------------------------------------
 def test_compare_writes_the_table(evaluations: dict[str, Path], tmp_path: Path) -> None:
     out = tmp_path / "table"

@@ -28,7 +28,7 @@ from tqdm.auto import tqdm
 from mrmel_sb3.ecodriving.emissions import EMISSION_MODEL_NAMES
 from mrmel_sb3.ecodriving.ray_backend import BACKENDS, init_ray
 
-CONTROLLERS = ("baseline", "sumo", "idm", "glosa", "model")
+CONTROLLERS = ("baseline", "sumo", "idm", "glosa", "expert", "model")
 #: Slots per simulation in evaluation when a config does not say (training and evaluation use the same).
 DEFAULT_EVAL_SLOTS = 256
 #: Row columns that must be equal for rows to be compared (see :func:`settings_hash`).
@@ -72,7 +72,8 @@ class EvalTask:
     :param seed: simulation and demand seed
     :param horizon: episode length (s), warm-up included
     :param warmup: warm-up (s)
-    :param controller: ``baseline``, ``sumo`` (AVs left to SUMO), ``idm``, ``glosa`` or ``model``
+    :param controller: ``baseline``, ``sumo`` (AVs left to SUMO), ``idm``, ``glosa``, ``expert`` (the one
+        built-in expert of ``experts`` drives every AV, as the pools build it) or ``model``
     :param model_path: saved model (``.zip``) for ``controller="model"``
     :param experts: expert names the model was trained with, in order
     :param gating: gating the model was trained with
@@ -113,6 +114,10 @@ class EvalTask:
             raise ValueError(f"EvalTask: controller={self.controller!r} is invalid; allowed: {list(CONTROLLERS)}")
         if self.controller == "model" and not self.model_path:
             raise ValueError("EvalTask: controller='model' needs model_path")
+        if self.controller == "expert" and len(self.experts) != 1:
+            raise ValueError(
+                f"EvalTask: controller='expert' needs one expert name in experts, got {list(self.experts)}"
+            )
         if self.emission_model not in EMISSION_MODEL_NAMES:
             raise ValueError(
                 f"EvalTask: emission_model={self.emission_model!r} is invalid; allowed: {list(EMISSION_MODEL_NAMES)}"
@@ -149,6 +154,11 @@ def make_controller(task: EvalTask) -> Callable[[Any], Any] | str | None:
     if task.controller in ("idm", "glosa"):
         return task.controller
     from mrmel_sb3.ecodriving.observation import ObservationLayout
+
+    if task.controller == "expert":
+        from mrmel_sb3.experiments.factory import make_experts
+
+        return make_experts(task.experts, ObservationLayout())[0]  # an expert that hands over drives as "sumo"
     from mrmel_sb3.experiments.factory import make_mixer
     from mrmel_sb3.mixer import MRMELController
     from mrmel_sb3.policies import NOMINAL_KEY

@@ -19,7 +19,7 @@ from mrmel_sb3.ecodriving.callbacks import SimMetricsCallback
 from mrmel_sb3.experiments import factory
 from mrmel_sb3.experiments.checkpoints import CheckpointEveryCallback, latest_checkpoint, load_env_state
 from mrmel_sb3.experiments.compare import PAPER_ORDER, Benefit, aggregate_benefit, mean_by_key
-from mrmel_sb3.experiments.config import ExperimentConfig, from_dict, load_config
+from mrmel_sb3.experiments.config import EXPERT_NAMES, ExperimentConfig, from_dict, load_config
 from mrmel_sb3.experiments.evaluation import make_tasks, run_tasks, write_rows
 
 CONFIG_FILE = "config.yaml"
@@ -355,28 +355,46 @@ def check_model_file(model: Path, cfg: ExperimentConfig, cfg_path: Path | None =
         )
 
 
+#: ``mrmel-sb3 evaluate expert:<name>``: one built-in expert drives every AV
+EXPERT_PREFIX = "expert:"
+
+
 def evaluate_cli(args: argparse.Namespace) -> Path:
     """``mrmel-sb3 evaluate``: scenario × penetration × seed episodes into a per-scenario CSV.
 
     :param args: parsed CLI arguments
     """
     residual_scale = getattr(args, "residual_scale", 1.0)
-    if args.what in ("idm", "glosa", "sumo") and residual_scale != 1.0:
+    experts: tuple[str, ...]
+    fixed = args.what in ("idm", "glosa", "sumo") or str(args.what).startswith(EXPERT_PREFIX)
+    if fixed and residual_scale != 1.0:
         raise ValueError(
             f"--residual-scale={residual_scale} is invalid for {args.what!r}: it has no residual; use it with a trained model"
         )
     min_confidence = getattr(args, "min_confidence", 0.0)
     if not 0.0 <= min_confidence <= 1.0:
         raise ValueError(f"--min-confidence={min_confidence} is invalid; must be in [0, 1]")
-    if args.what in ("idm", "glosa", "sumo") and min_confidence > 0:
+    if fixed and min_confidence > 0:
         raise ValueError(
             f"--min-confidence={min_confidence} is invalid for {args.what!r}: it has no gate; use it with a trained model"
         )
-    if args.what in ("idm", "glosa", "sumo"):
+    if str(args.what).startswith(EXPERT_PREFIX):
+        name = str(args.what)[len(EXPERT_PREFIX) :]
+        if name not in EXPERT_NAMES:
+            raise ValueError(
+                f"evaluate {args.what!r}: expert {name!r} is unknown; allowed: expert:<one of {list(EXPERT_NAMES)}>"
+            )
+        # without --config, the recipe's: the tasks, slots and horizon of the packaged learned configs
+        cfg = load_config(args.config if args.config else default_configs_dir() / "mrmel.yaml")
+        experts = (name,)
+        model_path, gating, hold_steps, model_seed = None, "hard", 1, 0
+        controller = "expert"
+        method = args.method or f"{name}_expert"
+    elif args.what in ("idm", "glosa", "sumo"):
         # without --config, the controller's packaged config: the same tasks, slots and horizon as the
         # packaged configs of the learned methods, so their rows compare
         cfg = load_config(args.config if args.config else default_configs_dir() / f"{args.what}.yaml")
-        experts: tuple[str, ...] = ()
+        experts = ()
         model_path, gating, hold_steps, model_seed = None, "hard", 1, 0
         # The table's IDM row is the baseline: everyone a human SUMO-IDM driver (penetration 0); "sumo" is the
         # reference of AVs with the AV vehicle type left to SUMO.
