@@ -117,16 +117,9 @@ def _idm(context: ExpertContext, kwargs: dict[str, Any]) -> Expert:
 def _idm_av(context: ExpertContext, kwargs: dict[str, Any]) -> Expert:
     # What SUMO does with an AV left to itself: its IDM with the AV vType's parameters (not in the paper's
     # pool, whose IDM is the human driver).
-    from mrmel_sb3.ecodriving.builder import AV_PARAMS
-    from mrmel_sb3.ecodriving.experts import IDMExpert
+    from mrmel_sb3.ecodriving.experts import IDMExpert, av_idm_params
 
-    defaults = {
-        "max_accel": AV_PARAMS["accel"],
-        "comfort_decel": AV_PARAMS["decel"],
-        "time_headway": AV_PARAMS["tau"],
-        "min_gap": AV_PARAMS["min_gap"],
-        "name": "idm_av",
-    }
+    defaults = {**av_idm_params(), "name": "idm_av"}
     return _call("'idm_av'", IDMExpert, {"layout": _eco_layout(context), **defaults, **kwargs})
 
 

@@ -320,6 +320,19 @@ class GLOSAExpert(_LayoutExpert):
         return f"GLOSAExpert(min_speed={self.min_speed:g}, tau={self.tau:g}, name={self.name!r})"
 
 
+def av_idm_params() -> dict[str, float]:
+    """:class:`IDMExpert` keyword arguments of the AV vType (IntersectionZoo's AV: a 2.6 m/s², b 4.5 m/s²,
+    T 1.0 s, s0 2.0 m), the IDM that SUMO's driver of an AV computes."""
+    from mrmel_sb3.ecodriving.builder import AV_PARAMS
+
+    return {
+        "max_accel": AV_PARAMS["accel"],
+        "comfort_decel": AV_PARAMS["decel"],
+        "time_headway": AV_PARAMS["tau"],
+        "min_gap": AV_PARAMS["min_gap"],
+    }
+
+
 class SUMODriverExpert(IDMExpert):
     """SUMO's own driver of the AV vType: choosing it hands the step over to SUMO (``hands_over = True``).
 
@@ -338,16 +351,7 @@ class SUMODriverExpert(IDMExpert):
     hands_over = True
 
     def __init__(self, layout: ObservationLayout | None = None, name: str = "sumo", **kwargs: Any) -> None:
-        from mrmel_sb3.ecodriving.builder import AV_PARAMS
-
-        params = {
-            "max_accel": AV_PARAMS["accel"],
-            "comfort_decel": AV_PARAMS["decel"],
-            "time_headway": AV_PARAMS["tau"],
-            "min_gap": AV_PARAMS["min_gap"],
-            **kwargs,
-        }
-        super().__init__(layout, name=name, **params)
+        super().__init__(layout, name=name, **{**av_idm_params(), **kwargs})
 
     def __repr__(self) -> str:
         return f"SUMODriverExpert(name={self.name!r})"
