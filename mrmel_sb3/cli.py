@@ -80,7 +80,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="one colour per method (training seeds alike) or per run (a sweep) (default: %(default)s)")  # fmt: skip
     q.add_argument("--out", default="results/learning_curves.png", help="PNG to write (default: %(default)s)")
     q = kinds.add_parser("time-space", help="time-space diagram of one scenario (Figure 3)")
-    q.add_argument("what", help="a run folder / model .zip, or idm / glosa / sumo")
+    q.add_argument("what", help="a run folder / model .zip, idm / glosa / sumo, or expert:<name>")
     q.add_argument("--config", default=None, help="config of the model (default: the run folder's config.yaml)")
     q.add_argument("--profile", default=None, help="built-in scenario profile (default: the config's)")
     q.add_argument("--dataset", default=None, help="IntersectionZoo city or folder (default: the config's)")

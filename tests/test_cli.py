@@ -373,7 +373,7 @@ def test_evaluation_rows_carry_expert_shares_and_the_usage_table(
     assert "no row has expert_shares" in one_line_error(capsys, "plot", "expert-shares", evaluations["glosa"])
 
 
-@pytest.mark.parametrize("what", ["run", "idm"])
+@pytest.mark.parametrize("what", ["run", "idm", "expert:idm_av"])
 def test_plot_time_space(run: Path, tmp_path: Path, what: str, figures: list) -> None:
     out = tmp_path / "time_space.png"
     target = run if what == "run" else what
@@ -390,7 +390,9 @@ def test_plot_time_space(run: Path, tmp_path: Path, what: str, figures: list) ->
     if what == "idm":
         assert not dashed and solid_black  # the baseline: everyone human
     else:
-        assert dashed  # the trained policy drives AVs (the run's penetration is 1.0)
+        assert dashed  # the trained policy (or the expert) drives AVs (the run's penetration is 1.0)
+    if what.startswith("expert:"):
+        assert "expert idm_av" in fig.axes[0].get_title()
 
 
 # the console entry ---------------------------------------------------------------------------------

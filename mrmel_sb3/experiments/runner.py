@@ -443,9 +443,18 @@ def time_space_cli(args: argparse.Namespace) -> Path:
     from mrmel_sb3.experiments.plots import plot_time_space
     from mrmel_sb3.experiments.timespace import record_time_space
 
-    if args.what in ("idm", "glosa", "sumo"):
+    task_kwargs: dict[str, Any]
+    if str(args.what).startswith(EXPERT_PREFIX):
+        name = str(args.what)[len(EXPERT_PREFIX) :]
+        if name not in EXPERT_NAMES:
+            raise ValueError(
+                f"plot time-space {args.what!r}: expert {name!r} is unknown; allowed: expert:<one of {list(EXPERT_NAMES)}>"
+            )
+        cfg = load_config(args.config if args.config else default_configs_dir() / "mrmel.yaml")
+        task_kwargs, label = {"controller": "expert", "experts": (name,)}, f"expert {name}"
+    elif args.what in ("idm", "glosa", "sumo"):
         cfg = load_config(args.config if args.config else default_configs_dir() / f"{args.what}.yaml")
-        task_kwargs: dict[str, Any] = {"controller": "baseline" if args.what == "idm" else args.what}
+        task_kwargs = {"controller": "baseline" if args.what == "idm" else args.what}
         label = {"idm": "all human (IDM)", "glosa": "GLOSA", "sumo": "AVs left to SUMO"}[args.what]
     else:
         model, cfg = _model_and_config(args.what, args.config)
