@@ -359,6 +359,21 @@ def check_model_file(model: Path, cfg: ExperimentConfig, cfg_path: Path | None =
 EXPERT_PREFIX = "expert:"
 
 
+def _fixed_expert(command: str, what: str, config: str | None) -> tuple[str, ExperimentConfig]:
+    """The expert of ``expert:<name>`` and the config whose tasks it drives.
+
+    :param command: the CLI command, for the message
+    :param what: ``expert:<name>``
+    :param config: ``--config`` (``None``: the recipe's, the tasks, slots and horizon of the learned configs)
+    """
+    name = what[len(EXPERT_PREFIX) :]
+    if name not in EXPERT_NAMES:
+        raise ValueError(
+            f"{command} {what!r}: expert {name!r} is unknown; allowed: expert:<one of {list(EXPERT_NAMES)}>"
+        )
+    return name, load_config(config if config else default_configs_dir() / "mrmel.yaml")
+
+
 def evaluate_cli(args: argparse.Namespace) -> Path:
     """``mrmel-sb3 evaluate``: scenario × penetration × seed episodes into a per-scenario CSV.
 
@@ -379,13 +394,7 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
             f"--min-confidence={min_confidence} is invalid for {args.what!r}: it has no gate; use it with a trained model"
         )
     if str(args.what).startswith(EXPERT_PREFIX):
-        name = str(args.what)[len(EXPERT_PREFIX) :]
-        if name not in EXPERT_NAMES:
-            raise ValueError(
-                f"evaluate {args.what!r}: expert {name!r} is unknown; allowed: expert:<one of {list(EXPERT_NAMES)}>"
-            )
-        # without --config, the recipe's: the tasks, slots and horizon of the packaged learned configs
-        cfg = load_config(args.config if args.config else default_configs_dir() / "mrmel.yaml")
+        name, cfg = _fixed_expert("evaluate", args.what, args.config)
         experts = (name,)
         model_path, gating, hold_steps, model_seed = None, "hard", 1, 0
         controller = "expert"
@@ -445,12 +454,7 @@ def time_space_cli(args: argparse.Namespace) -> Path:
 
     task_kwargs: dict[str, Any]
     if str(args.what).startswith(EXPERT_PREFIX):
-        name = str(args.what)[len(EXPERT_PREFIX) :]
-        if name not in EXPERT_NAMES:
-            raise ValueError(
-                f"plot time-space {args.what!r}: expert {name!r} is unknown; allowed: expert:<one of {list(EXPERT_NAMES)}>"
-            )
-        cfg = load_config(args.config if args.config else default_configs_dir() / "mrmel.yaml")
+        name, cfg = _fixed_expert("plot time-space", args.what, args.config)
         task_kwargs, label = {"controller": "expert", "experts": (name,)}, f"expert {name}"
     elif args.what in ("idm", "glosa", "sumo"):
         cfg = load_config(args.config if args.config else default_configs_dir() / f"{args.what}.yaml")
