@@ -92,10 +92,12 @@ class ExpertMixer:
             raise ValueError(f"MRMELVecEnv: expert names {duplicates} appear twice; names must be unique")
         if gating not in GATINGS:
             raise ValueError(f"MRMELVecEnv: gating={gating!r} is invalid; allowed: {GATINGS}")
-        handing_over = [e.name for e in built if hands_over(e)]
-        if handing_over and gating != "hard":
+        #: per expert, whether choosing it hands the step to the task's own controller (a NaN action)
+        self.hands_over = np.array([hands_over(e) for e in built], dtype=bool)
+        self.expert_names: tuple[str, ...] = tuple(names)
+        if self.hands_over.any() and gating != "hard":
             raise ValueError(
-                f"MRMELVecEnv: experts {handing_over} hand the step over to the task's own controller, which "
+                f"MRMELVecEnv: experts {self.handing_over} hand the step over to the task's own controller, which "
                 f"gating={gating!r} cannot weigh into a mixed action; use gating='hard'"
             )
         for expert in built:
@@ -113,9 +115,6 @@ class ExpertMixer:
             )
 
         self.experts: list[Expert] = built
-        self.expert_names: tuple[str, ...] = tuple(names)
-        #: per expert, whether choosing it hands the step to the task's own controller (a NaN action)
-        self.hands_over = np.array([hands_over(e) for e in built], dtype=bool)
         self.n_experts = len(experts)
         self.action_dim = int(inner_action_space.shape[0])
         self.inner_low = inner_action_space.low.astype(np.float32)
@@ -133,6 +132,11 @@ class ExpertMixer:
         self.action_space = MRMELActionSpace(head_low, head_high, self.n_experts, self.expert_names, gating)
         self.observation_space = self._observation_space(inner_observation_space)
         self._warned_expert_part = False
+
+    @property
+    def handing_over(self) -> list[str]:
+        """Names of the experts that hand the step over to the task's own controller."""
+        return [n for n, h in zip(self.expert_names, self.hands_over) if h]
 
     @property
     def augments(self) -> bool:

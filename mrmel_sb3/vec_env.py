@@ -137,9 +137,8 @@ class MRMELVecEnv(VecEnvWrapper):
             check_finite=check_finite,
         )
         if self.mixer.hands_over.any() and not getattr(venv.unwrapped, ACCEPTS_HANDOVER, False):
-            names = [n for n, h in zip(self.mixer.expert_names, self.mixer.hands_over) if h]
             raise ValueError(
-                f"MRMELVecEnv: experts {names} hand the step over to the task's own controller (a NaN action), but "
+                f"MRMELVecEnv: experts {self.mixer.handing_over} hand the step over to the task's own controller (a NaN action), but "
                 f"{type(venv.unwrapped).__name__} does not accept that; it must set {ACCEPTS_HANDOVER} = True"
             )
         super().__init__(venv, observation_space=self.mixer.observation_space, action_space=self.mixer.action_space)

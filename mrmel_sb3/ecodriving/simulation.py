@@ -117,6 +117,16 @@ def _sumo_module(gui: bool) -> Any:
     return libsumo
 
 
+def invalid_actions(values: np.ndarray, handover: bool) -> tuple[np.ndarray, str]:
+    """Indices of the actions a simulation refuses, and what it allows, for its one-line error.
+
+    :param values: one acceleration per slot
+    :param handover: NaN hands the AV over to SUMO for the step (inf is refused all the same)
+    """
+    bad = np.flatnonzero(np.isinf(values) if handover else ~np.isfinite(values))
+    return bad, ("finite, or NaN to hand the step over to SUMO" if handover else "finite")
+
+
 class SlotSimulation:
     """One SUMO simulation with ``n_slots`` AV slots (see the module docstring for the semantics).
 
@@ -776,10 +786,9 @@ class SlotSimulation:
             arr = arr[:, None]
         if arr.shape != (self.n_slots, 1):
             raise ValueError(f"{who}: actions of shape {np.shape(actions)} are invalid; expected ({self.n_slots}, 1)")
-        bad = np.flatnonzero(np.isinf(arr[:, 0]) if self.handover else ~np.isfinite(arr[:, 0]))
+        bad, allowed = invalid_actions(arr[:, 0], self.handover)
         if len(bad):
             k = int(bad[0])
-            allowed = "finite, or NaN to hand the step over to SUMO" if self.handover else "finite"
             raise ValueError(
                 f"{who}: action for env {offset + k} (sim {self.sim_index}, slot {k}) is {arr[k, 0]}; actions must be {allowed}"
             )

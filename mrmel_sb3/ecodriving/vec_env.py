@@ -76,7 +76,7 @@ from mrmel_sb3.ecodriving.metrics import EpisodeMetrics
 from mrmel_sb3.ecodriving.observation import ObservationLayout
 from mrmel_sb3.ecodriving.ray_backend import BACKENDS
 from mrmel_sb3.ecodriving.reward import RewardConfig
-from mrmel_sb3.ecodriving.simulation import ACTION_HIGH, ACTION_LOW, SlotSimulation
+from mrmel_sb3.ecodriving.simulation import ACTION_HIGH, ACTION_LOW, SlotSimulation, invalid_actions
 
 logger = logging.getLogger(__name__)
 _IN_PROCESS: weakref.WeakSet[EcoDrivingVecEnv] = weakref.WeakSet()  # in-process envs (libsumo: one per process)
@@ -745,10 +745,9 @@ class EcoDrivingVecEnv(VecEnv):
             raise ValueError(
                 f"EcoDrivingVecEnv: actions of shape {np.shape(actions)} are invalid; expected ({self.num_envs}, 1)"
             )
-        bad = np.flatnonzero(np.isinf(arr[:, 0]) if self.accepts_handover else ~np.isfinite(arr[:, 0]))
+        bad, allowed = invalid_actions(arr[:, 0], self.accepts_handover)
         if len(bad):
             i = int(bad[0])
-            allowed = "finite, or NaN to hand the step over to SUMO" if self.accepts_handover else "finite"
             raise ValueError(
                 f"EcoDrivingVecEnv: action for env {i} (sim {i // self.slots_per_sim}, slot {i % self.slots_per_sim}) "
                 f"is {arr[i, 0]}; actions must be {allowed}"
