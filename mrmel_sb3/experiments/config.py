@@ -210,6 +210,44 @@ class EvaluateSection:
 
 
 @dataclass(frozen=True)
+class TaskGateSection:
+    """A task-level gate (:class:`~mrmel_sb3.context_gate.ContextGate`): one expert per task and penetration.
+
+    Before PPO trains, each of ``experts`` drives the first ``fit_tasks`` tasks of the train split alone
+    (every penetration of ``env.penetration``, traffic ``seeds``), beside the all-human baseline; the gate is
+    fit on those fleet outcomes (CO2 per vehicle with the throughput rule, as the table scores it). At
+    evaluation, a task the gate gives to the trained pool's expert is driven by the trained policy (its
+    residual on that expert); any other expert drives its task alone. Empty ``experts``: no task gate.
+    """
+
+    experts: list[str] = field(default_factory=list)
+    fit_tasks: int = 256
+    seeds: list[int] = field(default_factory=lambda: [0])
+    l2: float = 0.1
+    hidden: int = 0
+
+    @property
+    def enabled(self) -> bool:
+        """Whether the config has a task gate."""
+        return bool(self.experts)
+
+    def validate(self, path: str) -> None:
+        if not self.experts:
+            return
+        _check(
+            len(self.experts) >= 2, f"{path}.experts", self.experts, "list two or more experts (or none: no task gate)"
+        )
+        for i, name in enumerate(self.experts):
+            _check(name in EXPERT_NAMES, f"{path}.experts[{i}]", name, f"allowed: {list(EXPERT_NAMES)}")
+        _check(len(set(self.experts)) == len(self.experts), f"{path}.experts", self.experts, "names must be unique")
+        _check(self.fit_tasks >= 2, f"{path}.fit_tasks", self.fit_tasks, "must be >= 2")
+        _check(len(self.seeds) >= 1 and len(set(self.seeds)) == len(self.seeds), f"{path}.seeds", self.seeds,
+               "list at least one seed, each once")  # fmt: skip
+        _check(math.isfinite(self.l2) and self.l2 >= 0, f"{path}.l2", self.l2, "must be finite and >= 0")
+        _check(self.hidden >= 0, f"{path}.hidden", self.hidden, "must be >= 0 (0: a linear gate)")
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     """One method of the paper as a configuration of the same machinery.
 
@@ -231,6 +269,7 @@ class ExperimentConfig:
     ppo: PPOSection = field(default_factory=PPOSection)
     train: TrainSection = field(default_factory=TrainSection)
     evaluate: EvaluateSection = field(default_factory=EvaluateSection)
+    task_gate: TaskGateSection = field(default_factory=TaskGateSection)
 
     def validate(self, path: str = "") -> None:
         p = f"{path}." if path else ""
@@ -264,6 +303,12 @@ class ExperimentConfig:
         self.ppo.validate(f"{p}ppo")
         self.train.validate(f"{p}train")
         self.evaluate.validate(f"{p}evaluate")
+        self.task_gate.validate(f"{p}task_gate")
+        if self.task_gate.enabled:
+            _check(self.controller is None and len(self.experts) == 1 and self.experts[0] in self.task_gate.experts,
+                   f"{p}experts", self.experts,
+                   f"a task gate needs a learned method with one expert, one of task_gate.experts {self.task_gate.experts}: "
+                   "the trained policy drives the tasks the gate gives to it")  # fmt: skip
 
     @property
     def trains(self) -> bool:

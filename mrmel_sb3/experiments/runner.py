@@ -21,6 +21,7 @@ from mrmel_sb3.experiments.checkpoints import CheckpointEveryCallback, latest_ch
 from mrmel_sb3.experiments.compare import PAPER_ORDER, Benefit, aggregate_benefit, mean_by_key
 from mrmel_sb3.experiments.config import EXPERT_NAMES, ExperimentConfig, from_dict, load_config
 from mrmel_sb3.experiments.evaluation import make_tasks, run_tasks, write_rows
+from mrmel_sb3.experiments.task_gate import fit_task_gate, model_tasks
 
 CONFIG_FILE = "config.yaml"
 #: Held-out evaluation during training, one row per evaluation and penetration (``plot curves``).
@@ -107,17 +108,18 @@ class HeldOutEvalCallback(BaseCallback):
         """Run the evaluation now and log it; returns the logged values."""
         cfg = self.cfg
         common: dict[str, Any] = dict(city=self.city, seeds=[0], horizon=cfg.env.horizon, warmup=cfg.env.warmup,
-                      penetrations=cfg.env.penetration, n_slots=cfg.env.slots_per_sim,
-                      scenario_source=_source(cfg.env), emission_model=cfg.env.emission_model)  # fmt: skip
+                      n_slots=cfg.env.slots_per_sim, scenario_source=_source(cfg.env),
+                      emission_model=cfg.env.emission_model)  # fmt: skip
         workers = max(1, min(cfg.env.n_sims, len(self.scenarios)))
         if self._baseline is None:
-            rows = run_tasks(make_tasks(self.scenarios, method="idm", controller="baseline", **common),
+            rows = run_tasks(make_tasks(self.scenarios, method="idm", controller="baseline",
+                                        penetrations=cfg.env.penetration, **common),
                              workers=workers, progress=False)  # fmt: skip
             self._baseline = mean_by_key(rows)
         path = self.run.root / "eval_policy.zip"
         self.model.save(path)
-        rows = run_tasks(make_tasks(self.scenarios, method=cfg.method, controller="model", model_path=str(path),
-                                    experts=cfg.experts, gating=cfg.gating, hold_steps=cfg.hold_steps, **common),
+        # with a task gate, the curve is the method's: the gate's other experts drive their tasks
+        rows = run_tasks(model_tasks(cfg, self.scenarios, str(path), self.run.root, cfg.env.penetration, **common),
                          workers=workers, progress=False)  # fmt: skip
         benefits = {pen: aggregate_benefit(mean_by_key([r for r in rows if r["penetration"] == pen]), self._baseline)
                     for pen in cfg.env.penetration}  # fmt: skip
@@ -229,6 +231,8 @@ def train(cfg: ExperimentConfig, run_dir: str | Path, resume: bool = False, prog
     th.set_num_threads(cfg.train.torch_threads)  # the learner's share of the cores (the SUMO workers need theirs)
 
     train_set, test_set, city = factory.scenario_sets(cfg.env)
+    if cfg.task_gate.enabled:  # measured and fit before PPO; a resumed run loads the fitted gate
+        fit_task_gate(cfg, run.root, train_set, city, _source(cfg.env), workers=cfg.env.n_sims, progress=progress_bar)
     raw = factory.make_env(cfg, factory.with_penetrations(train_set, cfg.env.penetration), seed=cfg.train.seed)
     try:
         if checkpoint is not None:
@@ -396,7 +400,7 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
     if str(args.what).startswith(EXPERT_PREFIX):
         name, cfg = _fixed_expert("evaluate", args.what, args.config)
         experts = (name,)
-        model_path, gating, hold_steps, model_seed = None, "hard", 1, 0
+        model_path, model_seed = None, 0
         controller = "expert"
         method = args.method or f"{name}_expert"
     elif args.what in ("idm", "glosa", "sumo"):
@@ -404,15 +408,14 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
         # packaged configs of the learned methods, so their rows compare
         cfg = load_config(args.config if args.config else default_configs_dir() / f"{args.what}.yaml")
         experts = ()
-        model_path, gating, hold_steps, model_seed = None, "hard", 1, 0
+        model_path, model_seed = None, 0
         # The table's IDM row is the baseline: everyone a human SUMO-IDM driver (penetration 0); "sumo" is the
         # reference of AVs with the AV vehicle type left to SUMO.
         controller = "baseline" if args.what == "idm" else args.what
         method = args.method or args.what
     else:
         model, cfg = _model_and_config(args.what, args.config)
-        model_path, experts, gating, controller = str(model), tuple(cfg.experts), cfg.gating, "model"
-        hold_steps = cfg.hold_steps
+        model_path, experts, controller = str(model), tuple(cfg.experts), "model"
         model_seed = cfg.train.seed  # rows of independently trained models pool into one cell of compare
         method = args.method or cfg.method
     env_cfg = cfg.env
@@ -434,11 +437,15 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
             raise ValueError(f"--penetration={p} is invalid; must be in [0, 1]")
     horizon = args.horizon if args.horizon is not None else env_cfg.horizon
     emission_model = getattr(args, "emission_model", None) or env_cfg.emission_model
-    tasks = make_tasks(scenarios, method=method, city=city, controller=controller, penetrations=pens, seeds=seeds,
-                       horizon=horizon, warmup=env_cfg.warmup, model_path=model_path, experts=experts,
-                       gating=gating, n_slots=env_cfg.slots_per_sim, scenario_source=_source(env_cfg), emission_model=emission_model,
-                       hold_steps=hold_steps, model_seed=model_seed, residual_scale=residual_scale,
-                       min_confidence=min_confidence)  # fmt: skip
+    common: dict[str, Any] = dict(city=city, seeds=seeds, horizon=horizon, warmup=env_cfg.warmup, n_slots=env_cfg.slots_per_sim,
+                  scenario_source=_source(env_cfg), emission_model=emission_model, model_seed=model_seed,
+                  residual_scale=residual_scale, min_confidence=min_confidence)  # fmt: skip
+    if controller == "model":
+        assert model_path is not None
+        tasks = model_tasks(cfg, scenarios, model_path, Path(model_path).parent, pens, method=method, **common)
+    else:
+        tasks = make_tasks(scenarios, method=method, controller=controller, penetrations=pens, experts=experts,
+                           **common)  # fmt: skip
     rows = run_tasks(tasks, backend=args.backend, workers=args.workers, ray_address=args.ray_address)
     return write_rows(rows, args.out)
 
@@ -530,13 +537,13 @@ def _evaluate_method(cfg: ExperimentConfig, run_dir: Path | None, out_csv: Path,
     common: dict[str, Any] = dict(city=city, penetrations=cfg.evaluate.penetration, seeds=cfg.evaluate.seeds, horizon=cfg.env.horizon,
                   warmup=cfg.env.warmup, n_slots=cfg.env.slots_per_sim, scenario_source=_source(cfg.env),
                   emission_model=cfg.env.emission_model, model_seed=cfg.train.seed if cfg.trains else 0)  # fmt: skip
+    pens = common.pop("penetrations")
     if cfg.trains:
         assert run_dir is not None
-        tasks = make_tasks(test_set, method=cfg.method, controller="model", model_path=str(RunPaths(run_dir).model),
-                           experts=cfg.experts, gating=cfg.gating, hold_steps=cfg.hold_steps, **common)  # fmt: skip
+        tasks = model_tasks(cfg, test_set, str(RunPaths(run_dir).model), run_dir, pens, **common)
     else:
         controller = "baseline" if cfg.controller == "idm" else str(cfg.controller)
-        tasks = make_tasks(test_set, method=cfg.method, controller=controller, **common)
+        tasks = make_tasks(test_set, method=cfg.method, controller=controller, penetrations=pens, **common)
     return write_rows(run_tasks(tasks, workers=workers), out_csv)
 
 
