@@ -107,7 +107,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", nargs="+", default=None,
                    help="methods to train and evaluate (default: the paper's table, the paper's MRMEL and the recipe's)")  # fmt: skip
     p.add_argument("--variants", action="store_true",
-                   help="add our MRMEL variants that did not beat the recipe on validation (residual per expert, expert hold, soft gating)")  # fmt: skip
+                   help="add our MRMEL variants: residual per expert, expert hold, soft gating (behind the recipe on validation) and the task-level gate")  # fmt: skip
     p.add_argument("--configs", default=None, help="folder of the YAML configs (default: the packaged ones)")
     p.add_argument("--train-seeds", type=int, default=1,
                    help="independently trained models of each --seeded-methods method (default: %(default)s)")  # fmt: skip

@@ -262,6 +262,8 @@ PAPER_ORDER = (
     "mrmel_cfb",
     "mrmel_avidm",
     "mrmel_duo",
+    "mrmel_sumo",
+    "mrmel_taskgate",
 )
 
 

@@ -128,7 +128,9 @@ def test_train_fits_the_gate_once_and_evaluate_follows_it(tmp_path: Path, capsys
         contexts = {c.name: c for c in ScenarioSet.from_intersectionzoo("salt-lake-city")}
         assert len(rows) == 4
         for r in rows:
-            chosen = gate.expert_names[int(gate.choose(task_features(contexts[r["scenario"]], float(r["penetration"]))[None])[0])]
+            chosen = gate.expert_names[
+                int(gate.choose(task_features(contexts[r["scenario"]], float(r["penetration"]))[None])[0])
+            ]
             assert r["method"] == "mrmel_taskgate" and r["expert_shares"].startswith(f"{chosen}=")
         with (run / "eval_curve.csv").open() as fh:  # the curve during training is the gated method's
             assert len(list(csv.DictReader(fh))) == 2
