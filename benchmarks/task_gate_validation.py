@@ -178,7 +178,7 @@ def _plot(pick: dict[Key, int], val: list[dict[Key, list[dict[str, str]]]], name
             ax.scatter([], [], marker=marker, facecolors="none", edgecolors="k", label=f"gate picks {names[choice]}")
         ax.set_title(f"{pen:.0%} AVs")
         ax.set_xlabel("saturation (demand / through capacity)")
-        ax.legend(loc="upper right", fontsize=8)
+        ax.legend(loc="lower right", fontsize=8)  # the upper right holds long-red tasks
     axes[0].set_ylabel("red time per cycle (s)")
     fig.colorbar(sc, ax=axes, label=f"{names[0]} CO2 − {names[1]} CO2 (g/veh): > 0, {names[1]} better")
     fig.suptitle("Task gate on the validation tasks: its choice and the measured difference")

@@ -58,7 +58,7 @@ evaluate:
   penetration: [0.3, 1.0]
 task_gate:
   experts: [glosa, sumo]       # the gate's choice per task; 'glosa' tasks are the trained policy's (experts: [glosa])
-  fit_tasks: 256               # first train-split tasks each expert drives alone to fit the gate (chosen on validation)
+  fit_tasks: 256               # first train-split tasks each expert drives alone (validation: 256 best; all 733 kept GLOSA at 30 %)
   seeds: [0]                   # traffic seeds of those measurements
-  l2: 0.1                      # weight penalty of the linear gate (chosen on validation)
+  l2: 0.1                      # weight penalty of the linear gate (validation: 0.03 and 0.3 worse at 100 % / 30 %)
   hidden: 0                    # linear gate (a 16-unit hidden layer was no better on validation)

@@ -39,8 +39,11 @@ BASELINE = "idm"
 
 
 def _fit_setting(cfg: ExperimentConfig, scenarios: Sequence[Any]) -> dict[str, Any]:
+    from mrmel_sb3.version import __version__
+
     env = cfg.env
-    return {"tasks": [c.to_dict() for c in scenarios], "experts": list(cfg.task_gate.experts),
+    # the package version too: an expert or the simulation changed by a release must not hit an old cache
+    return {"version": __version__, "tasks": [c.to_dict() for c in scenarios], "experts": list(cfg.task_gate.experts),
             "seeds": list(cfg.task_gate.seeds), "penetration": list(env.penetration), "horizon": env.horizon,
             "warmup": env.warmup, "slots": env.slots_per_sim, "emission_model": env.emission_model}  # fmt: skip
 
