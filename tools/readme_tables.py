@@ -249,6 +249,7 @@ GENERATORS: dict[str, Callable[[], str]] = {
     "reproduction-seed0": reproduction_seed0,
     "reproduction-times": reproduction_times,
     "default-reproduction": _include("results/reproduction-default/table.md"),
+    "reproduction-taskgate": _include("results/reproduction-taskgate/table.md"),
     "default-reproduction-times": default_reproduction_times,
 }
 
