@@ -250,6 +250,7 @@ GENERATORS: dict[str, Callable[[], str]] = {
     "reproduction-times": reproduction_times,
     "default-reproduction": _include("results/reproduction-default/table.md"),
     "reproduction-taskgate": _include("results/reproduction-taskgate/table.md"),
+    "reproduction-taskgate-32": _include("results/reproduction-taskgate/test32/table.md"),
     "default-reproduction-times": default_reproduction_times,
 }
 
