@@ -172,6 +172,10 @@ def load_task_gate(cfg: ExperimentConfig, run_dir: str | Path | None) -> Context
     if not cfg.task_gate.enabled:
         return None
     path = Path(run_dir) / GATE_FILE if run_dir is not None else None
+    if path is not None and not path.is_file() and path.parent.parent.name == "checkpoints":
+        path = (
+            path.parent.parent.parent / GATE_FILE
+        )  # a checkpoint's model (<run>/checkpoints/step_N/) uses its run's gate
     if path is None or not path.is_file():
         raise ValueError(f"task_gate: {str(path)!r} is missing; train the run first (mrmel-sb3 train)")
     gate = ContextGate.load(path)

@@ -81,6 +81,10 @@ def test_model_tasks_dispatch_by_the_gate(tasks: ScenarioSet, tmp_path: Path) ->
             assert (t.controller, t.experts, t.residual_scale) == ("expert", ("sumo",), 1.0)
     # the scenario order of the set, as without a gate
     assert [t.context["name"] for t in out[::4]] == [c.name for c in list(tasks)[30:33]]
+    # a checkpoint's model uses its run's gate
+    step = tmp_path / "checkpoints" / "step_1"
+    step.mkdir(parents=True)
+    assert len(model_tasks(cfg, list(tasks)[:1], str(step / "model.zip"), step, [1.0], **common)) == 2
     # without a gate file the run is not complete: one clear error
     with pytest.raises(ValueError, match=r"task_gate\.pt' is missing; train the run first"):
         model_tasks(cfg, list(tasks)[:1], "m.zip", tmp_path / "nothing", [1.0], **common)
