@@ -98,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         oracle[k] = int(np.nanargmin(co2)) if not all(math.isnan(c) for c in co2) else 0
     lines.append(["oracle (per task, not a method)", "", str(sum(v > 0 for v in oracle.values())),
                   *(f"{v:.2f}" for v in cells(compose(oracle, val[0])))])  # fmt: skip
+    val_x = np.stack([task_features(contexts[s], pen) for s, pen in keys])
     best: tuple[float, dict[Key, int], ContextGate] | None = None
     for n_fit in args.fit_tasks:
         subset = set(train_order[:n_fit])
@@ -106,13 +107,7 @@ def main(argv: list[str] | None = None) -> int:
         for l2 in args.l2:
             for hidden in args.hidden:
                 gate = ContextGate(names, TASK_FEATURES, l2=l2, hidden=hidden).fit(x, costs)
-                pick = dict(
-                    zip(
-                        keys,
-                        gate.choose(np.stack([task_features(contexts[s], pen) for s, pen in keys])).tolist(),
-                        strict=True,
-                    )
-                )
+                pick = dict(zip(keys, gate.choose(val_x).tolist(), strict=True))
                 setting = f"gate: {min(n_fit, len(train_order))} tasks, l2 {l2:g}, hidden {hidden}"
                 gated = cells(compose(pick, val[0]))
                 row = [
@@ -162,8 +157,8 @@ def _plot(pick: dict[Key, int], val: list[dict[Key, list[dict[str, str]]]], name
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), sharey=True)
     for ax, pen in zip(axes, (0.3, 1.0), strict=True):
         ks = [k for k in pick if k[1] == pen]
-        x = np.array([task_features(contexts[s], p)[sat] for s, p in ks])
-        y = np.array([100 * task_features(contexts[s], p)[red] for s, p in ks])
+        f = np.stack([task_features(contexts[s], p) for s, p in ks])
+        x, y = f[:, sat], 100 * f[:, red]
         gain = np.array([np.nanmean([float(r["co2_per_vehicle"]) for r in val[0][k]])
                          - np.nanmean([float(r["co2_per_vehicle"]) for r in val[1][k]]) for k in ks])  # fmt: skip
         gain = np.nan_to_num(gain)

@@ -121,18 +121,27 @@ def _nanmean(values: Sequence[float]) -> float:
     return sum(finite) / len(finite) if finite else math.nan
 
 
+def no_emission_credit(e_method: float, t_method: float, t_base: float) -> bool:
+    """IntersectionZoo's throughput rule: whether a method gets no emission credit on a scenario, because it
+    loses throughput there or completes no vehicle.
+
+    :param e_method: the method's CO2 per vehicle on the scenario (NaN: no vehicle completed)
+    :param t_method: the method's throughput
+    :param t_base: the baseline's throughput
+    """
+    return t_method < t_base or math.isnan(e_method)
+
+
 def scored_emission(e_method: float, t_method: float, e_base: float, t_base: float) -> float:
-    """A method's emission on one scenario as the aggregate counts it: the baseline's where the method loses
-    throughput there or completes no vehicle (IntersectionZoo's throughput rule), its own otherwise.
+    """A method's emission on one scenario as the aggregate counts it: the baseline's where
+    :func:`no_emission_credit`, its own otherwise.
 
     :param e_method: the method's CO2 per vehicle on the scenario (NaN: no vehicle completed)
     :param t_method: the method's throughput
     :param e_base: the baseline's CO2 per vehicle
     :param t_base: the baseline's throughput
     """
-    if t_method < t_base or math.isnan(e_method):
-        return e_base
-    return e_method
+    return e_base if no_emission_credit(e_method, t_method, t_base) else e_method
 
 
 def aggregate_benefit(method: dict[Key, tuple[float, float]], baseline: dict[Key, tuple[float, float]]) -> Benefit:
@@ -171,9 +180,10 @@ def aggregate_benefit(method: dict[Key, tuple[float, float]], baseline: dict[Key
             t_method += t_m
             if math.isnan(e_b):  # the baseline completed no vehicle here: no emission to compare against
                 continue
-            zeroed += t_m < t_b or math.isnan(e_m)  # the throughput rule gives no emission credit here
+            credit = not no_emission_credit(e_m, t_m, t_b)
+            zeroed += not credit
             e_base += e_b
-            e_method += scored_emission(e_m, t_m, e_b, t_b)
+            e_method += e_m if credit else e_b
         emission = 100.0 * (e_base - e_method) / e_base if e_base > 0 else 0.0
         throughput = 100.0 * (t_method - t_base) / t_base if t_base > 0 else 0.0
         return emission, throughput, len(by_scenario), zeroed

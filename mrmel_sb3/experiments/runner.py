@@ -415,7 +415,7 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
         method = args.method or args.what
     else:
         model, cfg = _model_and_config(args.what, args.config)
-        model_path, experts, controller = str(model), tuple(cfg.experts), "model"
+        model_path, experts, controller = str(model), (), "model"  # model_tasks takes the experts from cfg
         model_seed = cfg.train.seed  # rows of independently trained models pool into one cell of compare
         method = args.method or cfg.method
     env_cfg = cfg.env

@@ -19,6 +19,7 @@ import json
 import math
 from collections import defaultdict
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -148,8 +149,8 @@ def fit_task_gate(cfg: ExperimentConfig, run_dir: str | Path, scenarios: Sequenc
         )
     contexts = {c.name: c for c in fit}
     gate = ContextGate(cfg.task_gate.experts, TASK_FEATURES, l2=cfg.task_gate.l2, hidden=cfg.task_gate.hidden)
-    gate.fit(_features(contexts, keys), costs, seed=cfg.train.seed)
-    chosen = gate.choose(_features(contexts, keys))
+    features = _features(contexts, keys)
+    chosen = gate.fit(features, costs, seed=cfg.train.seed).choose(features)
     with (Path(run_dir) / COSTS_FILE).open("w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(["scenario", "penetration", *(f"cost_{n}" for n in cfg.task_gate.experts), "chosen"])
@@ -173,9 +174,8 @@ def load_task_gate(cfg: ExperimentConfig, run_dir: str | Path | None) -> Context
         return None
     path = Path(run_dir) / GATE_FILE if run_dir is not None else None
     if path is not None and not path.is_file() and path.parent.parent.name == "checkpoints":
-        path = (
-            path.parent.parent.parent / GATE_FILE
-        )  # a checkpoint's model (<run>/checkpoints/step_N/) uses its run's gate
+        # a checkpoint's model (<run>/checkpoints/step_N/) uses its run's gate
+        path = path.parent.parent.parent / GATE_FILE
     if path is None or not path.is_file():
         raise ValueError(f"task_gate: {str(path)!r} is missing; train the run first (mrmel-sb3 train)")
     gate = ContextGate.load(path)
@@ -212,25 +212,17 @@ def model_tasks(cfg: ExperimentConfig, scenarios: Sequence[Any], model_path: str
     from mrmel_sb3.ecodriving.task_features import task_features
 
     plain = {k: v for k, v in common.items() if k not in ("residual_scale", "min_confidence")}
+    pairs = [(i, ctx, p) for i, ctx in enumerate(scenarios) for p in penetrations]
     tasks: list[EvalTask] = []
-    for i, ctx in enumerate(scenarios):
-        for p in penetrations:
-            name = gate.expert_names[int(gate.choose(task_features(ctx, p)[None])[0])]
-            if name == cfg.experts[0]:
-                made = make_tasks([ctx], penetrations=[p], **model, **common)
-            else:
-                made = make_tasks([ctx], penetrations=[p], method=method, controller="expert", experts=(name,),
-                                  **plain)  # fmt: skip
-            tasks += [replace_index(t, i) for t in made]
+    if not pairs:
+        return tasks
+    chosen = gate.choose(np.stack([task_features(ctx, p) for _, ctx, p in pairs]))
+    for (i, ctx, p), k in zip(pairs, chosen, strict=True):
+        name = gate.expert_names[int(k)]
+        if name == cfg.experts[0]:
+            made = make_tasks([ctx], penetrations=[p], **model, **common)
+        else:
+            made = make_tasks([ctx], penetrations=[p], method=method, controller="expert", experts=(name,), **plain)
+        # make_tasks numbers its one scenario 0: keep the scenario's position in the full set
+        tasks += [replace(t, scenario_index=i) for t in made]
     return tasks
-
-
-def replace_index(task: EvalTask, index: int) -> EvalTask:
-    """The task with its scenario's position in the full set (``make_tasks`` on one scenario numbers it 0).
-
-    :param task: an evaluation task
-    :param index: the scenario's index
-    """
-    from dataclasses import replace
-
-    return replace(task, scenario_index=index)

@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import csv
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -106,41 +103,33 @@ def _sets(items: list[str]) -> list[str]:
     return [a for item in items for a in ("--set", item)]
 
 
-def test_train_fits_the_gate_once_and_evaluate_follows_it(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    cache = tempfile.mkdtemp(prefix="mrmel-sb3-task-gate-")
-    old = os.environ.get("MRMEL_SB3_CACHE")
-    os.environ["MRMEL_SB3_CACHE"] = cache
-    try:
-        assert main(["train", str(CONFIG), "--out", str(tmp_path / "s0"), *_sets(TINY), "--no-progress"]) == 0
-        first = capsys.readouterr().out
-        assert "task gate: 2 experts and the baseline on 3 train tasks (15 episodes)" in first
-        run = tmp_path / "s0"
-        with (run / COSTS_FILE).open() as fh:
-            costs = list(csv.DictReader(fh))
-        assert costs and {r["chosen"] for r in costs} <= {"glosa", "sumo"}
-        assert all(float(r["cost_glosa"]) > 0 and float(r["cost_sumo"]) > 0 for r in costs)
-        # another training seed of the config reuses the measured episodes (cached), and fits its own gate
-        assert main(["train", str(CONFIG), "--out", str(tmp_path / "s1"), *_sets([*TINY, "train.seed=1"]),
-                     "--no-progress"]) == 0  # fmt: skip
-        assert "episodes)" not in capsys.readouterr().out and (tmp_path / "s1" / GATE_FILE).is_file()
-        # evaluate: each (task, penetration) driven as the saved gate decides
-        out = tmp_path / "eval.csv"
-        assert main(["evaluate", str(run), "--n-scenarios", "2", "--seeds", "0", "--out", str(out)]) == 0
-        with out.open() as fh:
-            rows = list(csv.DictReader(fh))
-        gate = ContextGate.load(run / GATE_FILE)
-        contexts = {c.name: c for c in ScenarioSet.from_intersectionzoo("salt-lake-city")}
-        assert len(rows) == 4
-        for r in rows:
-            chosen = gate.expert_names[
-                int(gate.choose(task_features(contexts[r["scenario"]], float(r["penetration"]))[None])[0])
-            ]
-            assert r["method"] == "mrmel_taskgate" and r["expert_shares"].startswith(f"{chosen}=")
-        with (run / "eval_curve.csv").open() as fh:  # the curve during training is the gated method's
-            assert len(list(csv.DictReader(fh))) == 2
-    finally:
-        if old is None:
-            del os.environ["MRMEL_SB3_CACHE"]
-        else:
-            os.environ["MRMEL_SB3_CACHE"] = old
-        shutil.rmtree(cache, ignore_errors=True)
+def test_train_fits_the_gate_once_and_evaluate_follows_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("MRMEL_SB3_CACHE", str(tmp_path / "cache"))  # the measured episodes' cache, fresh
+    assert main(["train", str(CONFIG), "--out", str(tmp_path / "s0"), *_sets(TINY), "--no-progress"]) == 0
+    first = capsys.readouterr().out
+    assert "task gate: 2 experts and the baseline on 3 train tasks (15 episodes)" in first
+    run = tmp_path / "s0"
+    with (run / COSTS_FILE).open() as fh:
+        costs = list(csv.DictReader(fh))
+    assert costs and {r["chosen"] for r in costs} <= {"glosa", "sumo"}
+    assert all(float(r["cost_glosa"]) > 0 and float(r["cost_sumo"]) > 0 for r in costs)
+    # another training seed of the config reuses the measured episodes (cached), and fits its own gate
+    assert main(["train", str(CONFIG), "--out", str(tmp_path / "s1"), *_sets([*TINY, "train.seed=1"]),
+                 "--no-progress"]) == 0  # fmt: skip
+    assert "episodes)" not in capsys.readouterr().out and (tmp_path / "s1" / GATE_FILE).is_file()
+    # evaluate: each (task, penetration) driven as the saved gate decides
+    out = tmp_path / "eval.csv"
+    assert main(["evaluate", str(run), "--n-scenarios", "2", "--seeds", "0", "--out", str(out)]) == 0
+    with out.open() as fh:
+        rows = list(csv.DictReader(fh))
+    gate = ContextGate.load(run / GATE_FILE)
+    contexts = {c.name: c for c in ScenarioSet.from_intersectionzoo("salt-lake-city")}
+    assert len(rows) == 4
+    for r in rows:
+        features = task_features(contexts[r["scenario"]], float(r["penetration"]))[None]
+        chosen = gate.expert_names[int(gate.choose(features)[0])]
+        assert r["method"] == "mrmel_taskgate" and r["expert_shares"].startswith(f"{chosen}=")
+    with (run / "eval_curve.csv").open() as fh:  # the curve during training is the gated method's
+        assert len(list(csv.DictReader(fh))) == 2
