@@ -118,6 +118,7 @@ def test_overrides_apply_with_yaml_values() -> None:
             ["experts=[glosa]", "policy.expert_prior=null", "task_gate.experts=[glosa, sumo]", "task_gate.l2=-1"],
             r"task_gate\.l2=-1\.0 is invalid",
         ),
+        (["task_gate.train_on=half"], r"task_gate\.train_on='half' is invalid; allowed: \['all', 'own'\]"),
         (["env.horizon=10"], r"env\.horizon=10\.0 is invalid; must exceed env\.warmup"),
         (["env.profile=salt-lake-city"], r"env\.profile='salt-lake-city' is invalid; give exactly one"),
         (["env.dataset=null"], r"env\.profile=None is invalid; give exactly one"),

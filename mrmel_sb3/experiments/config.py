@@ -27,6 +27,7 @@ EXPERT_NAMES = BUILTIN_EXPERTS
 CONTROLLERS = ("idm", "glosa", "sumo")
 ACTIVATIONS = ("tanh", "relu", "elu", "leaky_relu")
 GATE_CREDITS = ("joint", "counterfactual", "baseline")
+TRAIN_ON = ("all", "own")  # task_gate.train_on
 
 
 class ConfigError(ValueError):
@@ -218,6 +219,8 @@ class TaskGateSection:
     fit on those fleet outcomes (CO2 per vehicle with the throughput rule, as the table scores it). At
     evaluation, a task the gate gives to the trained pool's expert is driven by the trained policy (its
     residual on that expert); any other expert drives its task alone. Empty ``experts``: no task gate.
+    ``train_on``: ``all`` trains PPO on every train task and penetration; ``own`` only on the (task,
+    penetration) pairs the fitted gate gives to the trained pool's expert, the ones its policy will drive.
     """
 
     experts: list[str] = field(default_factory=list)
@@ -225,6 +228,7 @@ class TaskGateSection:
     seeds: list[int] = field(default_factory=lambda: [0])
     l2: float = 0.1
     hidden: int = 0
+    train_on: str = "all"
 
     @property
     def enabled(self) -> bool:
@@ -232,6 +236,7 @@ class TaskGateSection:
         return bool(self.experts)
 
     def validate(self, path: str) -> None:
+        _check(self.train_on in TRAIN_ON, f"{path}.train_on", self.train_on, f"allowed: {list(TRAIN_ON)}")
         if not self.experts:
             return
         _check(

@@ -21,7 +21,7 @@ from mrmel_sb3.experiments.checkpoints import CheckpointEveryCallback, latest_ch
 from mrmel_sb3.experiments.compare import PAPER_ORDER, Benefit, aggregate_benefit, mean_by_key
 from mrmel_sb3.experiments.config import EXPERT_NAMES, ExperimentConfig, from_dict, load_config
 from mrmel_sb3.experiments.evaluation import make_tasks, run_tasks, write_rows
-from mrmel_sb3.experiments.task_gate import fit_task_gate, model_tasks
+from mrmel_sb3.experiments.task_gate import fit_task_gate, model_tasks, training_contexts
 
 CONFIG_FILE = "config.yaml"
 #: Held-out evaluation during training, one row per evaluation and penetration (``plot curves``).
@@ -231,9 +231,11 @@ def train(cfg: ExperimentConfig, run_dir: str | Path, resume: bool = False, prog
     th.set_num_threads(cfg.train.torch_threads)  # the learner's share of the cores (the SUMO workers need theirs)
 
     train_set, test_set, city = factory.scenario_sets(cfg.env)
+    gate = None
     if cfg.task_gate.enabled:  # measured and fit before PPO; a resumed run loads the fitted gate
-        fit_task_gate(cfg, run.root, train_set, city, _source(cfg.env), workers=cfg.env.n_sims, progress=progress_bar)
-    raw = factory.make_env(cfg, factory.with_penetrations(train_set, cfg.env.penetration), seed=cfg.train.seed)
+        gate = fit_task_gate(cfg, run.root, train_set, city, _source(cfg.env), workers=cfg.env.n_sims,
+                             progress=progress_bar)  # fmt: skip
+    raw = factory.make_env(cfg, training_contexts(cfg, gate, train_set), seed=cfg.train.seed)
     try:
         if checkpoint is not None:
             state = load_env_state(checkpoint)

@@ -7,6 +7,8 @@
 - :func:`fit_task_gate` turns them into costs (CO2 per vehicle, the throughput rule applied as the table
   applies it), fits a :class:`~mrmel_sb3.context_gate.ContextGate` on :data:`TASK_FEATURES` and saves it in
   the run folder with the costs it saw.
+- :func:`training_contexts` gives PPO its training tasks: every train task at every penetration, or
+  (``task_gate.train_on: own``) only the pairs the gate gives to the trained pool's expert.
 - :func:`model_tasks` builds a trained model's evaluation episodes: with a gate, each (task, penetration)
   goes to the model where the gate picks the model's expert and to that expert alone otherwise.
 """
@@ -30,7 +32,16 @@ from mrmel_sb3.experiments.compare import scored_emission
 from mrmel_sb3.experiments.config import ExperimentConfig
 from mrmel_sb3.experiments.evaluation import EvalTask, make_tasks, run_tasks, write_rows
 
-__all__ = ["COSTS_FILE", "GATE_FILE", "cost_matrix", "fit_task_gate", "load_task_gate", "measure_costs", "model_tasks"]
+__all__ = [
+    "COSTS_FILE",
+    "GATE_FILE",
+    "cost_matrix",
+    "fit_task_gate",
+    "load_task_gate",
+    "measure_costs",
+    "model_tasks",
+    "training_contexts",
+]
 
 #: The fitted gate and the costs it was fit on, in the run folder.
 GATE_FILE = "task_gate.pt"
@@ -185,6 +196,38 @@ def load_task_gate(cfg: ExperimentConfig, run_dir: str | Path | None) -> Context
             f"{list(cfg.task_gate.experts)}"
         )
     return gate
+
+
+def training_contexts(cfg: ExperimentConfig, gate: ContextGate | None, scenarios: Any) -> Any:
+    """PPO's training tasks: each train task at each of ``env.penetration``, filtered by the gate if asked.
+
+    With ``task_gate.train_on: own`` only the (task, penetration) pairs the gate gives to the trained pool's
+    expert are kept: the policy then learns on the tasks it will drive, not on those another expert takes.
+
+    :param cfg: the config
+    :param gate: the run's fitted gate (``None``: no task gate)
+    :param scenarios: the train split (a ScenarioSet)
+    :return: a ScenarioSet of the contexts, each with its penetration set
+    """
+    from mrmel_sb3.ecodriving.scenarios import ScenarioSet
+    from mrmel_sb3.ecodriving.task_features import task_features
+
+    pairs = [ctx.replace(penetration=p) for ctx in scenarios for p in cfg.env.penetration]
+    if gate is None or cfg.task_gate.train_on == "all" or not pairs:
+        return ScenarioSet(pairs, name=scenarios.name)
+
+    own = gate.expert_names.index(cfg.experts[0])
+    chosen = gate.choose(np.stack([task_features(ctx, ctx.penetration) for ctx in pairs]))
+    kept = [ctx for ctx, k in zip(pairs, chosen, strict=True) if int(k) == own]
+    if not kept:
+        raise ValueError(
+            f"task_gate.train_on='own': the gate gives none of the {len(pairs)} training (task, penetration) "
+            f"pairs to {cfg.experts[0]!r}; use train_on 'all'"
+        )
+    shares = {p: sum(c.penetration == p for c in kept) / len(scenarios) for p in cfg.env.penetration}
+    print("task gate: PPO trains on the pairs given to " + repr(cfg.experts[0]) + ": "
+          + ", ".join(f"{p:g}: {s:.0%} of the tasks" for p, s in shares.items()), flush=True)  # fmt: skip
+    return ScenarioSet(kept, name=scenarios.name)
 
 
 def model_tasks(cfg: ExperimentConfig, scenarios: Sequence[Any], model_path: str, run_dir: str | Path | None,

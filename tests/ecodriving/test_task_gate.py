@@ -13,7 +13,7 @@ from mrmel_sb3.context_gate import ContextGate
 from mrmel_sb3.ecodriving.scenarios import ScenarioSet
 from mrmel_sb3.ecodriving.task_features import TASK_FEATURES, task_features
 from mrmel_sb3.experiments.config import load_config
-from mrmel_sb3.experiments.task_gate import COSTS_FILE, GATE_FILE, cost_matrix, model_tasks
+from mrmel_sb3.experiments.task_gate import COSTS_FILE, GATE_FILE, cost_matrix, model_tasks, training_contexts
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "configs" / "mrmel_taskgate.yaml"
@@ -62,6 +62,25 @@ def _gate_by_penetration(tasks: ScenarioSet) -> ContextGate:
     x = np.stack([task_features(c, p) for c in ctxs for p in (0.3, 1.0)])
     costs = np.array([[0.0, 10.0] if p == 0.3 else [10.0, 0.0] for _ in ctxs for p in (0.3, 1.0)])
     return ContextGate(["glosa", "sumo"], TASK_FEATURES, l2=1e-3).fit(x, costs)
+
+
+def test_training_contexts_all_or_the_gates_own_pairs(tasks: ScenarioSet) -> None:
+    gate = _gate_by_penetration(tasks)
+    train = ScenarioSet(list(tasks)[40:45], name="part")
+    every = training_contexts(load_config(CONFIG), gate, train)
+    assert [(c.name, c.penetration) for c in every] == [(c.name, p) for c in train for p in (0.3, 1.0)]
+    assert [c.name for c in training_contexts(load_config(CONFIG), None, train)] == [c.name for c in every]
+    own = training_contexts(load_config(CONFIG, ["task_gate.train_on=own"]), gate, train)
+    assert own.name == "part" and [(c.name, c.penetration) for c in own] == [(c.name, 0.3) for c in train]
+    # a gate that gives the policy's expert nothing cannot train it
+    cfg = load_config(CONFIG, ["task_gate.train_on=own", "task_gate.experts=[sumo, glosa]"])
+    never = ContextGate(["sumo", "glosa"], TASK_FEATURES, l2=1e-3).fit(
+        np.stack([task_features(c, p) for c in train for p in (0.3, 1.0)]), np.tile([0.0, 10.0], (10, 1))
+    )
+    with pytest.raises(ValueError, match=r"gives none of the 10 training .* to 'glosa'; use train_on 'all'"):
+        training_contexts(cfg, never, train)
+    with pytest.raises(ValueError, match=r"task_gate\.train_on.*'some'.*allowed: \['all', 'own'\]"):
+        load_config(CONFIG, ["task_gate.train_on=some"])
 
 
 def test_model_tasks_dispatch_by_the_gate(tasks: ScenarioSet, tmp_path: Path) -> None:
