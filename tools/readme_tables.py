@@ -231,6 +231,34 @@ def sweep32() -> str:
     return "\n".join(runs) + "\n\n" + "\n".join(means) + "\n"
 
 
+def sweep_taskgate() -> str:
+    """Session 9's validation of the task gate's residual policy (``results/sweep-validation-taskgate``):
+    each model's evaluation on the 32 validation tasks (``<run>.csv``; ``<run>_setting.txt``: setting,
+    seed) against the all-human baseline of ``results/sweep-validation-32``, then each setting's mean."""
+    folder = ROOT / "results/sweep-validation-taskgate"
+    refs = ROOT / "results/sweep-validation-32"
+    head = ["| validation, 32 tasks, traffic seed 0 (% of all-human) | 30 % emission | 30 % throughput | 100 % emission | 100 % throughput |",
+            "| --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
+    runs, means = list(head), list(head)
+    means[0] = means[0].replace("(% of all-human)", "(% of all-human), mean over training seeds")
+    runs += _reference_lines(_table(refs / "references_validation.csv"))
+    means += runs[2:4]
+    settings: dict[str, list[tuple[int, list[float]]]] = {}
+    for setting_file in folder.glob("*_setting.txt"):
+        run = setting_file.name[: -len("_setting.txt")]
+        setting, seed = setting_file.read_text().split("\n")[:2]
+        b = _benefits([refs / "ref_idm.csv", folder / f"{run}.csv"])
+        method = _read(folder / f"{run}.csv")[0]["method"]
+        settings.setdefault(setting, []).append((int(seed), [b[(method, p)][i] for p in (0.3, 1.0) for i in (0, 2)]))
+    for setting in sorted(settings):
+        for seed, vals in sorted(settings[setting]):
+            runs.append(f"| {setting}, seed {seed} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
+        n = len(settings[setting])
+        mean = [sum(vals[i] for _, vals in settings[setting]) / n for i in range(4)]
+        means.append(f"| {setting} ({n} seed{'s' if n > 1 else ''}) | " + " | ".join(f"{v:.2f}" for v in mean) + " |")
+    return "\n".join(runs) + "\n\n" + "\n".join(means) + "\n"
+
+
 def _include(path: str) -> Callable[[], str]:
     def make() -> str:
         return (ROOT / path).read_text()
@@ -244,6 +272,7 @@ GENERATORS: dict[str, Callable[[], str]] = {
     "quickstart": quickstart,
     "sweep": sweep,
     "sweep32": sweep32,
+    "sweep-taskgate": sweep_taskgate,
     "training-throughput": training_throughput,
     "reproduction": _include("results/reproduction/table.md"),
     "reproduction-seed0": reproduction_seed0,
