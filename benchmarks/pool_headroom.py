@@ -1,8 +1,8 @@
 """How much could choosing among fixed controllers per task gain? (a diagnostic for issue 9)
 
 Given evaluation CSVs of fixed controllers on the same held-out tasks and seeds (``mrmel-sb3 evaluate``),
-this scores each controller and, for every pair, an *oracle* that takes, per task, penetration and seed,
-the controller of lower CO2 per vehicle. The oracle uses the evaluation's own outcome, so it is not a
+this scores each controller and, for every pair (and, given three or more, for all of them), an *oracle*
+that takes, per task, penetration and seed, the controller of lower CO2 per vehicle. The oracle uses the evaluation's own outcome, so it is not a
 method: it bounds what a selector conditioned on the task could gain from that pair, with each
 controller kept for the whole episode.
 
@@ -73,6 +73,14 @@ def main(argv: list[str] | None = None) -> None:
         extra, from_q = oracle_rows(rows[p], rows[q], name)
         all_rows += extra
         picks[name] = (from_q, len(extra), methods[q])
+    names = [*methods.values(), *picks]
+    if len(args.controllers) > 2:  # the whole pool: the pairwise oracle folded over every controller
+        name = f"oracle({', '.join(methods.values())})"
+        pool = rows[args.controllers[0]]
+        for q in args.controllers[1:]:
+            pool, _ = oracle_rows(pool, rows[q], name)
+        all_rows += pool
+        names.append(name)
     benefits = compare([*read_rows([args.baseline]), *all_rows])
     pens = sorted({p for (_, _, p) in benefits if p > 0})
     lines = [
@@ -81,7 +89,7 @@ def main(argv: list[str] | None = None) -> None:
         + " | tasks taken from the second |",
         "| --- |" + " ---: | ---: |" * len(pens) + " ---: |",
     ]
-    for name in [*methods.values(), *picks]:
+    for name in names:
         cells = []
         for p in pens:
             found = [v for (m, _, pp), v in benefits.items() if m == name and pp == p]
@@ -94,7 +102,7 @@ def main(argv: list[str] | None = None) -> None:
             "",
             "Benefits (%) over the all-human baseline, scored as `mrmel-sb3 compare` does. An oracle takes per task,",
             "penetration and seed the controller of lower CO2 per vehicle, from the evaluation's own outcome: an",
-            "upper bound for a selector of that pair, not a method.",
+            "upper bound for a selector of those controllers, not a method.",
             "",
             *lines,
             "",

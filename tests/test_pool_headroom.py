@@ -41,3 +41,16 @@ def test_report_on_the_committed_validation_csvs(tmp_path: Path) -> None:
     oracle = float(table["oracle(glosa, sumo)"].split("|")[4])
     assert oracle >= glosa  # at 100 % AVs the per-task choice is at least as good as GLOSA's
     assert "of 64" in table["oracle(glosa, sumo)"]
+
+
+def test_the_pool_oracle_of_three_is_at_least_every_pair(tmp_path: Path) -> None:
+    ph = _module()
+    out = tmp_path / "report.md"
+    cap = ROOT / "benchmarks" / "results" / "control_path" / "glosa_as_cap.csv"
+    ph.main(["--baseline", str(RESULTS / "ref_idm.csv"), str(RESULTS / "ref_glosa.csv"), str(RESULTS / "ref_sumo.csv"),
+             str(cap), "--out", str(out)])  # fmt: skip
+    table = {line.split("|")[1].strip(): line for line in out.read_text().splitlines() if line.startswith("| ")}
+    pool = table.pop("oracle(glosa, sumo, glosa_as_cap)")
+    for col in (2, 4):  # emission benefit at 30 % and 100 % AVs
+        best = max(float(line.split("|")[col]) for name, line in table.items() if name.startswith("oracle("))
+        assert float(pool.split("|")[col]) >= best
