@@ -280,6 +280,7 @@ GENERATORS: dict[str, Callable[[], str]] = {
     "default-reproduction": _include("results/reproduction-default/table.md"),
     "reproduction-taskgate": _include("results/reproduction-taskgate/table.md"),
     "reproduction-taskgate-32": _include("results/reproduction-taskgate/test32/table.md"),
+    "reproduction-taskgate-158": _include("results/reproduction-taskgate/test158/table.md"),
     "default-reproduction-times": default_reproduction_times,
 }
 
