@@ -17,21 +17,15 @@ import matplotlib.pyplot as plt
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
 
-from readme_tables import _benefits, _read, _table  # noqa: E402
-
-FOLDER = ROOT / "results/sweep-validation-taskgate"
-REFS = ROOT / "results/sweep-validation-32"
+from readme_tables import TASKGATE_SWEEP, VALIDATION_32, _table, taskgate_settings  # noqa: E402
 
 
 def main() -> None:
-    refs = _table(REFS / "references_validation.csv")
-    settings: dict[str, list[tuple[float, float]]] = {}
-    for setting_file in sorted(FOLDER.glob("*_setting.txt")):
-        run = setting_file.name[: -len("_setting.txt")]
-        setting = setting_file.read_text().split("\n")[0]
-        b = _benefits([REFS / "ref_idm.csv", FOLDER / f"{run}.csv"])
-        method = _read(FOLDER / f"{run}.csv")[0]["method"]
-        settings.setdefault(setting, []).append((b[(method, 0.3)][0], b[(method, 1.0)][0]))
+    refs = _table(VALIDATION_32 / "references_validation.csv")
+    # the emission benefits at 30 % and 100 % of each model (the cells 0 and 2 of the README's rows)
+    settings = {
+        name: [(vals[0], vals[2]) for _, vals in sorted(models)] for name, models in taskgate_settings().items()
+    }
     names = sorted(settings)
     fig, axes = plt.subplots(1, 2, figsize=(12, 0.6 * len(names) + 1.8), sharey=True)
     for ax, k, pen in ((axes[0], 0, 0.3), (axes[1], 1, 1.0)):
@@ -50,7 +44,7 @@ def main() -> None:
     fig.suptitle("Validation, 32 tasks, traffic seed 0: the residual under the task gate (session 9); "
                  "dots: training seeds, bars: their mean", fontsize=10)  # fmt: skip
     fig.tight_layout()
-    out = FOLDER / "settings.png"
+    out = TASKGATE_SWEEP / "settings.png"
     fig.savefig(out, dpi=120)
     print(f"wrote {out}")
 

@@ -231,25 +231,34 @@ def sweep32() -> str:
     return "\n".join(runs) + "\n\n" + "\n".join(means) + "\n"
 
 
+TASKGATE_SWEEP = ROOT / "results/sweep-validation-taskgate"
+VALIDATION_32 = ROOT / "results/sweep-validation-32"
+
+
+def taskgate_settings() -> dict[str, list[tuple[int, list[float]]]]:
+    """Session 9's validation models by setting: ``setting -> [(training seed, the four benefits)]``, each
+    model's ``<run>.csv`` of ``results/sweep-validation-taskgate`` (``<run>_setting.txt``: setting, seed)
+    scored against the all-human baseline of ``results/sweep-validation-32``."""
+    settings: dict[str, list[tuple[int, list[float]]]] = {}
+    for setting_file in TASKGATE_SWEEP.glob("*_setting.txt"):
+        run = setting_file.name[: -len("_setting.txt")]
+        setting, seed = setting_file.read_text().split("\n")[:2]
+        b = _benefits([VALIDATION_32 / "ref_idm.csv", TASKGATE_SWEEP / f"{run}.csv"])
+        method = _read(TASKGATE_SWEEP / f"{run}.csv")[0]["method"]
+        settings.setdefault(setting, []).append((int(seed), [b[(method, p)][i] for p in (0.3, 1.0) for i in (0, 2)]))
+    return settings
+
+
 def sweep_taskgate() -> str:
-    """Session 9's validation of the task gate's residual policy (``results/sweep-validation-taskgate``):
-    each model's evaluation on the 32 validation tasks (``<run>.csv``; ``<run>_setting.txt``: setting,
-    seed) against the all-human baseline of ``results/sweep-validation-32``, then each setting's mean."""
-    folder = ROOT / "results/sweep-validation-taskgate"
-    refs = ROOT / "results/sweep-validation-32"
+    """Session 9's validation of the task gate's residual policy (:func:`taskgate_settings`): every model,
+    then each setting's mean."""
     head = ["| validation, 32 tasks, traffic seed 0 (% of all-human) | 30 % emission | 30 % throughput | 100 % emission | 100 % throughput |",
             "| --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
     runs, means = list(head), list(head)
     means[0] = means[0].replace("(% of all-human)", "(% of all-human), mean over training seeds")
-    runs += _reference_lines(_table(refs / "references_validation.csv"))
+    runs += _reference_lines(_table(VALIDATION_32 / "references_validation.csv"))
     means += runs[2:4]
-    settings: dict[str, list[tuple[int, list[float]]]] = {}
-    for setting_file in folder.glob("*_setting.txt"):
-        run = setting_file.name[: -len("_setting.txt")]
-        setting, seed = setting_file.read_text().split("\n")[:2]
-        b = _benefits([refs / "ref_idm.csv", folder / f"{run}.csv"])
-        method = _read(folder / f"{run}.csv")[0]["method"]
-        settings.setdefault(setting, []).append((int(seed), [b[(method, p)][i] for p in (0.3, 1.0) for i in (0, 2)]))
+    settings = taskgate_settings()
     for setting in sorted(settings):
         for seed, vals in sorted(settings[setting]):
             runs.append(f"| {setting}, seed {seed} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")

@@ -20,7 +20,7 @@ import hashlib
 import json
 import math
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -128,10 +128,11 @@ def cost_matrix(rows: Sequence[dict[str, Any]], experts: Sequence[str]) -> tuple
     return out_keys, np.asarray(costs, dtype=np.float64).reshape(len(out_keys), len(experts))
 
 
-def _features(contexts: dict[str, Any], keys: Sequence[tuple[str, float]]) -> np.ndarray:
+def _features(pairs: Iterable[tuple[Any, float]]) -> np.ndarray:
+    """The gate's input rows, one per (context, penetration)."""
     from mrmel_sb3.ecodriving.task_features import task_features
 
-    return np.stack([task_features(contexts[sc], p) for sc, p in keys])
+    return np.stack([task_features(ctx, p) for ctx, p in pairs])
 
 
 def fit_task_gate(cfg: ExperimentConfig, run_dir: str | Path, scenarios: Sequence[Any], city: str, source: str,
@@ -160,7 +161,7 @@ def fit_task_gate(cfg: ExperimentConfig, run_dir: str | Path, scenarios: Sequenc
         )
     contexts = {c.name: c for c in fit}
     gate = ContextGate(cfg.task_gate.experts, TASK_FEATURES, l2=cfg.task_gate.l2, hidden=cfg.task_gate.hidden)
-    features = _features(contexts, keys)
+    features = _features((contexts[sc], p) for sc, p in keys)
     chosen = gate.fit(features, costs, seed=cfg.train.seed).choose(features)
     with (Path(run_dir) / COSTS_FILE).open("w", newline="") as fh:
         writer = csv.writer(fh)
@@ -210,14 +211,13 @@ def training_contexts(cfg: ExperimentConfig, gate: ContextGate | None, scenarios
     :return: a ScenarioSet of the contexts, each with its penetration set
     """
     from mrmel_sb3.ecodriving.scenarios import ScenarioSet
-    from mrmel_sb3.ecodriving.task_features import task_features
+    from mrmel_sb3.experiments.factory import with_penetrations
 
-    pairs = [ctx.replace(penetration=p) for ctx in scenarios for p in cfg.env.penetration]
-    if gate is None or cfg.task_gate.train_on == "all" or not pairs:
-        return ScenarioSet(pairs, name=scenarios.name)
-
+    pairs = with_penetrations(scenarios, cfg.env.penetration)
+    if gate is None or cfg.task_gate.train_on == "all" or len(pairs) == 0:
+        return pairs
     own = gate.expert_names.index(cfg.experts[0])
-    chosen = gate.choose(np.stack([task_features(ctx, ctx.penetration) for ctx in pairs]))
+    chosen = gate.choose(_features((ctx, ctx.penetration) for ctx in pairs))
     kept = [ctx for ctx, k in zip(pairs, chosen, strict=True) if int(k) == own]
     if not kept:
         raise ValueError(
@@ -252,14 +252,12 @@ def model_tasks(cfg: ExperimentConfig, scenarios: Sequence[Any], model_path: str
     gate = load_task_gate(cfg, run_dir)
     if gate is None:
         return make_tasks(scenarios, penetrations=penetrations, **model, **common)
-    from mrmel_sb3.ecodriving.task_features import task_features
-
     plain = {k: v for k, v in common.items() if k not in ("residual_scale", "min_confidence")}
     pairs = [(i, ctx, p) for i, ctx in enumerate(scenarios) for p in penetrations]
     tasks: list[EvalTask] = []
     if not pairs:
         return tasks
-    chosen = gate.choose(np.stack([task_features(ctx, p) for _, ctx, p in pairs]))
+    chosen = gate.choose(_features((ctx, p) for _, ctx, p in pairs))
     for (i, ctx, p), k in zip(pairs, chosen, strict=True):
         name = gate.expert_names[int(k)]
         if name == cfg.experts[0]:
