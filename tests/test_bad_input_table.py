@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 
-from mrmel_sb3.cli import main
+from mrmel_sb3.experiments.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "mrmel.yaml"
@@ -203,7 +203,7 @@ def _controller_with_plain_model(tmp: Path, assets: Assets) -> Callable[[], Any]
 
 def _check_model(assets: Assets, tmp: Path, data: bytes) -> Callable[[], Any]:
     from mrmel_sb3.experiments.config import load_config
-    from mrmel_sb3.experiments.runner import check_model_file
+    from mrmel_sb3.experiments.runs import check_model_file
 
     path = tmp / "model.zip"
     path.write_bytes(data)

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mrmel_sb3.cli import main
+from mrmel_sb3.experiments.cli import main
 
 #: seconds a child process may take: a limit for a hung process on a loaded 2-core machine, not a speed check
 SUBPROCESS_TIMEOUT = 600
@@ -397,11 +397,11 @@ def test_plot_time_space(run: Path, tmp_path: Path, what: str, figures: list) ->
 
 # the console entry ---------------------------------------------------------------------------------
 def test_module_entry_point_exit_status(evaluations: dict[str, Path], tmp_path: Path) -> None:
-    ok = subprocess.run([sys.executable, "-m", "mrmel_sb3.cli", "compare", *map(str, evaluations.values()),
+    ok = subprocess.run([sys.executable, "-m", "mrmel_sb3.experiments.cli", "compare", *map(str, evaluations.values()),
                          "--out", str(tmp_path)], capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT)  # fmt: skip
     assert ok.returncode == 0, ok.stderr
     assert (tmp_path / "table.md").is_file() and "wrote" in ok.stdout
-    bad = subprocess.run([sys.executable, "-m", "mrmel_sb3.cli", "train", str(CONFIG), "--set", "ppo.bogus=1"],
+    bad = subprocess.run([sys.executable, "-m", "mrmel_sb3.experiments.cli", "train", str(CONFIG), "--set", "ppo.bogus=1"],
                          capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT, cwd=tmp_path)  # fmt: skip
     assert bad.returncode == 2
     assert bad.stderr.strip().splitlines() == [bad.stderr.strip()]
@@ -420,7 +420,7 @@ def test_every_flag_has_help() -> None:
     """``--help`` documents every flag and argument of every subcommand (issue 10)."""
     import argparse
 
-    from mrmel_sb3.cli import _parser
+    from mrmel_sb3.experiments.cli import _parser
 
     missing = []
 

@@ -150,7 +150,7 @@ def test_round_trip() -> None:
 
 
 def test_packaged_configs_load_by_name_from_anywhere(tmp_path, monkeypatch):
-    from mrmel_sb3.cli import main
+    from mrmel_sb3.experiments.cli import main
 
     monkeypatch.chdir(tmp_path)  # outside the repository: no configs/ folder here
     assert load_config("mrmel").method == "mrmel" and load_config("sumo").controller == "sumo"

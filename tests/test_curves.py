@@ -7,7 +7,7 @@ import csv
 import matplotlib.image as mpimg
 import pytest
 
-from mrmel_sb3.cli import main
+from mrmel_sb3.experiments.cli import main
 from mrmel_sb3.experiments.plots import read_curves
 
 HEADER = ["method", "av_decisions", "timesteps", "penetration", "emission_benefit_pct", "throughput_benefit_pct",

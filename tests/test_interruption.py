@@ -94,7 +94,7 @@ RUN_TIMEOUT = 900  # s for the resumed run
 
 
 def _command(out: Path, resume: bool, budget: int) -> list[str]:
-    cmd = [sys.executable, "-m", "mrmel_sb3.cli", "train", str(CONFIG), "--out", str(out), "--no-progress"]
+    cmd = [sys.executable, "-m", "mrmel_sb3.experiments.cli", "train", str(CONFIG), "--out", str(out), "--no-progress"]
     for item in [*TINY, f"train.av_decisions={budget}"]:
         cmd += ["--set", item]
     return [*cmd, "--resume"] if resume else cmd
@@ -374,7 +374,7 @@ def resume_start(interrupted: dict, tmp_path_factory: pytest.TempPathFactory) ->
     from stable_baselines3 import PPO
 
     from mrmel_sb3.experiments.config import load_config
-    from mrmel_sb3.experiments.runner import train
+    from mrmel_sb3.experiments.train import train
 
     run = tmp_path_factory.mktemp("resume-in-process") / "run"
     (run / "checkpoints").mkdir(parents=True)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from mrmel_sb3.cli import main
+from mrmel_sb3.experiments.cli import main
 from mrmel_sb3.experiments.compare import compare, read_rows, table
 
 pytest.importorskip("libsumo")
@@ -129,7 +129,7 @@ def test_quickstart_prints_a_benefit_table(tmp_path: Path, monkeypatch: pytest.M
 
 
 def test_default_methods_are_the_papers_table_and_variants_are_opt_in() -> None:
-    from mrmel_sb3.experiments.runner import VARIANTS, reproduce_methods
+    from mrmel_sb3.experiments.reproduce import VARIANTS, reproduce_methods
 
     default = reproduce_methods(None)
     assert default[0] == "idm" and {"sumo", "glosa", "mrtl", "mrmel_paper", "mrmel"} <= set(default)

@@ -1,6 +1,6 @@
 """``.. cli-help:: plot curves``: the ``--help`` output of a ``mrmel-sb3`` subcommand, as a literal block.
 
-The help text is produced at build time by running ``python -m mrmel_sb3.cli <words> --help`` from the
+The help text is produced at build time by running ``python -m mrmel_sb3.experiments.cli <words> --help`` from the
 checkout being documented, so the CLI reference cannot fall behind the parser.
 """
 
@@ -25,7 +25,7 @@ def cli_help(words: list[str]) -> str:
     """
     env = dict(os.environ, COLUMNS="100", PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.run(
-        [sys.executable, "-m", "mrmel_sb3.cli", *words, "--help"],
+        [sys.executable, "-m", "mrmel_sb3.experiments.cli", *words, "--help"],
         capture_output=True,
         text=True,
         env=env,

@@ -95,6 +95,18 @@ def scenario_sets(env: EnvSection) -> tuple[Any, Any, str]:
     return train[: env.n_train_scenarios], test[: env.n_test_scenarios], str(env.profile)
 
 
+def scenario_source(env: EnvSection) -> str:
+    """The scenario source written in evaluation rows: the dataset (task kind, split) or the synthetic profile.
+
+    Rows of different sources never compare (it is one of the row settings).
+
+    :param env: the config's env section
+    """
+    if env.dataset is not None:
+        return f"{env.dataset}:{env.tasks}:{env.eval_split}"
+    return f"profile:{env.profile}:seed{env.scenario_seed}"
+
+
 def with_penetrations(scenarios: Any, penetrations: list[float]) -> Any:
     """Every scenario at every penetration (penetration is a context feature the policy observes).
 

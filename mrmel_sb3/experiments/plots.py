@@ -8,6 +8,8 @@
   the scenarios have them (Figure 2), otherwise a histogram;
 - :func:`plot_learning_curves`: held-out emission and throughput benefit against AV decisions for every
   run of a reproduction (from each run's ``eval_curve.csv``), one panel per penetration.
+- :func:`time_space_figure`: record one held-out episode of a run or a controller and draw its time–space
+  diagram (``mrmel-sb3 plot time-space``).
 """
 
 from __future__ import annotations
@@ -322,3 +324,75 @@ def _group_runs(rows: Sequence[Mapping[str, Any]]) -> dict[tuple[str, str], list
     for r in rows:
         groups[(str(r["run"]), str(r["method"]))].append(r)
     return dict(groups)
+
+
+def time_space_figure(
+    what: str,
+    out_file: str | Path,
+    *,
+    config: str | Path | None = None,
+    profile: str | None = None,
+    dataset: str | None = None,
+    scenario: int = 0,
+    penetration: float = 1.0,
+    seed: int = 0,
+    horizon: float = 300.0,
+) -> Path:
+    """Record one held-out episode of a model or a controller and draw its time–space diagram (Figure 3).
+
+    :param what: a run folder / model ``.zip``, ``idm``, ``glosa``, ``sumo`` or ``expert:<name>``
+    :param out_file: PNG path
+    :param config: the model's training config (default: its run folder's), or a controller's config
+    :param profile: a built-in scenario profile instead of the config's scenarios
+    :param dataset: an IntersectionZoo city or folder instead of the config's scenarios
+    :param scenario: index in the held-out split
+    :param penetration: AV penetration (the baseline ``idm`` always runs at 0)
+    :param seed: simulation seed
+    :param horizon: seconds simulated
+    :raises ValueError: an invalid argument, before the episode runs
+    """
+    from mrmel_sb3.experiments import factory
+    from mrmel_sb3.experiments.evaluate import (
+        EXPERT_PREFIX,
+        FIXED_CONTROLLERS,
+        env_with_source,
+        fixed_controller_config,
+        fixed_expert,
+    )
+    from mrmel_sb3.experiments.evaluation import EvalTask, make_controller
+    from mrmel_sb3.experiments.runs import model_and_config
+    from mrmel_sb3.experiments.timespace import record_time_space
+
+    task_kwargs: dict[str, Any]
+    if str(what).startswith(EXPERT_PREFIX):
+        name, cfg = fixed_expert("plot time-space", what, config)
+        task_kwargs, label = {"controller": "expert", "experts": (name,)}, f"expert {name}"
+    elif what in FIXED_CONTROLLERS:
+        cfg = fixed_controller_config(what, config)
+        task_kwargs = {"controller": "baseline" if what == "idm" else what}
+        label = {"idm": "all human (IDM)", "glosa": "GLOSA", "sumo": "AVs left to SUMO"}[what]
+    else:
+        model, cfg = model_and_config(what, config)
+        task_kwargs = {
+            "controller": "model",
+            "model_path": str(model),
+            "experts": tuple(cfg.experts),
+            "gating": cfg.gating,
+            "hold_steps": cfg.hold_steps,
+        }
+        label = cfg.method
+    env_cfg = env_with_source(cfg.env, profile, dataset)
+    _, test_set, city = factory.scenario_sets(env_cfg)
+    if not 0 <= scenario < len(test_set):
+        raise ValueError(f"--scenario={scenario} is out of range; the test split has {len(test_set)} scenarios")
+    if not 0.0 <= penetration <= 1.0:
+        raise ValueError(f"--penetration={penetration} is invalid; must be in [0, 1]")
+    context = test_set[scenario]
+    penetration = 0.0 if task_kwargs["controller"] == "baseline" else penetration
+    task = EvalTask(cfg.method, city, scenario, context.to_dict(), penetration, seed, horizon, env_cfg.warmup,
+                    **task_kwargs)  # fmt: skip
+    recorder, metrics = record_time_space(context.replace(penetration=penetration), make_controller(task),
+                                          seed=seed, horizon=horizon, warmup=env_cfg.warmup)  # fmt: skip
+    title = (f"{label}, {context.name}, approach {recorder.approach}, {penetration:.0%} AVs: "
+             f"CO2 {metrics.co2_per_vehicle:.1f} g/veh, {metrics.throughput} veh")  # fmt: skip
+    return plot_time_space(recorder.trajectories, recorder.signal, 0.0, out_file, title=title)

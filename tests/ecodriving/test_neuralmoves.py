@@ -178,7 +178,7 @@ def test_runs_in_a_real_simulation(tiny_built_scenario):
 
 
 def test_selected_by_name_in_cli_and_eval_tasks():
-    from mrmel_sb3.cli import _parser
+    from mrmel_sb3.experiments.cli import _parser
     from mrmel_sb3.experiments.evaluation import EvalTask
 
     args = _parser().parse_args(["evaluate", "glosa", "--emission-model", "neuralmoves", "--out", "x.csv"])

@@ -126,7 +126,7 @@ def test_bad_backend_is_refused(tiny_context_factory) -> None:
 
 
 def test_train_cli_with_the_ray_backend(tmp_path: Path) -> None:
-    from mrmel_sb3.cli import main
+    from mrmel_sb3.experiments.cli import main
 
     if ray.is_initialized():  # pragma: no cover - the CLI starts (and stops) its own local instance
         ray.shutdown()

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mrmel_sb3.cli import main
 from mrmel_sb3.context_gate import ContextGate
 from mrmel_sb3.ecodriving.scenarios import ScenarioSet
 from mrmel_sb3.ecodriving.task_features import TASK_FEATURES, task_features
+from mrmel_sb3.experiments.cli import main
 from mrmel_sb3.experiments.config import load_config
 from mrmel_sb3.experiments.task_gate import COSTS_FILE, GATE_FILE, cost_matrix, model_tasks, training_contexts
 

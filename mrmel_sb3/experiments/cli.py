@@ -1,6 +1,11 @@
 """The ``mrmel-sb3`` command line: train, evaluate, compare, plot, reproduce, quickstart.
 
-Every user error ends as one line ``mrmel-sb3: error: ...`` and exit status 2, never a traceback.
+The only place that parses arguments: each command calls a library function with typed arguments
+(:mod:`~mrmel_sb3.experiments.train`, :mod:`~mrmel_sb3.experiments.evaluate`,
+:mod:`~mrmel_sb3.experiments.compare`, :mod:`~mrmel_sb3.experiments.plots`,
+:mod:`~mrmel_sb3.experiments.reproduce`). Every user error ends as one line ``mrmel-sb3: error: ...`` and
+exit status 2, never a traceback. Run it as ``mrmel-sb3``, ``python -m mrmel_sb3`` or
+``python -m mrmel_sb3.experiments.cli``.
 """
 
 from __future__ import annotations
@@ -190,28 +195,46 @@ def _dispatch(args: argparse.Namespace) -> int:
         return 0
 
     # The rest needs the SUMO task.
-    from mrmel_sb3.experiments import runner
-
     if args.command == "train":
+        from mrmel_sb3.experiments.train import train_from_config
+
         if args.backend is not None:
             args.overrides.append(f"env.backend={args.backend}")
         if args.ray_address is not None:
             args.overrides.append(f"env.ray_address={json.dumps(args.ray_address)}")  # quoted: a str for YAML
-        runner.train_from_config(args.config, args.overrides, out=args.out, resume=args.resume,
-                                 progress_bar=not args.no_progress)  # fmt: skip
+        train_from_config(args.config, args.overrides, out=args.out, resume=args.resume,
+                          progress_bar=not args.no_progress)  # fmt: skip
         return 0
     if args.command == "evaluate":
-        path = runner.evaluate_cli(args)
+        from mrmel_sb3.experiments.evaluate import evaluate
+
+        path = evaluate(args.what, args.out, config=args.config, profile=args.profile, dataset=args.dataset,
+                        split=args.split, n_scenarios=args.n_scenarios, penetrations=args.penetration,
+                        seeds=args.seeds, horizon=args.horizon, method=args.method,
+                        emission_model=args.emission_model, residual_scale=args.residual_scale,
+                        min_confidence=args.min_confidence, workers=args.workers, backend=args.backend,
+                        ray_address=args.ray_address)  # fmt: skip
         print(f"wrote {path}")
         return 0
     if args.command == "plot" and args.kind == "time-space":
-        print(f"wrote {runner.time_space_cli(args)}")
+        from mrmel_sb3.experiments.plots import time_space_figure
+
+        png = time_space_figure(args.what, args.out, config=args.config, profile=args.profile, dataset=args.dataset,
+                                scenario=args.scenario, penetration=args.penetration, seed=args.seed,
+                                horizon=args.horizon)  # fmt: skip
+        print(f"wrote {png}")
         return 0
     if args.command == "reproduce":
-        runner.reproduce(args)
+        from mrmel_sb3.experiments.reproduce import reproduce
+
+        reproduce(args.out, args.runs, budget=args.budget, methods=args.methods, variants=args.variants,
+                  configs_dir=args.configs, train_seeds=args.train_seeds, seeded_methods=args.seeded_methods,
+                  overrides=args.overrides)  # fmt: skip
         return 0
     if args.command == "quickstart":
-        runner.quickstart(args.timesteps, Path(args.out))
+        from mrmel_sb3.experiments.reproduce import quickstart
+
+        quickstart(args.timesteps, args.out)
         return 0
     raise ValueError(f"unknown command {args.command!r}")
 
