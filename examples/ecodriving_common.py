@@ -1,15 +1,14 @@
-"""Shared plumbing of the eco-driving examples (``train_*.py``, ``evaluate_*.py``).
+"""Plumbing shared by the eco-driving examples, so each script shows only what makes its method different.
 
-Each example is one method of the paper written with the Python API; this module holds what they
-share, so every script shows only what makes its method different (its experts and gating):
-
-- :func:`parse_args`: the common flags (``--timesteps``, ``--seed``, ``--horizon``, ``--out``, ``--paper``, ...);
-- :func:`scenario_split`: training and held-out tasks of the built-in Salt Lake City dataset (IntersectionZoo's
-  single-approach tasks; held-out tasks come from other intersections);
-- :func:`train`: ``EcoDrivingVecEnv`` → ``MRMELVecEnv`` → ``ActiveVecNormalize`` → ``PPO(MRMELPolicy)``, with a
-  budget in AV decisions (:class:`~mrmel_sb3.ActiveDecisionBudget`);
-- :func:`evaluate` and :func:`print_result`: episodes on held-out scenarios against the all-human
-  baseline, with the emission and throughput benefit computed as IntersectionZoo does.
+- :func:`make_parser` / :func:`parse_settings`: the common flags (``--total-timesteps``, ``--seed``,
+  ``--horizon``, ``--out``, ``--paper``, ...) as one typed :class:`Settings`;
+- :func:`scenario_split` and :func:`make_raw_env`: training and held-out tasks of the built-in Salt Lake
+  City dataset (IntersectionZoo's single-approach tasks; held-out tasks come from other intersections) and
+  the many-vehicle :class:`~mrmel_sb3.ecodriving.vec_env.EcoDrivingVecEnv` over the training tasks;
+- :func:`make_ppo` and :func:`learn`: PPO trained on the occupied slots only, with a budget in AV
+  decisions (:class:`~mrmel_sb3.ActiveDecisionBudget`);
+- :func:`baseline_episodes`, :func:`evaluate` and :func:`print_result`: episodes on held-out tasks against
+  the all-human baseline, with the emission and throughput benefit computed as IntersectionZoo does.
 
 The default budget is small (a couple of minutes on 2 cores) and so is the network; ``--paper`` switches
 to the paper's 4×256 actor and critic (``PAPER_POLICY_KWARGS``) and learning rate 1e-4
@@ -20,25 +19,25 @@ from __future__ import annotations
 
 import argparse
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import VecEnv
 
 from mrmel_sb3 import (
     PAPER_POLICY_KWARGS,
     PAPER_PPO_KWARGS,
     ActiveAgentRolloutBuffer,
     ActiveDecisionBudget,
-    ActiveVecNormalize,
-    ExpertUsageCallback,
     MRMELController,
     MRMELPolicy,
-    MRMELVecEnv,
 )
+from mrmel_sb3.ecodriving.context import ScenarioContext
 from mrmel_sb3.ecodriving.metrics import EpisodeMetrics, run_controller
 from mrmel_sb3.ecodriving.scenarios import ScenarioSet
 from mrmel_sb3.ecodriving.vec_env import EcoDrivingVecEnv
@@ -52,118 +51,172 @@ SMALL_POLICY_KWARGS: dict[str, Any] = {"net_arch": {"pi": [64, 64], "vf": [64, 6
 #: The examples' learning rate (``--paper`` uses ``PAPER_PPO_KWARGS``, 1e-4, which needs a long budget).
 SMALL_LEARNING_RATE = 3e-4
 
-#: A function ``raw EcoDrivingVecEnv -> MRMELVecEnv over it``: what defines a method (experts, gating).
-MakeEnv = Callable[[EcoDrivingVecEnv], MRMELVecEnv]
+
+@dataclass(frozen=True)
+class Settings:
+    """What every eco-driving example is run with (its command line, typed).
+
+    :param timesteps: training budget in AV decisions (slot-steps with an AV)
+    :param seed: seed of the scenarios, the env and the model
+    :param horizon: episode length in s, warm-up included
+    :param n_train: training tasks (each at every penetration of :data:`TRAIN_PENETRATIONS`)
+    :param n_test: held-out tasks of the evaluation
+    :param eval_penetration: AV penetration of the evaluation episodes
+    :param out: folder of the TensorBoard logs and the model
+    :param paper: the paper's networks and learning rate
+    :param n_sims: SUMO simulations (worker processes)
+    :param slots: AV slots per simulation
+    :param n_steps: PPO rollout length per slot
+    :param progress_bar: show the progress bar
+    """
+
+    timesteps: int = 65536
+    seed: int = 0
+    horizon: float = 200.0
+    n_train: int = 8
+    n_test: int = 2
+    eval_penetration: float = 1.0
+    out: Path = Path("runs/examples")
+    paper: bool = False
+    n_sims: int = 2
+    slots: int = 16
+    n_steps: int = 64
+    progress_bar: bool = True
+
+    @property
+    def tensorboard(self) -> Path:
+        """TensorBoard log folder."""
+        return self.out / "tb"
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
     pass
 
 
-def parse_args(description: str, argv: Sequence[str] | None, train: bool = True) -> argparse.Namespace:
-    """The examples' command line.
+def make_parser(description: str | None) -> argparse.ArgumentParser:
+    """The examples' common flags; a script adds its own before :func:`parse_settings`.
 
-    :param description: the script's one-line description
-    :param argv: arguments (``None``: ``sys.argv[1:]``)
-    :param train: add the training flags (``False`` for the fixed-controller scripts)
+    :param description: the script's docstring (``--help``)
     """
+    d = Settings()
     p = argparse.ArgumentParser(description=description, formatter_class=_HelpFormatter)
-    p.add_argument("--seed", type=int, default=0, help="seed of the scenarios, the env and the model")
-    p.add_argument("--horizon", type=float, default=200.0, help="episode length in s, 25 s warm-up included")
-    p.add_argument("--n-train", type=int, default=8, help="training scenarios")
-    p.add_argument("--n-test", type=int, default=2, help="held-out scenarios for the evaluation")
-    p.add_argument("--eval-penetration", type=float, default=1.0, help="AV penetration of the evaluation episodes")
-    if train:
-        p.add_argument(
-            "--timesteps", type=int, default=65536, help="training budget in AV decisions (slot-steps with an AV)"
-        )
-        p.add_argument("--out", default="runs/examples", help="folder for TensorBoard logs and the model")
-        p.add_argument("--paper", action="store_true", help="the paper's 4x256 networks and learning rate 1e-4")
-        p.add_argument("--n-sims", type=int, default=2, help="SUMO simulations (worker processes)")
-        p.add_argument("--slots", type=int, default=16, help="AV slots per simulation")
-        p.add_argument("--n-steps", type=int, default=64, help="PPO rollout length per slot")
-        p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    args = p.parse_args(argv)
+    p.add_argument("--total-timesteps", "--timesteps", dest="timesteps", type=int, default=d.timesteps,
+                   help="training budget in AV decisions (slot-steps with an AV)")  # fmt: skip
+    p.add_argument("--seed", type=int, default=d.seed, help="seed of the scenarios, the env and the model")
+    p.add_argument("--horizon", type=float, default=d.horizon, help="episode length in s, 25 s warm-up included")
+    p.add_argument("--n-train", type=int, default=d.n_train, help="training scenarios")
+    p.add_argument("--n-test", type=int, default=d.n_test, help="held-out scenarios for the evaluation")
+    p.add_argument("--eval-penetration", type=float, default=d.eval_penetration,
+                   help="AV penetration of the evaluation episodes")  # fmt: skip
+    p.add_argument("--out", default=str(d.out), help="folder for TensorBoard logs and the model")
+    p.add_argument("--paper", action="store_true", help="the paper's 4x256 networks and learning rate 1e-4")
+    p.add_argument("--n-sims", type=int, default=d.n_sims, help="SUMO simulations (worker processes)")
+    p.add_argument("--slots", type=int, default=d.slots, help="AV slots per simulation")
+    p.add_argument("--n-steps", type=int, default=d.n_steps, help="PPO rollout length per slot")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return p
+
+
+def parse_settings(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> tuple[argparse.Namespace, Settings]:
+    """Parse the command line: the script's own flags and the common :class:`Settings`.
+
+    :param parser: from :func:`make_parser`, with the script's flags added
+    :param argv: arguments (``None``: ``sys.argv[1:]``)
+    """
+    args = parser.parse_args(argv)
     if args.n_train < 1 or args.n_test < 1:
-        p.error("--n-train and --n-test must be >= 1")
-    return args
+        parser.error("--n-train and --n-test must be >= 1")
+    if args.timesteps < 1:
+        parser.error("--total-timesteps must be >= 1")
+    settings = Settings(
+        timesteps=args.timesteps,
+        seed=args.seed,
+        horizon=args.horizon,
+        n_train=args.n_train,
+        n_test=args.n_test,
+        eval_penetration=args.eval_penetration,
+        out=Path(args.out),
+        paper=args.paper,
+        n_sims=args.n_sims,
+        slots=args.slots,
+        n_steps=args.n_steps,
+        progress_bar=not args.no_progress,
+    )
+    return args, settings
 
 
-def scenario_split(args: argparse.Namespace) -> tuple[ScenarioSet, ScenarioSet]:
+def scenario_split(s: Settings) -> tuple[ScenarioSet, ScenarioSet]:
     """Training tasks from the dataset's train split, each at every penetration of :data:`TRAIN_PENETRATIONS`,
     and held-out tasks from its test split (other intersections).
 
-    :param args: parsed arguments (``n_train``, ``n_test``, ``seed``)
+    :param s: settings (``n_train``, ``n_test``, ``seed``)
     """
     splits = ScenarioSet.from_intersectionzoo(DATASET).split_by_intersection()
-    train = splits["train"].subsample(args.n_train, seed=args.seed)
+    train = splits["train"].subsample(s.n_train, seed=s.seed)
     train = ScenarioSet([ctx.replace(penetration=p) for ctx in train for p in TRAIN_PENETRATIONS])
-    return train, splits["test"].subsample(args.n_test, seed=args.seed)
+    return train, splits["test"].subsample(s.n_test, seed=s.seed)
 
 
-@dataclass
-class Trained:
-    """A trained model and what it needs to drive a simulation outside the VecEnv.
+def make_raw_env(s: Settings) -> EcoDrivingVecEnv:
+    """The raw env over the training tasks: one SB3 env per AV slot of each SUMO simulation.
 
-    :param model: the PPO model
-    :param mixer: the :class:`~mrmel_sb3.ExpertMixer` it was trained with (experts, bounds, gating)
+    Every slot of every simulation is driven by the same policy. Close it when done (it owns worker
+    processes).
+
+    :param s: settings
+    """
+    train_set, _ = scenario_split(s)
+    return EcoDrivingVecEnv(train_set, n_sims=s.n_sims, slots_per_sim=s.slots, horizon=s.horizon, seed=s.seed)
+
+
+def make_ppo(env: VecEnv, s: Settings, active_index: int, policy: type | str = MRMELPolicy) -> PPO:
+    """PPO trained on the occupied slots only (empty slots are one-step dummy episodes).
+
+    :param env: the env stack (its bottom an :class:`EcoDrivingVecEnv`)
+    :param s: settings (network size, rollout length, seed, TensorBoard folder)
     :param active_index: index of the slot's active flag in the observation
-    :param seconds: training wall time
+    :param policy: ``MRMELPolicy`` over an ``MRMELVecEnv``, or a plain SB3 policy over the raw env
     """
+    policy_kwargs = dict(PAPER_POLICY_KWARGS if s.paper else SMALL_POLICY_KWARGS)
+    if policy is MRMELPolicy:
+        policy_kwargs["active_index"] = active_index  # rollout-time inference on the occupied slots only
+    rollout = s.n_steps * env.num_envs
+    return PPO(
+        policy,
+        env,
+        learning_rate=PAPER_PPO_KWARGS["learning_rate"] if s.paper else SMALL_LEARNING_RATE,
+        n_steps=s.n_steps,
+        batch_size=max(32, rollout // 4),
+        policy_kwargs=policy_kwargs,
+        rollout_buffer_class=ActiveAgentRolloutBuffer,
+        rollout_buffer_kwargs={"active_index": active_index},
+        tensorboard_log=str(s.tensorboard),
+        seed=s.seed,
+        device="cpu",
+    )
 
-    model: PPO
-    mixer: Any
-    active_index: int
-    seconds: float
 
+def learn(model: PPO, s: Settings, active_index: int, name: str, callbacks: Sequence[BaseCallback] = ()) -> Path:
+    """Train for ``s.timesteps`` AV decisions, save ``<out>/<name>.zip`` and print what was trained.
 
-def train(method: str, make_env: MakeEnv, args: argparse.Namespace) -> Trained:
-    """Train ``PPO(MRMELPolicy)`` over a pool of experts on the training scenarios.
+    The budget counts AV decisions (empty slots are not decisions) and stops at the end of the rollout
+    that spends it: SB3's ``total_timesteps`` is only an upper bound here.
 
-    :param method: run name (TensorBoard subfolder and model file)
-    :param make_env: ``raw env -> MRMELVecEnv(raw, experts, ...)`` (the method)
-    :param args: parsed arguments
+    :param model: the model
+    :param s: settings
+    :param active_index: index of the slot's active flag in the observation
+    :param name: run name (TensorBoard subfolder and model file)
+    :param callbacks: more callbacks
+    :return: the TensorBoard folder of this run (``<out>/tb/<name>_<n>``)
     """
-    train_set, _ = scenario_split(args)
-    # One SB3 env per AV slot; every slot of every simulation is driven by the same policy.
-    raw = EcoDrivingVecEnv(train_set, n_sims=args.n_sims, slots_per_sim=args.slots, horizon=args.horizon,
-                           seed=args.seed)  # fmt: skip
-    active = raw.layout.index("active")
-    try:
-        # Experts read the raw (physical) observation: MRMELVecEnv sits directly on the raw env.
-        mixed = make_env(raw)
-        # The env scales its own observations: only rewards are normalised, with statistics from active slots.
-        env = ActiveVecNormalize(mixed, active_index=active, norm_obs=False, norm_reward=True)
-        policy_kwargs = PAPER_POLICY_KWARGS if args.paper else SMALL_POLICY_KWARGS
-        learning_rate = PAPER_PPO_KWARGS["learning_rate"] if args.paper else SMALL_LEARNING_RATE
-        rollout = args.n_steps * env.num_envs
-        model = PPO(
-            MRMELPolicy,
-            env,
-            learning_rate=learning_rate,
-            n_steps=args.n_steps,
-            batch_size=max(32, rollout // 4),
-            policy_kwargs=policy_kwargs,
-            # Only slots holding a vehicle are trained on (empty slots are one-step dummy episodes).
-            rollout_buffer_class=ActiveAgentRolloutBuffer,
-            rollout_buffer_kwargs={"active_index": active},
-            tensorboard_log=str(Path(args.out) / "tb"),
-            seed=args.seed,
-            device="cpu",
-        )
-        start = time.perf_counter()
-        # ExpertUsageCallback logs mrmel/expert_share/<name> per rollout (the paper's Figure 4). The budget
-        # counts AV decisions (empty slots are not decisions) and stops at the rollout that spends it.
-        budget = ActiveDecisionBudget(args.timesteps, active_index=active, progress_bar=not args.no_progress)
-        model.learn(10**12, callback=[ExpertUsageCallback(), budget], tb_log_name=method)
-        seconds = time.perf_counter() - start
-        model.save(Path(args.out) / f"{method}.zip")
-        mixer = mixed.mixer  # the same experts, bounds and gating, to drive simulations outside the VecEnv
-    finally:
-        raw.close()
-    print(f"trained {method} for {model.av_decisions} AV decisions ({model.num_timesteps} slot-steps) in {seconds:.0f} s "
-          f"(TensorBoard: tensorboard --logdir {Path(args.out) / 'tb'})")  # fmt: skip
-    return Trained(model, mixer, active, seconds)
+    budget = ActiveDecisionBudget(s.timesteps, active_index=active_index, progress_bar=s.progress_bar)
+    start = time.perf_counter()
+    model.learn(10**12, callback=[*callbacks, budget], tb_log_name=name)
+    seconds = time.perf_counter() - start
+    model.save(s.out / f"{name}.zip")
+    print(f"trained {name} for {model.av_decisions} AV decisions ({model.num_timesteps} slot-steps) in {seconds:.0f} s "
+          f"(TensorBoard: tensorboard --logdir {s.tensorboard})")  # fmt: skip
+    return Path(model.logger.get_dir() or s.tensorboard)
 
 
 class UsageCounter:
@@ -200,7 +253,7 @@ class Result:
     :param emission_benefit: % less CO2 per vehicle than the baseline (IntersectionZoo's throughput rule)
     :param throughput_benefit: % more completed vehicles than the baseline
     :param episodes: per test scenario, ``(baseline, method)`` metrics
-    :param expert_shares: per expert, share of AV-steps (trained methods only)
+    :param expert_shares: per expert, share of AV-steps (for a :class:`UsageCounter`)
     """
 
     method: str
@@ -210,49 +263,49 @@ class Result:
     expert_shares: dict[str, float] = field(default_factory=dict)
 
 
-def evaluate(method: str, controller: Any, args: argparse.Namespace) -> Result:
-    """One episode per held-out scenario with the controller, and one with everyone human.
+#: Held-out tasks with their all-human episode (computed once, compared with every controller).
+Baseline = list[tuple[ScenarioContext, EpisodeMetrics]]
+
+
+def baseline_episodes(s: Settings) -> Baseline:
+    """One all-human episode per held-out task: every vehicle a human SUMO driver (penetration 0).
+
+    :param s: settings (``horizon``, ``seed``)
+    """
+    _, test_set = scenario_split(s)
+    return [(ctx, run_controller(ctx, None, seed=s.seed, horizon=s.horizon, penetration=0.0)) for ctx in test_set]
+
+
+def evaluate(method: str, controller: Any, s: Settings, baseline: Baseline | None = None) -> Result:
+    """One episode per held-out task with the controller, against the all-human episode of the same task and seed.
 
     :param method: name printed in the result
     :param controller: what ``run_controller`` accepts: ``"idm"``, ``"glosa"``, an expert, or a
         function ``raw observations -> accelerations`` (e.g. a :class:`UsageCounter`)
-    :param args: parsed arguments (``horizon``, ``seed``, ``eval_penetration``)
+    :param s: settings (``horizon``, ``seed``, ``eval_penetration``)
+    :param baseline: from :func:`baseline_episodes` (``None``: run it here)
     """
-    _, test_set = scenario_split(args)
+    baseline = baseline if baseline is not None else baseline_episodes(s)
     episodes = []
-    for ctx in test_set:
-        # The baseline: the same scenario and seed, every vehicle a human SUMO driver (penetration 0).
-        base = run_controller(ctx, None, seed=args.seed, horizon=args.horizon, penetration=0.0)
-        ours = run_controller(ctx, controller, seed=args.seed, horizon=args.horizon, penetration=args.eval_penetration)
+    for ctx, base in baseline:
+        ours = run_controller(ctx, controller, seed=s.seed, horizon=s.horizon, penetration=s.eval_penetration)
         episodes.append((base, ours))
     # keyed (scenario, model seed, traffic seed), as compare() keys evaluation rows
-    baseline = {(b.scenario, 0, b.seed): (b.co2_per_vehicle, float(b.throughput)) for b, _ in episodes}
+    base_by_key = {(b.scenario, 0, b.seed): (b.co2_per_vehicle, float(b.throughput)) for b, _ in episodes}
     measured = {(m.scenario, 0, m.seed): (m.co2_per_vehicle, float(m.throughput)) for _, m in episodes}
-    benefit = aggregate_benefit(measured, baseline)
+    benefit = aggregate_benefit(measured, base_by_key)
     shares = controller.shares() if isinstance(controller, UsageCounter) else {}
     return Result(method, benefit.emission, benefit.throughput, episodes, shares)
 
 
-def evaluate_trained(method: str, trained: Trained, args: argparse.Namespace) -> Result:
-    """:func:`evaluate` a trained model through an :class:`~mrmel_sb3.MRMELController` (deterministic).
-
-    :param method: name printed in the result
-    :param trained: output of :func:`train`
-    :param args: parsed arguments
-    """
-    # VecNormalize only normalised rewards, so the controller feeds the raw observation to the policy.
-    controller = MRMELController(trained.model, trained.mixer, deterministic=True)
-    return evaluate(method, UsageCounter(controller, trained.active_index), args)
-
-
-def print_result(result: Result, args: argparse.Namespace) -> None:
-    """Print the evaluation readably: per scenario, then the aggregate benefit and the expert shares.
+def print_result(result: Result, s: Settings) -> None:
+    """Print an evaluation readably: per scenario, then the aggregate benefit and the expert shares.
 
     :param result: output of :func:`evaluate`
-    :param args: parsed arguments
+    :param s: settings
     """
     print(f"\n{result.method} on {len(result.episodes)} held-out {DATASET} task(s), "
-          f"AV penetration {args.eval_penetration:.0%}, horizon {args.horizon:g} s, seed {args.seed}:")  # fmt: skip
+          f"AV penetration {s.eval_penetration:.0%}, horizon {s.horizon:g} s, seed {s.seed}:")  # fmt: skip
     print(f"  {'scenario':<24} {'CO2 g/veh (human)':>18} {'CO2 g/veh':>10} {'veh (human)':>12} {'veh':>5}")
     for base, ours in result.episodes:
         print(f"  {ours.scenario:<24} {base.co2_per_vehicle:>18.1f} {ours.co2_per_vehicle:>10.1f} "
@@ -261,32 +314,3 @@ def print_result(result: Result, args: argparse.Namespace) -> None:
           "(vs. all human drivers; no emission credit where throughput drops)")  # fmt: skip
     if result.expert_shares:
         print("  expert shares: " + ", ".join(f"{n} {s:.0%}" for n, s in result.expert_shares.items()))
-
-
-def run_training_example(method: str, description: str, make_env: MakeEnv, argv: Sequence[str] | None) -> Result:
-    """The whole training example: parse, train, evaluate on held-out scenarios, print.
-
-    :param method: run name
-    :param description: the script's description (``--help``)
-    :param make_env: ``raw env -> MRMELVecEnv(raw, experts, ...)`` (the method)
-    :param argv: command-line arguments
-    """
-    args = parse_args(description, argv)
-    trained = train(method, make_env, args)
-    result = evaluate_trained(method, trained, args)
-    print_result(result, args)
-    return result
-
-
-def run_controller_example(method: str, description: str, controller: Any, argv: Sequence[str] | None) -> Result:
-    """The fixed-controller example: evaluate it against the all-human baseline and print.
-
-    :param method: name printed
-    :param description: the script's description (``--help``)
-    :param controller: ``"idm"``, ``"glosa"`` or an expert
-    :param argv: command-line arguments
-    """
-    args = parse_args(description, argv, train=False)
-    result = evaluate(method, controller, args)
-    print_result(result, args)
-    return result

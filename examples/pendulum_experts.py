@@ -29,7 +29,24 @@ __all__ = [
     "rollout_controller",
 ]
 
-if __name__ == "__main__":
+
+def main(n_episodes: int = 100) -> dict[str, float]:
+    """Each expert's standalone return, and the hand-made switching controller's.
+
+    :param n_episodes: episodes per controller
+    :return: controller name -> mean return
+    """
+    returns = {}
     for expert in [*make_pendulum_experts(), SwitchingController()]:
-        ret = rollout_controller(expert, n_episodes=100)
+        ret = rollout_controller(expert, n_episodes=n_episodes)
         print(f"{expert.name:>16}: return {ret.mean():8.1f} ± {ret.std():6.1f} over {len(ret)} episodes")
+        returns[expert.name] = float(ret.mean())
+    return returns
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description="standalone returns of the Pendulum-v1 experts")
+    parser.add_argument("--n-episodes", type=int, default=100, help="episodes per controller")
+    main(parser.parse_args().n_episodes)

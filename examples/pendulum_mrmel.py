@@ -7,7 +7,7 @@ alone; the agent chooses one expert per step and adds a residual torque.
 Usage::
 
     python examples/pendulum_mrmel.py                      # ~1 minute on 2 cores
-    python examples/pendulum_mrmel.py --timesteps 100000 --seed 1 --tensorboard-log runs/pendulum
+    python examples/pendulum_mrmel.py --total-timesteps 100000 --seed 1 --tensorboard-log runs/pendulum
     tensorboard --logdir runs/pendulum                     # mrmel/expert_share/<name>, ...
 """
 
@@ -80,10 +80,13 @@ def main(
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description="MRMEL on Pendulum-v1")
-    parser.add_argument("--timesteps", type=int, default=60_000, help="training budget (env steps)")
+    parser.add_argument("--total-timesteps", "--timesteps", dest="timesteps", type=int, default=60_000,
+                        help="training budget (env steps)")  # fmt: skip
     parser.add_argument("--seed", type=int, default=0, help="random seed")
     parser.add_argument("--tensorboard-log", type=str, default=None, help="TensorBoard log folder")
+    parser.add_argument("--n-steps", type=int, default=None, help="PPO rollout length per env (default: rl-zoo's 1024)")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     args = parser.parse_args()
     # Tiny networks: one torch thread is faster than several fighting over 2 cores.
     th.set_num_threads(1)
-    main(args.timesteps, args.seed, args.tensorboard_log)
+    main(args.timesteps, args.seed, args.tensorboard_log, progress_bar=not args.no_progress, n_steps=args.n_steps)
