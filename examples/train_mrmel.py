@@ -101,9 +101,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Result]:
     finally:
         raw.close()
 
-    # What the callback logged, read back from the event files of this run.
-    shares = {tag.removeprefix(SHARE_PREFIX): values[-1] for tag, (_, values) in read_scalars(logs).items()
-              if tag.startswith(SHARE_PREFIX)}  # fmt: skip
+    # What the callback logged, read back from the event files of this run: tag -> (steps, values).
+    series = read_scalars(logs)
+    shares = {n: series[SHARE_PREFIX + n][1][-1] for n in mixer.expert_names if SHARE_PREFIX + n in series}
     print("expert shares in the last training rollout: " + ", ".join(f"{n} {v:.0%}" for n, v in shares.items()))
     print(f"expert usage over training (Figure 4): {plot_expert_usage(logs, s.out / 'expert_usage.png')}")
 

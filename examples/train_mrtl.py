@@ -66,7 +66,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Result]:
     for result in results.values():
         print_result(result, s)
     gain = results["mrtl"].emission_benefit - results["glosa"].emission_benefit
-    print(f"\nthe residual's share of the emission benefit: {gain:+.2f} points over GLOSA alone")
+    print(f"\nwhat the residual adds: {gain:+.2f} points of emission benefit over GLOSA alone")
     return results
 
 

@@ -32,7 +32,7 @@ pytest.importorskip("libsumo")
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "mrmel.yaml"
 
-# Scenario builds go to a temporary cache for the session, never ~/.cache. Set at import (collection), so
+# Scenario builds go to a temporary cache for the test run, never ~/.cache. Set at import (collection), so
 # that the forkserver the simulations' worker processes fork from, started later, inherits it.
 if "MRMEL_SB3_CACHE" not in os.environ:
     _CACHE = tempfile.mkdtemp(prefix="mrmel-sb3-test-cache-")
@@ -401,7 +401,8 @@ def test_module_entry_point_exit_status(evaluations: dict[str, Path], tmp_path: 
                          "--out", str(tmp_path)], capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT)  # fmt: skip
     assert ok.returncode == 0, ok.stderr
     assert (tmp_path / "table.md").is_file() and "wrote" in ok.stdout
-    bad = subprocess.run([sys.executable, "-m", "mrmel_sb3.experiments.cli", "train", str(CONFIG), "--set", "ppo.bogus=1"],
+    # ``python -m mrmel_sb3`` is the same command line
+    bad = subprocess.run([sys.executable, "-m", "mrmel_sb3", "train", str(CONFIG), "--set", "ppo.bogus=1"],
                          capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT, cwd=tmp_path)  # fmt: skip
     assert bad.returncode == 2
     assert bad.stderr.strip().splitlines() == [bad.stderr.strip()]
@@ -417,7 +418,7 @@ def test_console_script_exit_status(tmp_path: Path) -> None:
 
 
 def test_every_flag_has_help() -> None:
-    """``--help`` documents every flag and argument of every subcommand (issue 10)."""
+    """``--help`` documents every flag and argument of every subcommand."""
     import argparse
 
     from mrmel_sb3.experiments.cli import _parser
@@ -438,7 +439,7 @@ def test_every_flag_has_help() -> None:
 
 def test_baseline_without_config_follows_the_packaged_configs(tmp_path: Path) -> None:
     """``evaluate idm`` without ``--config`` uses the packaged ``idm`` config: the same tasks, slots and
-    settings as the packaged learned configs, so its rows compare with theirs (issue 10)."""
+    settings as the packaged learned configs, so its rows compare with theirs."""
     from mrmel_sb3.experiments.config import load_config
     from mrmel_sb3.experiments.evaluation import settings_hash
 
