@@ -45,6 +45,7 @@ from mrmel_sb3 import (
 )
 from mrmel_sb3.ecodriving.observation import ObservationLayout
 from mrmel_sb3.experiments.plots import SHARE_PREFIX, plot_expert_usage, read_scalars
+from mrmel_sb3.experts import ObsBatch
 
 #: The paper's pool, by registry name, in its order.
 PAPER_POOL = ("glosa", "idm", "const_acc", "const_dec", "zero")
@@ -56,7 +57,8 @@ def cruise_expert(layout: ObservationLayout) -> FunctionExpert:
     :param layout: the env's observation layout (the observation is scaled; ``layout.raw`` undoes it)
     """
 
-    def cruise(obs: np.ndarray) -> np.ndarray:
+    def cruise(obs: ObsBatch) -> np.ndarray:
+        assert isinstance(obs, np.ndarray)  # the eco-driving observation is a flat Box
         gap = layout.raw(obs, "speed_limit") - layout.raw(obs, "speed")  # m/s
         return np.clip(gap / 2.0, -3.0, 3.0).astype(np.float32)[:, None]  # m/s², shape (n, 1)
 

@@ -253,7 +253,8 @@ def test_the_kill_took_the_whole_process_group(interrupted: dict) -> None:
 def test_resumes_at_the_newest_checkpoint(interrupted: dict) -> None:
     folder, decisions = _resumed_at(interrupted)
     assert folder == interrupted["newest"].name
-    assert decisions == _decisions_of(interrupted["newest"]) >= INTERVAL  # a scheduled checkpoint, not the start
+    # the snapshot: the resumed run may have rotated the checkpoint folder itself away (it keeps 3)
+    assert decisions == _decisions_of(interrupted["snapshot"]) >= INTERVAL  # a scheduled checkpoint, not the start
     assert _step_of(interrupted["newest"]) > ROLLOUT
 
 
@@ -413,7 +414,7 @@ def test_resume_hands_learn_the_checkpoint(interrupted: dict, resume_start: dict
     """Step count, weights, Adam state, VecNormalize statistics and sampler state are the checkpoint's."""
     snapshot = interrupted["snapshot"]
     assert resume_start["num_timesteps"] == _step_of(interrupted["newest"])
-    assert resume_start["av_decisions"] == _decisions_of(interrupted["newest"])  # the budget's count continues
+    assert resume_start["av_decisions"] == _decisions_of(interrupted["snapshot"])  # the budget's count continues
     assert resume_start["reset_num_timesteps"] is False  # SB3 would restart the step count (and the TB steps)
     _assert_same_tensors(resume_start["policy"], _policy_state(snapshot / "model.zip"))
     saved = _optimizer_state(snapshot / "model.zip")

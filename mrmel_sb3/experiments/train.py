@@ -218,9 +218,10 @@ def train(cfg: ExperimentConfig, run_dir: str | Path, resume: bool = False, prog
             state = load_env_state(checkpoint)
             if state is not None:
                 raw.set_state(state)
+            env = factory.wrap_env(cfg, raw)
             stats = checkpoint / "vecnormalize.pkl"
-            # the normalisation statistics continue too: a resumed run sees the rewards scaled as before
-            env = VecNormalize.load(str(stats), factory.wrap_env(cfg, raw).venv) if stats.is_file() else factory.wrap_env(cfg, raw)  # fmt: skip
+            if stats.is_file():  # the reward scale continues where the checkpoint left it
+                env = VecNormalize.load(str(stats), env.venv)
             model = factory.algorithm_class(cfg).load(
                 checkpoint / "model.zip", env=env, device="cpu", tensorboard_log=str(run.tensorboard)
             )
