@@ -1,9 +1,12 @@
-"""The README's result tables are what ``tools/readme_tables.py`` makes from the committed result files."""
+"""The result tables of the README, the docs and the research log are what ``tools/readme_tables.py`` makes
+from the committed result files."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
+import pytest
 from helpers_envs import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -13,21 +16,61 @@ def _tool():
     return load_script(ROOT / "tools" / "readme_tables.py")
 
 
+def _names(tool, path: Path) -> list[str]:
+    return [m.group("name") for m in tool._pattern(path).finditer(path.read_text())]
+
+
 def test_readme_tables_equal_what_the_command_makes():
     tool = _tool()
-    text = (ROOT / "README.md").read_text()
-    names = [m.group("name") for m in tool.BLOCK.finditer(text)]
-    assert {"task-check", "quickstart", "sweep", "reproduction", "reproduction-seed0", "reproduction-times",
-            "training-throughput", "default-reproduction", "default-reproduction-times"} <= set(names)  # fmt: skip
-    assert tool.stale_blocks(text) == [], "run python tools/readme_tables.py"
+    assert {"quickstart", "reproduction"} <= set(_names(tool, tool.README))
+    assert tool.stale_blocks(tool.README.read_text(), tool.README) == [], "run python tools/readme_tables.py"
 
 
-def test_a_hand_edited_number_is_caught():
+def test_results_page_tables_equal_what_the_command_makes():
     tool = _tool()
-    text = (ROOT / "README.md").read_text()
-    import re
+    page = tool.RESULTS_RST
+    assert {"quickstart", "reproduction", "reproduction-seed0", "reproduction-times", "default-reproduction",
+            "default-reproduction-times", "sweep", "sweep32"} <= set(_names(tool, page))  # fmt: skip
+    assert tool.stale_blocks(page.read_text(), page) == [], "run python tools/readme_tables.py"
 
-    block = next(m for m in tool.BLOCK.finditer(text) if m.group("name") == "task-check")
+
+def test_every_target_is_up_to_date_and_the_check_passes(capsys: pytest.CaptureFixture[str]):
+    tool = _tool()
+    paths = tool.targets()
+    assert tool.RESULTS_RST in paths and any(p.parent == tool.RESEARCH_LOG for p in paths)
+    assert tool.main(["--check"]) == 0, capsys.readouterr().out
+
+
+def test_the_results_page_has_the_readme_headline_as_rst():
+    tool = _tool()
+    md, rst = tool.README.read_text(), tool.RESULTS_RST.read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| mrmel |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert "   * - mrmel\n" + "".join(f"     - {c}\n" for c in cells[1:]) in rst
+
+
+@pytest.mark.parametrize("target", ["README.md", "docs/guide/results.rst"])
+def test_a_hand_edited_number_is_caught(target: str):
+    tool = _tool()
+    path = ROOT / target
+    text = path.read_text()
+    block = next(m for m in tool._pattern(path).finditer(text) if m.group("name") == "quickstart")
     number = re.search(r"\d+\.\d\d", block.group("body")).group(0)  # the first measured number of the table
     edited = text.replace(block.group("body"), block.group("body").replace(number, f"{float(number) + 1:.2f}", 1), 1)
-    assert edited != text and tool.stale_blocks(edited) == ["task-check"]
+    assert edited != text and tool.stale_blocks(edited, path) == ["quickstart"]
+
+
+def test_to_rst_keeps_every_row_and_quotes_code():
+    tool = _tool()
+    md = "| a | `b` |\n| --- | ---: |\n| x `y` | |\n\n| c |\n| --- |\n| d |\n"
+    rst = tool.to_rst(md)
+    assert rst.count(".. list-table::") == 2
+    assert "   * - x ``y``\n     -\n" in rst and "     - ``b``" in rst and "   * - d" in rst
+    with pytest.raises(ValueError, match="not a Markdown table"):
+        tool.to_rst("just text\nmore")
+
+
+def test_an_unknown_block_is_refused():
+    tool = _tool()
+    with pytest.raises(ValueError, match="unknown"):
+        tool.render("<!-- generated: nope -->\n<!-- end generated -->", tool.README)

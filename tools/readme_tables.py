@@ -1,16 +1,26 @@
-"""Generate the README's result tables from the committed result files (and check they match).
+"""Generate the result tables of the README, the docs and the research log from the committed result files.
 
-Every measured table of the README sits between two markers::
+Every measured table of ``README.md``, ``docs/guide/results.rst`` and ``research/log/*.md`` sits between two
+markers and is rebuilt by the generator ``NAME`` below from files committed under ``results/``,
+``research/results/`` or ``benchmarks/results/``, so that no number of those tables is typed by hand.
+In Markdown::
 
     <!-- generated: NAME -->
     | ... the table ... |
     <!-- end generated -->
 
-and is rebuilt by the generator ``NAME`` below from files committed under ``results/`` or
-``benchmarks/results/``, so that no number of those tables is typed by hand.
+and in reStructuredText (the same rows as a ``list-table``)::
 
-    python tools/readme_tables.py           # rewrite the tables in README.md
-    python tools/readme_tables.py --check   # exit 1 (naming the tables) when README.md differs
+    .. generated: NAME
+
+    .. list-table:: ...
+
+    .. end generated
+
+Usage::
+
+    python tools/readme_tables.py           # rewrite the tables in every target file
+    python tools/readme_tables.py --check   # exit 1 (naming the files and tables) when one differs
 
 ``tests/test_readme_tables.py`` runs the check.
 """
@@ -27,7 +37,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
+RESULTS_RST = ROOT / "docs" / "guide" / "results.rst"
+RESEARCH_LOG = ROOT / "research" / "log"
+#: a generated block of a Markdown file
 BLOCK = re.compile(r"(<!-- generated: (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- end generated -->)", re.S)
+#: a generated block of a reStructuredText file
+RST_BLOCK = re.compile(r"(\.\. generated: (?P<name>[\w-]+)\n)(?P<body>.*?)(\.\. end generated\n)", re.S)
 
 
 def _read(path: Path) -> list[dict[str, str]]:
@@ -96,18 +111,19 @@ def _curve_points(curve: Path) -> list[tuple[int, list[float]]]:
     return [(step, [float(pens[p][k]) for p, k in _CELLS]) for step, pens in sorted(by_step.items())]
 
 
-def _curves_table(folder: Path, labels: dict[str, str] | None = None) -> str:
-    """References (``references_validation.csv``) and every ``<run>_eval_curve.csv`` of a folder, one line
-    per held-out evaluation; ``labels`` names the runs (default: the file names)."""
+def _curves_table(folders: list[Path], labels: dict[str, str] | None = None) -> str:
+    """References (``references_validation.csv`` of the first folder) and every ``<run>_eval_curve.csv`` of
+    the folders, one line per held-out evaluation; ``labels`` names the runs (default: the file names)."""
     lines = ["| validation, 1 seed (% of all-human) | 30 % emission | 30 % throughput | 100 % emission | 100 % throughput |",
              "| --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
-    lines += _reference_lines(_table(folder / "references_validation.csv"))
+    lines += _reference_lines(_table(folders[0] / "references_validation.csv"))
 
     def run_of(curve: Path) -> str:
         return curve.name[: -len("_eval_curve.csv")]
 
-    # by label: the sessions' runs stay together (session 4's labels start "session 4: ")
-    for curve in sorted(folder.glob("*_eval_curve.csv"), key=lambda c: (labels or {}).get(run_of(c), run_of(c))):
+    curves = [c for folder in folders for c in folder.glob("*_eval_curve.csv")]
+    # by label, so that the runs of one setting stay together
+    for curve in sorted(curves, key=lambda c: (labels or {}).get(run_of(c), run_of(c))):
         run = run_of(curve)
         name = (labels or {}).get(run, f"{_read(curve)[0]['method']} `{run}`")
         for step, vals in _curve_points(curve):
@@ -115,13 +131,27 @@ def _curves_table(folder: Path, labels: dict[str, str] | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
-def sweep() -> str:
-    """The validation sweep of this recipe (``results/sweep-validation``: runs' curves and references)."""
-    folder = ROOT / "results/sweep-validation"
+#: the 16-task validation sweep: the runs of the package's settings, and those of the variants since moved
+SWEEP_16 = ROOT / "results/sweep-validation"
+SWEEP_16_RESEARCH = ROOT / "research/results/sweep-validation"
+
+
+def _sweep(folders: list[Path]) -> str:
     labels = {}
-    for config in sorted(folder.glob("*_setting.txt")):
-        labels[config.name[: -len("_setting.txt")]] = config.read_text().strip()
-    return _curves_table(folder, labels)
+    for folder in folders:
+        for config in sorted(folder.glob("*_setting.txt")):
+            labels[config.name[: -len("_setting.txt")]] = config.read_text().strip()
+    return _curves_table(folders, labels)
+
+
+def sweep() -> str:
+    """The validation sweep that chose the recipe (``results/sweep-validation``: runs' curves and references)."""
+    return _sweep([SWEEP_16])
+
+
+def sweep_all() -> str:
+    """The same sweep with the runs of the variants since moved to ``research/results/sweep-validation``."""
+    return _sweep([SWEEP_16, SWEEP_16_RESEARCH])
 
 
 def _compare_table(csvs: list[Path]) -> str:
@@ -201,20 +231,26 @@ def default_reproduction_times() -> str:
     return "\n".join(lines) + "\n"
 
 
-def sweep32() -> str:
-    """Session 5's validation on 32 tasks (``results/sweep-validation-32``): every held-out evaluation of
-    every run, then each setting's mean of its final models over training seeds (``<run>_setting.txt``:
-    setting, seed)."""
-    folder = ROOT / "results/sweep-validation-32"
+VALIDATION_32 = ROOT / "results/sweep-validation-32"
+VALIDATION_32_RESEARCH = ROOT / "research/results/sweep-validation-32"
+
+
+def _sweep32(folders: list[Path], runs_matching: str = r".*") -> str:
+    """The validation on 32 tasks: every held-out evaluation of every run whose name matches
+    ``runs_matching``, then each setting's mean of its final models over training seeds
+    (``<run>_setting.txt``: setting, seed); references from ``results/sweep-validation-32``."""
     head = ["| validation, 32 tasks, 1 traffic seed (% of all-human) | 30 % emission | 30 % throughput | 100 % emission | 100 % throughput |",
             "| --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
-    refs_lines = _reference_lines(_table(folder / "references_validation.csv"))
+    refs_lines = _reference_lines(_table(VALIDATION_32 / "references_validation.csv"))
     settings: dict[str, list[tuple[int, list[tuple[int, list[float]]]]]] = {}
-    for curve in folder.glob("*_eval_curve.csv"):
-        run = curve.name[: -len("_eval_curve.csv")]
-        setting, seed = (folder / f"{run}_setting.txt").read_text().split("\n")[:2]
-        points = _curve_points(curve)
-        settings.setdefault(setting, []).append((int(seed), points))
+    for folder in folders:
+        for curve in folder.glob("*_eval_curve.csv"):
+            run = curve.name[: -len("_eval_curve.csv")]
+            if not re.fullmatch(runs_matching, run):
+                continue
+            setting, seed = (folder / f"{run}_setting.txt").read_text().split("\n")[:2]
+            points = _curve_points(curve)
+            settings.setdefault(setting, []).append((int(seed), points))
     runs, means = list(head), list(head)
     runs[0] = runs[0].replace("(% of all-human)", "(% of all-human), every held-out evaluation per training seed")
     means[0] = means[0].replace("(% of all-human)", "(% of all-human), final models, mean over training seeds")
@@ -231,14 +267,38 @@ def sweep32() -> str:
     return "\n".join(runs) + "\n\n" + "\n".join(means) + "\n"
 
 
-TASKGATE_SWEEP = ROOT / "results/sweep-validation-taskgate"
-VALIDATION_32 = ROOT / "results/sweep-validation-32"
+def sweep32() -> str:
+    """The validation on 32 tasks of the package's settings (``results/sweep-validation-32``)."""
+    return _sweep32([VALIDATION_32])
+
+
+#: runs of the research log's entries on the 32 validation tasks (by run name)
+_GATE_CREDIT_RUNS = r"mrmel_(cf|cfb|avidm|duo|hold40)_s\d|m\w+_std16_s0|mrmel_soft_s3|mrmel_recipe\w*_mc0[68]"
+_HANDOVER_RUNS = r"mrmel_sumo\w*"
+
+
+def log_validation32() -> str:
+    """Research log, 2026-12-15: the recipe over training seeds and the first settings on 32 tasks."""
+    return _sweep32([VALIDATION_32, VALIDATION_32_RESEARCH], rf"(?!({_GATE_CREDIT_RUNS}|{_HANDOVER_RUNS})$).*")
+
+
+def log_gate_credit() -> str:
+    """Research log, 2026-12-15: the gate's own credit, larger and smaller pools, holds, the fallback rule."""
+    return _sweep32([VALIDATION_32, VALIDATION_32_RESEARCH], _GATE_CREDIT_RUNS)
+
+
+def log_handover() -> str:
+    """Research log, 2026-12-18: an expert that hands the step over to SUMO's driver (``mrmel_sumo``)."""
+    return _sweep32([VALIDATION_32, VALIDATION_32_RESEARCH], _HANDOVER_RUNS)
+
+
+TASKGATE_SWEEP = ROOT / "research/results/sweep-validation-taskgate"
 
 
 def taskgate_settings() -> dict[str, list[tuple[int, list[float]]]]:
-    """Session 9's validation models by setting: ``setting -> [(training seed, the four benefits)]``, each
-    model's ``<run>.csv`` of ``results/sweep-validation-taskgate`` (``<run>_setting.txt``: setting, seed)
-    scored against the all-human baseline of ``results/sweep-validation-32``."""
+    """The task gate's validation models by setting: ``setting -> [(training seed, the four benefits)]``,
+    each model's ``<run>.csv`` of ``research/results/sweep-validation-taskgate`` (``<run>_setting.txt``:
+    setting, seed) scored against the all-human baseline of ``results/sweep-validation-32``."""
     settings: dict[str, list[tuple[int, list[float]]]] = {}
     for setting_file in TASKGATE_SWEEP.glob("*_setting.txt"):
         run = setting_file.name[: -len("_setting.txt")]
@@ -250,8 +310,8 @@ def taskgate_settings() -> dict[str, list[tuple[int, list[float]]]]:
 
 
 def sweep_taskgate() -> str:
-    """Session 9's validation of the task gate's residual policy (:func:`taskgate_settings`): every model,
-    then each setting's mean."""
+    """The validation of the task gate's residual policy (:func:`taskgate_settings`): every model, then each
+    setting's mean."""
     head = ["| validation, 32 tasks, traffic seed 0 (% of all-human) | 30 % emission | 30 % throughput | 100 % emission | 100 % throughput |",
             "| --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
     runs, means = list(head), list(head)
@@ -280,60 +340,113 @@ GENERATORS: dict[str, Callable[[], str]] = {
     "task-check": task_check,
     "quickstart": quickstart,
     "sweep": sweep,
+    "sweep-all": sweep_all,
     "sweep32": sweep32,
+    "log-validation32": log_validation32,
+    "log-gate-credit": log_gate_credit,
+    "log-handover": log_handover,
     "sweep-taskgate": sweep_taskgate,
     "training-throughput": training_throughput,
     "reproduction": _include("results/reproduction/table.md"),
     "reproduction-seed0": reproduction_seed0,
     "reproduction-times": reproduction_times,
     "default-reproduction": _include("results/reproduction-default/table.md"),
-    "reproduction-taskgate": _include("results/reproduction-taskgate/table.md"),
-    "reproduction-taskgate-32": _include("results/reproduction-taskgate/test32/table.md"),
-    "reproduction-taskgate-158": _include("results/reproduction-taskgate/test158/table.md"),
+    "reproduction-taskgate": _include("research/results/reproduction-taskgate/table.md"),
+    "reproduction-taskgate-32": _include("research/results/reproduction-taskgate/test32/table.md"),
+    "reproduction-taskgate-158": _include("research/results/reproduction-taskgate/test158/table.md"),
     "default-reproduction-times": default_reproduction_times,
 }
 
 
-def render(text: str) -> str:
-    """README text with every generated block rebuilt.
+def _rst_cell(cell: str) -> str:
+    """A Markdown table cell as reST inline text (````code```` for ```code```)."""
+    return re.sub(r"(?<!`)`([^`]+)`(?!`)", r"``\1``", cell.strip())
 
-    :param text: README text
+
+def to_rst(markdown: str) -> str:
+    """Markdown pipe tables (separated by blank lines) as reST ``list-table`` directives, the same rows.
+
+    :param markdown: what a generator makes: one or more tables, a header row and a ``---`` row each
+    """
+    out = []
+    for table in (t for t in markdown.strip().split("\n\n") if t.strip()):
+        rows = [[_rst_cell(c) for c in line.strip().strip("|").split("|")] for line in table.strip().splitlines()]
+        if len(rows) < 2 or not all(set(c) <= set("-: ") for c in rows[1]):
+            raise ValueError(f"not a Markdown table: {table[:80]!r}")
+        lines = [".. list-table::", "   :header-rows: 1", ""]
+        for row in [rows[0], *rows[2:]]:
+            for i, cell in enumerate(row):
+                lines.append(("   * -" if i == 0 else "     -") + (f" {cell}" if cell else ""))
+        out.append("\n".join(lines))
+    return "\n\n".join(out)
+
+
+def _pattern(path: Path) -> re.Pattern[str]:
+    return RST_BLOCK if path.suffix == ".rst" else BLOCK
+
+
+def _make(name: str, path: Path) -> str:
+    """The body of block ``name`` in a file like ``path`` (Markdown, or reST with blank lines around)."""
+    if name not in GENERATORS:
+        raise ValueError(f"{path.name}: generated block {name!r} is unknown; known: {sorted(GENERATORS)}")
+    table = GENERATORS[name]()
+    return "\n" + to_rst(table) + "\n\n" if path.suffix == ".rst" else table
+
+
+def render(text: str, path: Path = README) -> str:
+    """The text of a target file with every generated block rebuilt.
+
+    :param text: the file's text
+    :param path: the file (its suffix selects Markdown or reST markers)
     :raises ValueError: on a block naming an unknown generator
     """
 
     def rebuild(m: re.Match[str]) -> str:
-        name = m.group("name")
-        if name not in GENERATORS:
-            raise ValueError(f"README: generated block {name!r} is unknown; known: {sorted(GENERATORS)}")
-        return m.group(1) + GENERATORS[name]() + m.group(4)
+        return m.group(1) + _make(m.group("name"), path) + m.group(4)
 
-    return BLOCK.sub(rebuild, text)
+    return _pattern(path).sub(rebuild, text)
 
 
-def stale_blocks(text: str) -> list[str]:
+def stale_blocks(text: str, path: Path = README) -> list[str]:
     """Names of the generated blocks whose text differs from what the generators make.
 
-    :param text: README text
+    :param text: the file's text
+    :param path: the file (its suffix selects Markdown or reST markers)
     """
-    fresh = {m.group("name"): m.group("body") for m in BLOCK.finditer(render(text))}
-    return [m.group("name") for m in BLOCK.finditer(text) if m.group("body") != fresh[m.group("name")]]
+    pattern = _pattern(path)
+    fresh = {m.group("name"): m.group("body") for m in pattern.finditer(render(text, path))}
+    return [m.group("name") for m in pattern.finditer(text) if m.group("body") != fresh[m.group("name")]]
+
+
+def targets() -> list[Path]:
+    """The files with generated tables: the README, the docs' guide pages (``results.rst`` among them) and
+    the research log's entries."""
+    docs = sorted(RESULTS_RST.parent.glob("*.rst"))
+    return [p for p in (README, *docs, *sorted(RESEARCH_LOG.glob("*.md"))) if p.is_file()]
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="do not write; exit 1 when a table is stale")
     args = parser.parse_args(argv)
-    text = README.read_text()
-    if args.check:
-        stale = stale_blocks(text)
-        if stale:
-            print(f"README.md: stale generated tables {stale}; run python tools/readme_tables.py")
-            return 1
-        print(f"README.md: {len(BLOCK.findall(text))} generated tables up to date")
-        return 0
-    README.write_text(render(text))
-    print(f"README.md: {len(BLOCK.findall(text))} generated tables written")
-    return 0
+    status = 0
+    for path in targets():
+        text = path.read_text()
+        name = path.relative_to(ROOT)
+        n = len(_pattern(path).findall(text))
+        if n == 0:
+            continue
+        if args.check:
+            stale = stale_blocks(text, path)
+            if stale:
+                print(f"{name}: stale generated tables {stale}; run python tools/readme_tables.py")
+                status = 1
+            else:
+                print(f"{name}: {n} generated tables up to date")
+            continue
+        path.write_text(render(text, path))
+        print(f"{name}: {n} generated tables written")
+    return status
 
 
 if __name__ == "__main__":

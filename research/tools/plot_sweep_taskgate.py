@@ -1,7 +1,7 @@
-"""Figure of session 9's validation (``results/sweep-validation-taskgate``): each setting's emission benefit
-per training seed at 30 % and 100 % AVs, against GLOSA and the task gate without a residual.
+"""Figure of the task gate's validation (``research/results/sweep-validation-taskgate``): each setting's
+emission benefit per training seed at 30 % and 100 % AVs, against GLOSA and the task gate without a residual.
 
-    python tools/plot_sweep_taskgate.py      # writes results/sweep-validation-taskgate/settings.png
+    python research/tools/plot_sweep_taskgate.py   # writes research/results/sweep-validation-taskgate/settings.png
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "tools"))
 
 from readme_tables import TASKGATE_SWEEP, VALIDATION_32, _table, taskgate_settings  # noqa: E402
@@ -22,7 +22,7 @@ from readme_tables import TASKGATE_SWEEP, VALIDATION_32, _table, taskgate_settin
 
 def main() -> None:
     refs = _table(VALIDATION_32 / "references_validation.csv")
-    # the emission benefits at 30 % and 100 % of each model (the cells 0 and 2 of the README's rows)
+    # the emission benefits at 30 % and 100 % of each model (the cells 0 and 2 of the research log's rows)
     settings = {
         name: [(vals[0], vals[2]) for _, vals in sorted(models)] for name, models in taskgate_settings().items()
     }
@@ -41,7 +41,7 @@ def main() -> None:
         ax.grid(axis="x", alpha=0.3)
     axes[0].set_yticks(range(len(names)))
     axes[0].set_yticklabels([n.replace(" (", "\n(", 1) if len(n) > 60 else n for n in names], fontsize=7)
-    fig.suptitle("Validation, 32 tasks, traffic seed 0: the residual under the task gate (session 9); "
+    fig.suptitle("Validation, 32 tasks, traffic seed 0: the residual under the task gate; "
                  "dots: training seeds, bars: their mean", fontsize=10)  # fmt: skip
     fig.tight_layout()
     out = TASKGATE_SWEEP / "settings.png"
