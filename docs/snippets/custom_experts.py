@@ -40,7 +40,6 @@ env = MRMELVecEnv(
     make_vec_env("Pendulum-v1", n_envs=4, seed=0),
     [EnergySwingUpExpert(), balance_near_top, DampingExpert(), ZeroExpert()],
     append_expert_mask=True,  # without it, available() is ignored (with a warning)
-    hold_steps=4,  # keep each chosen expert for 4 steps
 )
 print(env.observation_space)  # Dict('observation': Box(3,), 'expert_mask': Box(4,))
 model = PPO(MRMELPolicy, env, n_steps=64, batch_size=64, seed=0).learn(256)  # masked experts get probability 0
