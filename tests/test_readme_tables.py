@@ -74,3 +74,38 @@ def test_an_unknown_block_is_refused():
     tool = _tool()
     with pytest.raises(ValueError, match="unknown"):
         tool.render("<!-- generated: nope -->\n<!-- end generated -->", tool.README)
+
+
+def test_the_readme_is_a_front_page():
+    text = (ROOT / "README.md").read_text()
+    assert len(text.splitlines()) <= 300
+    assert "python -m pytest -q" in text and "torch==2.13.0" in text
+    assert "<!-- generic-benchmark:start -->" in text and "<!-- generic-benchmark:end -->" in text
+
+
+def test_the_research_log_index_lists_every_entry():
+    tool = _tool()
+    index = (tool.RESEARCH_LOG / "README.md").read_text()
+    entries = sorted(p.name for p in tool.RESEARCH_LOG.glob("*.md") if p.name != "README.md")
+    assert entries and all(re.fullmatch(r"\d{4}-\d\d-\d\d-[\w-]+\.md", e) for e in entries)
+    assert all(f"]({e})" in index for e in entries)
+
+
+#: how the project must not speak of itself (it speaks of its releases and results)
+_FORBIDDEN = re.compile(r"session|\bstop [0-9]|issue ?#?[0-9]", re.I)
+
+
+def test_the_project_speaks_of_its_releases_and_results():
+    files = [ROOT / "README.md", ROOT / "CHANGELOG.md"]
+    for folder in ("docs", "results", "tools", "research"):
+        files += [p for p in (ROOT / folder).rglob("*") if p.is_file() and "_build" not in p.parts]
+    hits = []
+    for path in files:
+        try:
+            text = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError:
+            continue  # figures and archives
+        hits += [
+            f"{path.relative_to(ROOT)}:{i}" for i, line in enumerate(text.splitlines(), 1) if _FORBIDDEN.search(line)
+        ]
+    assert hits == []
