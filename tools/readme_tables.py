@@ -55,8 +55,10 @@ def _benefits(csvs: list[Path]) -> dict[tuple[str, float], tuple[float, float, f
     sys.path.insert(0, str(ROOT))
     from mrmel_sb3.experiments.compare import compare, read_rows
 
-    return {(m, p): (b.emission, b.emission_ci, b.throughput, b.throughput_ci) for (m, _, p), b in
-            compare(read_rows(csvs)).items()}  # fmt: skip
+    return {
+        (m, p): (b.emission, b.emission_ci, b.throughput, b.throughput_ci)
+        for (m, _, p), b in compare(read_rows(csvs)).items()
+    }
 
 
 def _table(csv_path: Path) -> dict[tuple[str, float], dict[str, str]]:
@@ -67,14 +69,18 @@ def task_check() -> str:
     """Fixed controllers on 40 real tasks (``benchmarks/task_check.py``)."""
     t = _table(ROOT / "benchmarks/results/task_check/table.csv")
     labels = {"sumo": "AVs left to SUMO (AV vehicle type, no control)", "glosa": "GLOSA"}
-    lines = ["| controller | 30 % emission | 30 % throughput | 100 % emission | 100 % throughput |",
-             "| --- | --- | --- | --- | --- |"]  # fmt: skip
+    lines = [
+        "| controller | 30 % emission | 30 % throughput | 100 % emission | 100 % throughput |",
+        "| --- | --- | --- | --- | --- |",
+    ]
     for method, label in labels.items():
         cells = []
         for pen in (0.3, 1.0):
             r = t[(method, pen)]
-            cells += [f"{float(r['emission_benefit_pct']):.2f} ± {float(r['emission_ci95']):.2f}",
-                      f"{float(r['throughput_benefit_pct']):.2f} ± {float(r['throughput_ci95']):.2f}"]  # fmt: skip
+            cells += [
+                f"{float(r['emission_benefit_pct']):.2f} ± {float(r['emission_ci95']):.2f}",
+                f"{float(r['throughput_benefit_pct']):.2f} ± {float(r['throughput_ci95']):.2f}",
+            ]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -83,8 +89,10 @@ def quickstart() -> str:
     """The quick start's evaluation (``results/quickstart``: the CSVs ``mrmel-sb3 quickstart`` wrote)."""
     folder = ROOT / "results/quickstart"
     b = _benefits([folder / f"eval_{m}.csv" for m in ("idm", "mrmel", "sumo")])
-    lines = ["| % of the all-human baseline | MRMEL (quick start) | AVs left to SUMO (no control) |",
-             "| --- | ---: | ---: |"]  # fmt: skip
+    lines = [
+        "| % of the all-human baseline | MRMEL (quick start) | AVs left to SUMO (no control) |",
+        "| --- | ---: | ---: |",
+    ]
     for pen in (0.3, 1.0):
         for i, what in ((0, "emission"), (2, "throughput")):
             lines.append(
@@ -93,14 +101,19 @@ def quickstart() -> str:
     return "\n".join(lines) + "\n"
 
 
+#: the benefit columns of the validation tables' header
+_BENEFIT_HEADER = "| 30 % emission | 30 % throughput | 100 % emission | 100 % throughput |"
+
 #: the four benefit cells of a row: (penetration, column) in the tables' order
 _CELLS = [(p, k) for p in (0.3, 1.0) for k in ("emission_benefit_pct", "throughput_benefit_pct")]
 
 
 def _reference_lines(refs: dict[tuple[str, float], dict[str, str]]) -> list[str]:
     """The SUMO and GLOSA rows of a validation table."""
-    return [f"| {label} | " + " | ".join(f"{float(refs[(m, p)][k]):.2f}" for p, k in _CELLS) + " |"
-            for m, label in (("sumo", "AVs left to SUMO (no control)"), ("glosa", "GLOSA"))]  # fmt: skip
+    return [
+        f"| {label} | " + " | ".join(f"{float(refs[(m, p)][k]):.2f}" for p, k in _CELLS) + " |"
+        for m, label in (("sumo", "AVs left to SUMO (no control)"), ("glosa", "GLOSA"))
+    ]
 
 
 def _curve_points(curve: Path) -> list[tuple[int, list[float]]]:
@@ -114,8 +127,7 @@ def _curve_points(curve: Path) -> list[tuple[int, list[float]]]:
 def _curves_table(folders: list[Path], labels: dict[str, str] | None = None) -> str:
     """References (``references_validation.csv`` of the first folder) and every ``<run>_eval_curve.csv`` of
     the folders, one line per held-out evaluation; ``labels`` names the runs (default: the file names)."""
-    lines = ["| validation, 1 seed (% of all-human) | 30 % emission | 30 % throughput | 100 % emission | 100 % throughput |",
-             "| --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
+    lines = [f"| validation, 1 seed (% of all-human) {_BENEFIT_HEADER}", "| --- | ---: | ---: | ---: | ---: |"]
     lines += _reference_lines(_table(folders[0] / "references_validation.csv"))
 
     def run_of(curve: Path) -> str:
@@ -176,21 +188,29 @@ def training_throughput() -> str:
     folder = ROOT / "benchmarks/results/training_throughput"
     rows = _read(folder / "throughput.csv")
     bound = {r["what"]: r["value"] for r in _read(folder / "bound.csv")}
-    sides = {"mrmel": "MRMEL (inference on occupied slots)", "mrmel_all_slots": "MRMEL, inference on every slot",
-             "ppo": 'plain `PPO("MlpPolicy")`'}  # fmt: skip
+    sides = {
+        "mrmel": "MRMEL (inference on occupied slots)",
+        "mrmel_all_slots": "MRMEL, inference on every slot",
+        "ppo": 'plain `PPO("MlpPolicy")`',
+    }
     by_rep: dict[str, dict[str, float]] = {}
     for r in rows:
         by_rep.setdefault(r["repeat"], {})[r["method"]] = float(r["decisions_per_s"])
-    lines = ["| side | AV decisions/s (median) | ÷ plain PPO (median of repetitions) | fraction of the learner's FLOP bound |",
-             "| --- | ---: | ---: | ---: |"]  # fmt: skip
+    lines = [
+        "| side | AV decisions/s (median) | ÷ plain PPO (median of repetitions) "
+        "| fraction of the learner's FLOP bound |",
+        "| --- | ---: | ---: | ---: |",
+    ]
     for side, label in sides.items():
         rate = statistics.median(float(r["decisions_per_s"]) for r in rows if r["method"] == side)
         ratio = statistics.median(v[side] / v["ppo"] for v in by_rep.values())
         frac = float(bound[f"{side}_fraction_of_bound"])
         lines.append(f"| {label} | {rate:.0f} | {ratio:.2f} | {frac:.0%} |")
-    lines.append(f"| bound (matmul {float(bound['matmul_gflops_median']):.0f} GFLOP/s ÷ "
-                 f"{float(bound['mrmel_flops_per_decision']) / 1e6:.1f} MFLOP per decision) | "
-                 f"{float(bound['mrmel_bound_decisions_per_s']):.0f} | | 100% |")  # fmt: skip
+    lines.append(
+        f"| bound (matmul {float(bound['matmul_gflops_median']):.0f} GFLOP/s ÷ "
+        f"{float(bound['mrmel_flops_per_decision']) / 1e6:.1f} MFLOP per decision) | "
+        f"{float(bound['mrmel_bound_decisions_per_s']):.0f} | | 100% |"
+    )
     return "\n".join(lines) + "\n"
 
 
@@ -209,11 +229,14 @@ def reproduction_times() -> str:
     end = max(evals) if evals else max(float(r["train_end"]) for r in rows)
     seed0 = [r for r in rows if not re.search(r"_s\d+$", r["run"])]
     lines = _run_times(rows)
-    lines.append(f"| **all runs, training in two parallel halves, then evaluation** | | "
-                 f"**{(end - start) / 60:.0f} min wall** |")  # fmt: skip
-    lines.append(f"| the one-run-per-method runs (what the default `reproduce` trains), training summed, each "
-                 f"timed while the other half shared the cores | | "
-                 f"{sum(float(r['train_minutes']) for r in seed0):.0f} min |")  # fmt: skip
+    lines.append(
+        f"| **all runs, training in two parallel halves, then evaluation** | | **{(end - start) / 60:.0f} min wall** |"
+    )
+    lines.append(
+        f"| the one-run-per-method runs (what the default `reproduce` trains), training summed, each "
+        f"timed while the other half shared the cores | | "
+        f"{sum(float(r['train_minutes']) for r in seed0):.0f} min |"
+    )
     return "\n".join(lines) + "\n"
 
 
@@ -226,8 +249,10 @@ def default_reproduction_times() -> str:
     wall = json.loads((folder / "wall.json").read_text())
     lines = _run_times(rows)
     lines.append(f"| trainings summed | | {sum(float(r['train_minutes']) for r in rows):.1f} |")
-    lines.append(f"| **`{wall['command']}`, alone on the machine: trainings, evaluations, table and figures** | | "
-                 f"**{wall['wall_seconds'] / 60:.1f} min wall** |")  # fmt: skip
+    lines.append(
+        f"| **`{wall['command']}`, alone on the machine: trainings, evaluations, table and figures** | | "
+        f"**{wall['wall_seconds'] / 60:.1f} min wall** |"
+    )
     return "\n".join(lines) + "\n"
 
 
@@ -239,8 +264,10 @@ def _sweep32(folders: list[Path], runs_matching: str = r".*") -> str:
     """The validation on 32 tasks: every held-out evaluation of every run whose name matches
     ``runs_matching``, then each setting's mean of its final models over training seeds
     (``<run>_setting.txt``: setting, seed); references from ``results/sweep-validation-32``."""
-    head = ["| validation, 32 tasks, 1 traffic seed (% of all-human) | 30 % emission | 30 % throughput | 100 % emission | 100 % throughput |",
-            "| --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
+    head = [
+        f"| validation, 32 tasks, 1 traffic seed (% of all-human) {_BENEFIT_HEADER}",
+        "| --- | ---: | ---: | ---: | ---: |",
+    ]
     refs_lines = _reference_lines(_table(VALIDATION_32 / "references_validation.csv"))
     settings: dict[str, list[tuple[int, list[tuple[int, list[float]]]]]] = {}
     for folder in folders:
@@ -259,8 +286,11 @@ def _sweep32(folders: list[Path], runs_matching: str = r".*") -> str:
     for setting in sorted(settings):
         for train_seed, points in sorted(settings[setting]):
             for step, vals in points:
-                runs.append(f"| {setting}, seed {train_seed}, {step / 1e6:.2f} M AV decisions | "
-                            + " | ".join(f"{v:.2f}" for v in vals) + " |")  # fmt: skip
+                runs.append(
+                    f"| {setting}, seed {train_seed}, {step / 1e6:.2f} M AV decisions | "
+                    + " | ".join(f"{v:.2f}" for v in vals)
+                    + " |"
+                )
         n = len(settings[setting])
         mean = [sum(points[-1][1][i] for _, points in settings[setting]) / n for i in range(4)]
         means.append(f"| {setting} ({n} seed{'s' if n > 1 else ''}) | " + " | ".join(f"{v:.2f}" for v in mean) + " |")
@@ -312,8 +342,10 @@ def taskgate_settings() -> dict[str, list[tuple[int, list[float]]]]:
 def sweep_taskgate() -> str:
     """The validation of the task gate's residual policy (:func:`taskgate_settings`): every model, then each
     setting's mean."""
-    head = ["| validation, 32 tasks, traffic seed 0 (% of all-human) | 30 % emission | 30 % throughput | 100 % emission | 100 % throughput |",
-            "| --- | ---: | ---: | ---: | ---: |"]  # fmt: skip
+    head = [
+        f"| validation, 32 tasks, traffic seed 0 (% of all-human) {_BENEFIT_HEADER}",
+        "| --- | ---: | ---: | ---: | ---: |",
+    ]
     runs, means = list(head), list(head)
     means[0] = means[0].replace("(% of all-human)", "(% of all-human), mean over training seeds")
     runs += _reference_lines(_table(VALIDATION_32 / "references_validation.csv"))

@@ -1,4 +1,4 @@
-from mrmel_sb3.ecodriving.metrics import run_controller
+from mrmel_sb3.ecodriving.rollout import run_controller
 from mrmel_sb3.ecodriving.scenarios import ScenarioSet
 
 task = ScenarioSet.from_intersectionzoo("salt-lake-city").split_by_intersection()["test"][0]
