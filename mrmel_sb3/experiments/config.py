@@ -7,6 +7,7 @@ key=value`` overrides use the same paths, values parsed as YAML scalars.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import types
@@ -54,8 +55,12 @@ class RewardSection:
     def validate(self, path: str) -> None:
         from mrmel_sb3.ecodriving.reward import FLEET_MODES, SPEED_TERMS, STOP_PENALTIES
 
-        _check(self.stop_penalty in STOP_PENALTIES, f"{path}.stop_penalty", self.stop_penalty,
-               f"allowed: {list(STOP_PENALTIES)}")  # fmt: skip
+        _check(
+            self.stop_penalty in STOP_PENALTIES,
+            f"{path}.stop_penalty",
+            self.stop_penalty,
+            f"allowed: {list(STOP_PENALTIES)}",
+        )
 
         for name in ("w_emission", "w_stop", "w_accel"):
             _check(getattr(self, name) >= 0, f"{path}.{name}", getattr(self, name), "must be >= 0")
@@ -86,12 +91,24 @@ class EnvSection:
     reward: RewardSection = field(default_factory=RewardSection)
 
     def validate(self, path: str) -> None:
-        _check((self.profile is None) != (self.dataset is None), f"{path}.profile", self.profile,
-               "give exactly one of env.profile and env.dataset")  # fmt: skip
-        _check(self.tasks in ("approach", "intersection"), f"{path}.tasks", self.tasks,
-               "allowed: ['approach', 'intersection']")  # fmt: skip
-        _check(self.eval_split in ("test", "validation"), f"{path}.eval_split", self.eval_split,
-               "allowed: ['test', 'validation']")  # fmt: skip
+        _check(
+            (self.profile is None) != (self.dataset is None),
+            f"{path}.profile",
+            self.profile,
+            "give exactly one of env.profile and env.dataset",
+        )
+        _check(
+            self.tasks in ("approach", "intersection"),
+            f"{path}.tasks",
+            self.tasks,
+            "allowed: ['approach', 'intersection']",
+        )
+        _check(
+            self.eval_split in ("test", "validation"),
+            f"{path}.eval_split",
+            self.eval_split,
+            "allowed: ['test', 'validation']",
+        )
         _check(self.n_train_scenarios >= 1, f"{path}.n_train_scenarios", self.n_train_scenarios, "must be >= 1")
         _check(self.n_test_scenarios >= 1, f"{path}.n_test_scenarios", self.n_test_scenarios, "must be >= 1")
         _check(len(self.penetration) >= 1, f"{path}.penetration", self.penetration, "must list at least one rate")
@@ -101,8 +118,12 @@ class EnvSection:
         _check(self.warmup >= 0, f"{path}.warmup", self.warmup, "must be >= 0")
         _check(self.n_sims >= 1, f"{path}.n_sims", self.n_sims, "must be >= 1")
         _check(self.slots_per_sim >= 1, f"{path}.slots_per_sim", self.slots_per_sim, "must be >= 1")
-        _check(self.emission_model in EMISSION_MODEL_NAMES, f"{path}.emission_model", self.emission_model,
-               f"allowed: {list(EMISSION_MODEL_NAMES)}")  # fmt: skip
+        _check(
+            self.emission_model in EMISSION_MODEL_NAMES,
+            f"{path}.emission_model",
+            self.emission_model,
+            f"allowed: {list(EMISSION_MODEL_NAMES)}",
+        )
         _check(self.backend in BACKENDS, f"{path}.backend", self.backend, f"allowed: {list(BACKENDS)}")
         self.reward.validate(f"{path}.reward")
 
@@ -123,13 +144,21 @@ class PolicySection:
     def validate(self, path: str) -> None:
         _check(all(n >= 1 for n in self.net_arch), f"{path}.net_arch", self.net_arch, "layer sizes must be >= 1")
         if self.expert_prior is not None:
-            _check(all(p > 0 for p in self.expert_prior), f"{path}.expert_prior", self.expert_prior,
-                   "initial expert probabilities must be > 0 (one per expert, in the order of experts)")  # fmt: skip
+            _check(
+                all(p > 0 for p in self.expert_prior),
+                f"{path}.expert_prior",
+                self.expert_prior,
+                "initial expert probabilities must be > 0 (one per expert, in the order of experts)",
+            )
         _check(self.activation in ACTIVATIONS, f"{path}.activation", self.activation, f"allowed: {list(ACTIVATIONS)}")
         for name in ("residual_entropy_weight", "expert_entropy_weight"):
             _check(getattr(self, name) >= 0, f"{path}.{name}", getattr(self, name), "must be >= 0")
-        _check(math.isfinite(self.gate_temperature) and self.gate_temperature > 0, f"{path}.gate_temperature",
-               self.gate_temperature, "must be finite and > 0")  # fmt: skip
+        _check(
+            math.isfinite(self.gate_temperature) and self.gate_temperature > 0,
+            f"{path}.gate_temperature",
+            self.gate_temperature,
+            "must be finite and > 0",
+        )
 
 
 @dataclass(frozen=True)
@@ -246,8 +275,12 @@ class TaskGateSection:
             _check(name in EXPERT_NAMES, f"{path}.experts[{i}]", name, f"allowed: {list(EXPERT_NAMES)}")
         _check(len(set(self.experts)) == len(self.experts), f"{path}.experts", self.experts, "names must be unique")
         _check(self.fit_tasks >= 2, f"{path}.fit_tasks", self.fit_tasks, "must be >= 2")
-        _check(len(self.seeds) >= 1 and len(set(self.seeds)) == len(self.seeds), f"{path}.seeds", self.seeds,
-               "list at least one seed, each once")  # fmt: skip
+        _check(
+            len(self.seeds) >= 1 and len(set(self.seeds)) == len(self.seeds),
+            f"{path}.seeds",
+            self.seeds,
+            "list at least one seed, each once",
+        )
         _check(math.isfinite(self.l2) and self.l2 >= 0, f"{path}.l2", self.l2, "must be finite and >= 0")
         _check(self.hidden >= 0, f"{path}.hidden", self.hidden, "must be >= 0 (0: a linear gate)")
 
@@ -278,17 +311,32 @@ class ExperimentConfig:
 
     def validate(self, path: str = "") -> None:
         p = f"{path}." if path else ""
-        _check(bool(self.method) and self.method.replace("_", "").replace("-", "").isalnum(), f"{p}method",
-               self.method, "use letters, digits, '_' or '-'")  # fmt: skip
+        _check(
+            bool(self.method) and self.method.replace("_", "").replace("-", "").isalnum(),
+            f"{p}method",
+            self.method,
+            "use letters, digits, '_' or '-'",
+        )
         _check(self.gating in ("hard", "soft"), f"{p}gating", self.gating, "allowed: ['hard', 'soft']")
-        _check(isinstance(self.hold_steps, int) and not isinstance(self.hold_steps, bool) and self.hold_steps >= 1,
-               f"{p}hold_steps", self.hold_steps, "must be an integer >= 1 (1: choose an expert every step)")  # fmt: skip
-        _check(self.hold_steps == 1 or self.gating == "hard", f"{p}hold_steps", self.hold_steps,
-               "needs gating: hard (soft gating has no choice to hold)")  # fmt: skip
+        _check(
+            isinstance(self.hold_steps, int) and not isinstance(self.hold_steps, bool) and self.hold_steps >= 1,
+            f"{p}hold_steps",
+            self.hold_steps,
+            "must be an integer >= 1 (1: choose an expert every step)",
+        )
+        _check(
+            self.hold_steps == 1 or self.gating == "hard",
+            f"{p}hold_steps",
+            self.hold_steps,
+            "needs gating: hard (soft gating has no choice to hold)",
+        )
         if self.ppo.gate_credit != "joint":
-            _check(self.gating == "hard" and self.hold_steps == 1 and not self.policy.residual_per_expert,
-                   f"{p}ppo.gate_credit", self.ppo.gate_credit,
-                   "needs gating: hard, hold_steps: 1 and policy.residual_per_expert: false")  # fmt: skip
+            _check(
+                self.gating == "hard" and self.hold_steps == 1 and not self.policy.residual_per_expert,
+                f"{p}ppo.gate_credit",
+                self.ppo.gate_credit,
+                "needs gating: hard, hold_steps: 1 and policy.residual_per_expert: false",
+            )
         if self.controller is not None:
             _check(self.controller in CONTROLLERS, f"{p}controller", self.controller, f"allowed: {list(CONTROLLERS)}")
             _check(not self.experts, f"{p}experts", self.experts, "must be empty for a fixed controller")
@@ -297,12 +345,20 @@ class ExperimentConfig:
             for i, name in enumerate(self.experts):
                 _check(name in EXPERT_NAMES, f"{p}experts[{i}]", name, f"allowed: {list(EXPERT_NAMES)}")
             _check(len(set(self.experts)) == len(self.experts), f"{p}experts", self.experts, "names must be unique")
-            _check(self.gating == "hard" or "sumo" not in self.experts, f"{p}gating", self.gating,
-                   "must be hard with the 'sumo' expert (it hands the step over to SUMO: nothing to weigh)")  # fmt: skip
+            _check(
+                self.gating == "hard" or "sumo" not in self.experts,
+                f"{p}gating",
+                self.gating,
+                "must be hard with the 'sumo' expert (it hands the step over to SUMO: nothing to weigh)",
+            )
             prior = self.policy.expert_prior
             if prior is not None:
-                _check(len(prior) == len(self.experts), f"{p}policy.expert_prior", prior,
-                       f"needs {len(self.experts)} values, one per expert of {self.experts}")  # fmt: skip
+                _check(
+                    len(prior) == len(self.experts),
+                    f"{p}policy.expert_prior",
+                    prior,
+                    f"needs {len(self.experts)} values, one per expert of {self.experts}",
+                )
         self.env.validate(f"{p}env")
         self.policy.validate(f"{p}policy")
         self.ppo.validate(f"{p}ppo")
@@ -310,10 +366,13 @@ class ExperimentConfig:
         self.evaluate.validate(f"{p}evaluate")
         self.task_gate.validate(f"{p}task_gate")
         if self.task_gate.enabled:
-            _check(self.controller is None and len(self.experts) == 1 and self.experts[0] in self.task_gate.experts,
-                   f"{p}experts", self.experts,
-                   f"a task gate needs a learned method with one expert, one of task_gate.experts {self.task_gate.experts}: "
-                   "the trained policy drives the tasks the gate gives to it")  # fmt: skip
+            _check(
+                self.controller is None and len(self.experts) == 1 and self.experts[0] in self.task_gate.experts,
+                f"{p}experts",
+                self.experts,
+                f"a task gate needs a learned method with one expert, one of task_gate.experts {self.task_gate.experts}: "
+                "the trained policy drives the tasks the gate gives to it",
+            )
 
     @property
     def trains(self) -> bool:
@@ -405,8 +464,6 @@ def apply_overrides(data: dict[str, Any], overrides: Sequence[str]) -> dict[str,
     :param data: raw mapping (modified copy returned)
     :param overrides: strings like ``"ppo.learning_rate=3e-4"``
     """
-    import copy
-
     data = copy.deepcopy(data)
     for item in overrides:
         if "=" not in item:
@@ -424,12 +481,89 @@ def apply_overrides(data: dict[str, Any], overrides: Sequence[str]) -> dict[str,
     return data
 
 
-#: The configs shipped with the package (one YAML per method).
+#: The configs shipped with the package (one YAML per method, each a short override of ``base.yaml``).
 PACKAGED_CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+#: The key naming the config a file inherits from.
+BASE_KEY = "base"
+
+
+def packaged_config_names() -> list[str]:
+    """Names of the packaged configs that run as a method (``base`` only holds the shared settings)."""
+    return sorted(p.stem for p in PACKAGED_CONFIGS.glob("*.yaml") if p.stem != "base")
+
+
+def merge_config_data(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
+    """Deep-merge two raw config mappings: sections merge key by key, any other value (a list too) is replaced.
+
+    :param base: the inherited mapping
+    :param override: the mapping whose values win
+    """
+    merged: dict[str, Any] = copy.deepcopy(dict(base))
+    for key, value in override.items():
+        if isinstance(value, Mapping) and isinstance(merged.get(key), Mapping):
+            merged[key] = merge_config_data(merged[key], value)
+        else:
+            merged[key] = copy.deepcopy(value)
+    return merged
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as err:
+        first = str(err).splitlines()[0]
+        raise ConfigError(f"config file {str(path)!r} is not valid YAML: {first}") from None
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"config file {str(path)!r} is invalid; expected a mapping at the top level")
+    return dict(data)
+
+
+def _base_path(name: Any, child: Path) -> Path:
+    """Where ``base: name`` of ``child`` points: a file beside ``child``, else a packaged config."""
+    if not isinstance(name, str) or not name:
+        raise ConfigError(f"{str(child)!r}: {BASE_KEY}={name!r} is invalid; expected the name of a config")
+    candidates = [child.parent / name, child.parent / f"{name}.yaml"]
+    if Path(name).suffix == "" and Path(name).parent == Path("."):
+        candidates.append(PACKAGED_CONFIGS / f"{name}.yaml")
+    for candidate in candidates:
+        if candidate.is_file():
+            return candidate.resolve()
+    raise ConfigError(
+        f"{str(child)!r}: {BASE_KEY}={name!r} does not exist; give a YAML file beside it or a packaged config: "
+        f"{sorted(p.stem for p in PACKAGED_CONFIGS.glob('*.yaml'))}"
+    )
+
+
+def read_config_data(path: str | Path) -> dict[str, Any]:
+    """Read a YAML config and the chain of configs it inherits from (``base: name``), merged into one mapping.
+
+    ``base`` names a YAML file beside the config (``.yaml`` may be left out) or a packaged config. Sections
+    merge key by key; lists and scalars of the inheriting file replace the base's. The result has no
+    ``base`` key and is what :func:`from_dict` validates.
+
+    :param path: YAML file
+    """
+    chain: list[Path] = []
+    layers: list[dict[str, Any]] = []
+    current = Path(path).resolve()
+    while True:
+        if current in chain:
+            loop = " -> ".join(p.name for p in [*chain[chain.index(current) :], current])
+            raise ConfigError(f"config file {str(path)!r}: {BASE_KEY} inheritance has a cycle: {loop}")
+        chain.append(current)
+        data = _read_yaml(current)
+        layers.append(data)
+        if BASE_KEY not in data:
+            break
+        current = _base_path(data.pop(BASE_KEY), current)
+    merged: dict[str, Any] = {}
+    for layer in reversed(layers):
+        merged = merge_config_data(merged, layer)
+    return merged
 
 
 def load_config(path: str | Path, overrides: Sequence[str] = ()) -> ExperimentConfig:
-    """Read a YAML config file, apply ``--set`` overrides and validate.
+    """Read a YAML config file (with its ``base:`` chain), apply ``--set`` overrides and validate.
 
     :param path: YAML file, or the name of a packaged config (``mrmel``, ``mrtl``, ``glosa``... the files of
         ``mrmel_sb3/configs``), so that ``mrmel-sb3 train mrmel`` works outside the repository
@@ -440,11 +574,6 @@ def load_config(path: str | Path, overrides: Sequence[str] = ()) -> ExperimentCo
     if not path.is_file() and path.suffix == "" and path.parent == Path(".") and packaged.is_file():
         path = packaged
     if not path.is_file():
-        names = sorted(p.stem for p in PACKAGED_CONFIGS.glob("*.yaml"))
+        names = packaged_config_names()
         raise ConfigError(f"config file {str(path)!r} does not exist; give a YAML file or a packaged config: {names}")
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as err:
-        first = str(err).splitlines()[0]
-        raise ConfigError(f"config file {str(path)!r} is not valid YAML: {first}") from None
-    return from_dict(apply_overrides(data, overrides))
+    return from_dict(apply_overrides(read_config_data(path), overrides))
