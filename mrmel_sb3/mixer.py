@@ -387,7 +387,6 @@ class MRMELController:
                 mixer.gating != "hard"
                 or not deterministic
                 or not hasattr(policy, "expert_probabilities")
-                or getattr(policy, "residual_per_expert", False)
             ):
                 raise ValueError(
                     f"MRMELController: min_confidence={min_confidence!r} needs hard gating, deterministic=True and an "

@@ -15,8 +15,7 @@ layers × 256 (:data:`PAPER_POLICY_KWARGS`) and a learning rate of 1e-4 (:data:`
 from __future__ import annotations
 
 from collections.abc import Sequence
-from functools import partial
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -42,18 +41,6 @@ PAPER_PPO_KWARGS: dict[str, Any] = {"learning_rate": 1e-4}
 _OFF_POLICY_ATTRIBUTES = frozenset(
     {"actor", "actor_target", "critic", "critic_target", "q_net", "q_net_target", "quantile_net", "quantile_net_target"}
 )
-
-
-class GateCreditEvaluation(NamedTuple):
-    """One minibatch as :meth:`MRMELPolicy.evaluate_gate_credit` evaluates it (rows = samples)."""
-
-    values: th.Tensor  #: V(s), shape (n, 1)
-    gate_log_prob: th.Tensor  #: log π(k | s) of the chosen expert, (n,)
-    residual_log_prob: th.Tensor  #: log N(residual | s), (n,)
-    entropy: th.Tensor  #: weighted entropy of both parts, (n,)
-    expert: th.Tensor  #: chosen expert index, (n,)
-    probs: th.Tensor  #: gate probabilities, (n, K)
-    action_values: th.Tensor  #: Q(s, nominal_j + residual) for every expert j, (n, K)
 
 
 def _off_policy_error(who: str, what: str) -> AttributeError:
@@ -87,8 +74,6 @@ class MRMELActorCriticBase(ActorCriticPolicy):
         expert_mask_key: str | None,
         nominal_key: str,
         expert_prior: Sequence[float] | None = None,
-        residual_per_expert: bool = False,
-        gate_temperature: float = 1.0,
     ) -> tuple[type[BaseFeaturesExtractor], MRMELDistribution]:
         """Check the arguments and read d, K and the gating from the action space (before SB3's ``__init__``).
 
@@ -113,22 +98,14 @@ class MRMELActorCriticBase(ActorCriticPolicy):
         self.residual_entropy_weight = residual_entropy_weight
         self.expert_entropy_weight = expert_entropy_weight
         self.nominal_key = nominal_key
-        self.residual_per_expert = bool(residual_per_expert)
         self.expert_prior = self._check_prior(expert_prior)
         self.expert_mask_key = self._resolve_mask_key(observation_space, expert_mask_key)
         if self.gating == "soft":
             self._check_nominal_space(observation_space)
         # Built first so bad weights fail before any network is made.
         mrmel_dist = MRMELDistribution(
-            self.residual_dim,
-            self.n_experts,
-            self.gating,
-            residual_entropy_weight,
-            expert_entropy_weight,
-            self.residual_per_expert,
-            gate_temperature,
+            self.residual_dim, self.n_experts, self.gating, residual_entropy_weight, expert_entropy_weight
         )
-        self.gate_temperature = mrmel_dist.gate_temperature
         self._entropy_sums = np.zeros(2)  # residual, expert: summed minibatch means since the last read
         self._entropy_batches = 0
         return features_extractor_class, mrmel_dist
@@ -167,18 +144,18 @@ class MRMELActorCriticBase(ActorCriticPolicy):
             )
         return key
 
-    def _check_nominal_space(self, observation_space: spaces.Space, needs: str = "soft gating") -> None:
+    def _check_nominal_space(self, observation_space: spaces.Space) -> None:
         who = type(self).__name__
         expected = (self.n_experts * self.residual_dim,)
         if not isinstance(observation_space, spaces.Dict) or self.nominal_key not in observation_space.spaces:
             raise ValueError(
-                f"{who}: {needs} needs the nominal actions in observation[{self.nominal_key!r}]; "
-                "use MRMELVecEnv(..., gating='soft') or MRMELVecEnv(..., append_nominal_actions=True)"
+                f"{who}: soft gating needs the nominal actions in observation[{self.nominal_key!r}]; "
+                "use MRMELVecEnv(..., gating='soft') which appends them"
             )
         shape = observation_space.spaces[self.nominal_key].shape
         if shape != expected:
             raise ValueError(
-                f"{who}: observation[{self.nominal_key!r}] has shape {shape}; {needs} needs {expected} (K×d)"
+                f"{who}: observation[{self.nominal_key!r}] has shape {shape}; soft gating needs {expected} (K×d)"
             )
 
     def _build(self, lr_schedule: Schedule) -> None:
@@ -187,20 +164,12 @@ class MRMELActorCriticBase(ActorCriticPolicy):
         super()._build(lr_schedule)
         # Only the residual has a std: keep d entries and rebuild the optimiser over the new parameter.
         self.log_std = nn.Parameter(self.log_std.data[: self.residual_dim].clone(), requires_grad=True)
-        head = self.action_net
-        assert isinstance(head, nn.Linear)
-        if self.residual_per_expert:
-            # K residual means: a wider head, initialised as SB3 initialises its own
-            width = MRMELDistribution.head_width(self.residual_dim, self.n_experts, True)
-            head = self.action_net = nn.Linear(head.in_features, width)
-            if self.ortho_init:
-                head.apply(partial(self.init_weights, gain=0.01))
         if self.expert_prior is not None:
             # the gate starts at the prior: the head's weights are ~0 (gain 0.01), its bias sets the logits
-            # (times the temperature, which divides them)
+            head = self.action_net
+            assert isinstance(head, nn.Linear)
             bias = head.bias.data
-            prior = th.as_tensor(self.expert_prior, dtype=bias.dtype)
-            bias[-self.n_experts :] = th.log(prior) * self.gate_temperature
+            bias[self.residual_dim :] = th.log(th.as_tensor(self.expert_prior, dtype=bias.dtype))
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -213,8 +182,6 @@ class MRMELActorCriticBase(ActorCriticPolicy):
             expert_mask_key=self.expert_mask_key,
             nominal_key=self.nominal_key,
             expert_prior=self.expert_prior,
-            residual_per_expert=self.residual_per_expert,
-            gate_temperature=self.gate_temperature,
         )
         return data
 
@@ -289,11 +256,6 @@ class MRMELPolicy(MRMELActorCriticBase):
     :param expert_prior: initial expert-choice probabilities (K positive numbers in the pool's order,
         normalised): the gate starts there instead of uniform. A uniform gate re-drawn every step mixes
         every expert, and its argmax (deterministic evaluation) is an arbitrary expert per state
-    :param residual_per_expert: one residual mean per expert, so the residual depends on the chosen
-        expert (our variant; the paper has one residual). The flat action keeps its layout: its residual
-        is the chosen expert's
-    :param gate_temperature: the expert logits are the head's outputs divided by it (the prior still sets
-        the initial probabilities); below 1 each update moves the gate further
     :param active_index: many-agent envs with empty slots (the eco-driving env): index of the ``active``
         flag in the (flat, or ``active_key`` entry of the Dict) observation. Rollout-time inference
         (``forward``, ``predict``) then runs the networks on the active rows only; an inactive row gets
@@ -301,11 +263,6 @@ class MRMELPolicy(MRMELActorCriticBase):
         an active-agent buffer (:class:`~mrmel_sb3.ActiveAgentRolloutBuffer`) never trains on. With 5 %
         of 256 slots occupied this skips 95 % of the rollout's matrix products
     :param active_key: Dict observations: the key whose Box holds the flag (default ``"observation"``)
-    :param gate_critic: add an action-value head ``Q(s, a)`` over the critic's features and the applied
-        action, for :class:`~mrmel_sb3.CounterfactualGatePPO`'s credit of the expert choice (hard gating
-        with one residual; needs the nominal actions in the observation: ``MRMELVecEnv(...,
-        append_nominal_actions=True)``). Rollouts and predictions do not use it
-    :param gate_critic_arch: hidden layers of that head
     :param n_critics: refused; off-policy algorithms (DDPG) pass it, and MRMEL is on-policy
     """
 
@@ -333,18 +290,12 @@ class MRMELPolicy(MRMELActorCriticBase):
         expert_mask_key: str | None = "auto",
         nominal_key: str = NOMINAL_KEY,
         expert_prior: Sequence[float] | None = None,
-        residual_per_expert: bool = False,
-        gate_temperature: float = 1.0,
         active_index: int | None = None,
         active_key: str | None = None,
-        gate_critic: bool = False,
-        gate_critic_arch: Sequence[int] = (256, 256),
         n_critics: int | None = None,
     ) -> None:
         if n_critics is not None:  # DDPG passes it: refuse with the on-policy message, not a TypeError
             raise _off_policy_error(type(self).__name__, "does not take 'n_critics'")
-        self.gate_critic = bool(gate_critic)
-        self.gate_critic_arch = [int(n) for n in gate_critic_arch]
         features_extractor_class, mrmel_dist = self._setup_mrmel(
             observation_space,
             action_space,
@@ -356,8 +307,6 @@ class MRMELPolicy(MRMELActorCriticBase):
             expert_mask_key,
             nominal_key,
             expert_prior,
-            residual_per_expert,
-            gate_temperature,
         )
         super().__init__(
             observation_space,
@@ -381,67 +330,6 @@ class MRMELPolicy(MRMELActorCriticBase):
         self.action_dist = mrmel_dist
         self.active_index, self.active_key = self._check_active(observation_space, active_index, active_key)
 
-    def _build(self, lr_schedule: Schedule) -> None:
-        super()._build(lr_schedule)
-        if not self.gate_critic:
-            return
-        who = type(self).__name__
-        if self.gating != "hard" or self.residual_per_expert:
-            raise ValueError(
-                f"{who}: gate_critic=True needs hard gating with one residual; got gating={self.gating!r}, "
-                f"residual_per_expert={self.residual_per_expert}"
-            )
-        if not self.gate_critic_arch or min(self.gate_critic_arch) < 1:
-            raise ValueError(
-                f"{who}: gate_critic_arch={self.gate_critic_arch!r} is invalid; need positive layer widths"
-            )
-        self._check_nominal_space(self.observation_space, needs="gate_critic=True")
-        layers: list[nn.Module] = []
-        width = self.features_dim + self.residual_dim
-        for hidden in self.gate_critic_arch:
-            layers += [nn.Linear(width, hidden), self.activation_fn()]
-            width = hidden
-        layers.append(nn.Linear(width, 1))
-        self.action_value_net = nn.Sequential(*layers)
-        if self.ortho_init:
-            for module, gain in zip(layers[::2], [np.sqrt(2)] * len(self.gate_critic_arch) + [1.0]):
-                module.apply(partial(self.init_weights, gain=gain))
-        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
-
-    def evaluate_gate_credit(self, obs: PyTorchObs, actions: th.Tensor) -> GateCreditEvaluation:
-        """Everything :class:`~mrmel_sb3.CounterfactualGatePPO` needs of a minibatch, in one forward pass.
-
-        :param obs: observation batch (a Dict with the nominal actions)
-        :param actions: flat actions ``(n, d + K)`` as stored in the rollout
-        :return: values, both parts' log-probabilities, the weighted entropy, the chosen experts, the gate's
-            probabilities and ``Q(s, nominal_j + residual)`` of every expert j, shape ``(n, K)``
-        """
-        if not self.gate_critic:
-            raise ValueError(f"{type(self).__name__}: evaluate_gate_credit needs gate_critic=True")
-        vf_features, latent_pi, latent_vf = self._features_and_latents(obs)
-        dist = self._get_mrmel_distribution(latent_pi, obs)
-        self._record_entropies(dist)
-        assert dist.gaussian is not None and dist.categorical is not None
-        d, k = self.residual_dim, self.n_experts
-        residual = actions[:, :d]
-        expert = actions[:, d:].argmax(dim=-1)
-        # the residual the env applies (clipped to its bounds), on top of each expert's nominal action
-        space: Any = self.action_space
-        low = th.as_tensor(space.low[:d], dtype=residual.dtype)
-        high = th.as_tensor(space.high[:d], dtype=residual.dtype)
-        nominal = obs[self.nominal_key].float().reshape(-1, k, d)  # type: ignore[index]
-        applied = nominal + th.clamp(residual, low, high).unsqueeze(1)
-        q_input = th.cat([vf_features.unsqueeze(1).expand(-1, k, -1), applied], dim=-1)
-        return GateCreditEvaluation(
-            values=self.value_net(latent_vf),
-            gate_log_prob=dist.categorical.log_prob(expert),
-            residual_log_prob=dist.gaussian.log_prob(residual).sum(dim=-1),
-            entropy=dist.entropy(),
-            expert=expert,
-            probs=dist.categorical.probs,
-            action_values=self.action_value_net(q_input).squeeze(-1),
-        )
-
     def _check_active(
         self, observation_space: spaces.Space, index: int | None, key: str | None
     ) -> tuple[int | None, str | None]:
@@ -464,12 +352,7 @@ class MRMELPolicy(MRMELActorCriticBase):
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(
-            active_index=self.active_index,
-            active_key=self.active_key,
-            gate_critic=self.gate_critic,
-            gate_critic_arch=self.gate_critic_arch,
-        )
+        data.update(active_index=self.active_index, active_key=self.active_key)
         return data
 
     def _active_rows(self, obs: PyTorchObs) -> th.Tensor | None:
@@ -498,21 +381,11 @@ class MRMELPolicy(MRMELActorCriticBase):
         return out
 
     def _latents(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor]:
-        _, latent_pi, latent_vf = self._features_and_latents(obs)
-        return latent_pi, latent_vf
-
-    def _features_and_latents(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
-        """The critic's features (the action-value head reads them) and both latents."""
         features = self.extract_features(obs)
         if self.share_features_extractor:
-            latent_pi, latent_vf = self.mlp_extractor(features)
-            return features, latent_pi, latent_vf  # type: ignore[return-value]
+            return self.mlp_extractor(features)
         pi_features, vf_features = features
-        return (
-            vf_features,
-            self.mlp_extractor.forward_actor(pi_features),
-            self.mlp_extractor.forward_critic(vf_features),
-        )
+        return self.mlp_extractor.forward_actor(pi_features), self.mlp_extractor.forward_critic(vf_features)
 
     def forward(self, obs: PyTorchObs, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         rows = self._active_rows(obs)

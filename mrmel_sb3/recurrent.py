@@ -60,8 +60,6 @@ class MRMELLstmPolicy(MRMELActorCriticBase, RecurrentActorCriticPolicy):
     :param expert_mask_key: Dict-observation key with K availability bits; ``"auto"`` / ``None`` as in MRMELPolicy
     :param nominal_key: Dict-observation key with the K×d nominal actions (soft gating)
     :param expert_prior: initial expert-choice probabilities, as in MRMELPolicy
-    :param residual_per_expert: one residual mean per expert, as in MRMELPolicy
-    :param gate_temperature: divides the expert logits, as in MRMELPolicy
     """
 
     def __init__(
@@ -93,8 +91,6 @@ class MRMELLstmPolicy(MRMELActorCriticBase, RecurrentActorCriticPolicy):
         expert_mask_key: str | None = "auto",
         nominal_key: str = NOMINAL_KEY,
         expert_prior: Sequence[float] | None = None,
-        residual_per_expert: bool = False,
-        gate_temperature: float = 1.0,
     ) -> None:
         features_extractor_class, mrmel_dist = self._setup_mrmel(
             observation_space,
@@ -107,8 +103,6 @@ class MRMELLstmPolicy(MRMELActorCriticBase, RecurrentActorCriticPolicy):
             expert_mask_key,
             nominal_key,
             expert_prior,
-            residual_per_expert,
-            gate_temperature,
         )
         super().__init__(
             observation_space,

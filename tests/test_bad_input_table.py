@@ -293,11 +293,6 @@ TABLE: list[Any] = [
         id="config-unknown-expert",
     ),
     pytest.param(
-        Row("cli", _train("--set", "policy.gate_temperature=0"),
-            ("policy.gate_temperature=0.0 is invalid", "must be finite and > 0")),
-        id="config-gate-temperature",
-    ),
-    pytest.param(
         Row("cli", _train("--set", "gating=medium"), ("gating='medium' is invalid", "'hard', 'soft'")),
         id="config-bad-gating",
     ),

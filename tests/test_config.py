@@ -32,7 +32,6 @@ PAPER_METHODS = {
     "mrmel_soft",
     "mrmel_paper",
     "mrmel_hold",
-    "mrmel_per_expert",
     "mrmel_cf",
 }
 
@@ -66,7 +65,6 @@ def test_every_paper_method_has_a_valid_config() -> None:
         (found["mrmel"].env.reward, 3e-4, 0.995, 256)
     }
     assert found["mrmel_hold"].hold_steps == 10 and found["mrmel"].hold_steps == 1
-    assert found["mrmel_per_expert"].policy.residual_per_expert and not found["mrmel"].policy.residual_per_expert
     assert found["mrmel_cf"].ppo.gate_credit == "counterfactual" and found["mrmel"].ppo.gate_credit == "joint"
     # The configs run on the built-in real dataset, not on a synthetic profile.
     assert raw["env"]["dataset"] == "salt-lake-city" and raw["env"]["profile"] is None

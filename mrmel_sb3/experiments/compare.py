@@ -265,7 +265,6 @@ PAPER_ORDER = (
     "rrl_const_dec",
     "mrmel_paper",
     "mrmel",
-    "mrmel_per_expert",
     "mrmel_hold",
     "mrmel_soft",
     "mrmel_cf",

@@ -138,8 +138,6 @@ class PolicySection:
     residual_entropy_weight: float = 1.0
     expert_entropy_weight: float = 1.0
     expert_prior: list[float] | None = None
-    residual_per_expert: bool = False
-    gate_temperature: float = 1.0
 
     def validate(self, path: str) -> None:
         _check(all(n >= 1 for n in self.net_arch), f"{path}.net_arch", self.net_arch, "layer sizes must be >= 1")
@@ -153,12 +151,6 @@ class PolicySection:
         _check(self.activation in ACTIVATIONS, f"{path}.activation", self.activation, f"allowed: {list(ACTIVATIONS)}")
         for name in ("residual_entropy_weight", "expert_entropy_weight"):
             _check(getattr(self, name) >= 0, f"{path}.{name}", getattr(self, name), "must be >= 0")
-        _check(
-            math.isfinite(self.gate_temperature) and self.gate_temperature > 0,
-            f"{path}.gate_temperature",
-            self.gate_temperature,
-            "must be finite and > 0",
-        )
 
 
 @dataclass(frozen=True)
@@ -332,10 +324,10 @@ class ExperimentConfig:
         )
         if self.ppo.gate_credit != "joint":
             _check(
-                self.gating == "hard" and self.hold_steps == 1 and not self.policy.residual_per_expert,
+                self.gating == "hard" and self.hold_steps == 1,
                 f"{p}ppo.gate_credit",
                 self.ppo.gate_credit,
-                "needs gating: hard, hold_steps: 1 and policy.residual_per_expert: false",
+                "needs gating: hard, hold_steps: 1",
             )
         if self.controller is not None:
             _check(self.controller in CONTROLLERS, f"{p}controller", self.controller, f"allowed: {list(CONTROLLERS)}")

@@ -219,8 +219,6 @@ def make_model(
             "residual_entropy_weight": p.residual_entropy_weight,
             "expert_entropy_weight": p.expert_entropy_weight,
             "expert_prior": p.expert_prior,
-            "residual_per_expert": p.residual_per_expert,
-            "gate_temperature": p.gate_temperature,
             # rollout-time inference on the occupied slots only (most slots are empty)
             "active_index": active_index if active_index >= 0 and active_slots_only else None,
         },

@@ -521,7 +521,7 @@ DEFAULT_SEEDED_METHODS: tuple[str, ...] = ("mrmel", "mrtl")
 #: MRMEL variants of ours, in the table with ``reproduce --variants``: three that lost to the recipe on
 #: validation, and the task-level gate (its gate measures 2 experts on the train tasks first, which the
 #: default reproduction's hour has no room for).
-VARIANTS: tuple[str, ...] = ("mrmel_per_expert", "mrmel_hold", "mrmel_soft", "mrmel_taskgate")
+VARIANTS: tuple[str, ...] = ("mrmel_hold", "mrmel_soft", "mrmel_taskgate")
 #: Training / evaluation order of a default reproduction: the table's (the paper's), after the baseline.
 METHOD_ORDER = tuple(m for m in PAPER_ORDER if m != "idm" and m not in VARIANTS)
 
