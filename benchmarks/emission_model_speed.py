@@ -53,8 +53,15 @@ def benchmark_context(demand: float = 600.0):
         VehicleMixEntry("truck", "diesel", 10, 0.05),
         VehicleMixEntry("bus", "diesel", 10, 0.03),
     )
-    return make_context("emission-speed-benchmark", approaches, cycle=60.0, n_green_phases=2, penetration=0.0,
-                        vehicle_mix=mix, electric_share=0.05)  # fmt: skip
+    return make_context(
+        "emission-speed-benchmark",
+        approaches,
+        cycle=60.0,
+        n_green_phases=2,
+        penetration=0.0,
+        vehicle_mix=mix,
+        electric_share=0.05,
+    )
 
 
 class _TimedNeuralMOVES(NeuralMOVESEmissionModel):
@@ -74,8 +81,15 @@ def _worker(conn, model_name: str, horizon: float, warmup: float, seed: int) -> 
     from mrmel_sb3.ecodriving.simulation import SlotSimulation
 
     model = _TimedNeuralMOVES() if model_name == "neuralmoves" else "sumo"
-    sim = SlotSimulation([benchmark_context()], n_slots=8, horizon=horizon, warmup=warmup, seed=seed,
-                         emission_model=model, auto_restart=False)  # fmt: skip
+    sim = SlotSimulation(
+        [benchmark_context()],
+        n_slots=8,
+        horizon=horizon,
+        warmup=warmup,
+        seed=seed,
+        emission_model=model,
+        auto_restart=False,
+    )
     steps_total = round((horizon - warmup) / sim.step_length) - 1
     done = 0
     try:
@@ -141,8 +155,14 @@ def run(horizon: float, warmup: float, reps: int, chunk: int, seed: int) -> dict
                     t = totals[name]
                     t[0], t[1], t[2], t[3] = t[0] + step_s, t[1] + model_s, t[2] + vehicles, done
             for name, (step_s, model_s, vehicles, done) in totals.items():
-                results[name].append({"step_us": 1e6 * step_s / done, "model_us": 1e6 * model_s / done,
-                                      "vehicles": vehicles / done, "steps": done})  # fmt: skip
+                results[name].append(
+                    {
+                        "step_us": 1e6 * step_s / done,
+                        "model_us": 1e6 * model_s / done,
+                        "vehicles": vehicles / done,
+                        "steps": done,
+                    }
+                )
     finally:
         for name in MODELS:
             pipes[name].send(("close", None))
@@ -175,8 +195,10 @@ def report(results: dict[str, list[dict[str, float]]], command: str) -> str:
         step = [r["step_us"] for r in rows]
         model = statistics.median(r["model_us"] for r in rows)
         per_vehicle = model / statistics.median(r["vehicles"] for r in rows)
-        lines.append(f"| {name} | {statistics.median(step):.0f} | {min(step):.0f} | {max(step):.0f} | "
-                     f"{model:.0f} | {per_vehicle:.2f} |")  # fmt: skip
+        lines.append(
+            f"| {name} | {statistics.median(step):.0f} | {min(step):.0f} | {max(step):.0f} | "
+            f"{model:.0f} | {per_vehicle:.2f} |"
+        )
     lines += [
         "",
         f"step time neuralmoves / sumo: **{statistics.median(ratios):.3f}** (median; min {min(ratios):.3f}, "

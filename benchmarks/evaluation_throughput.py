@@ -96,10 +96,20 @@ def main(argv: list[str] | None = None) -> int:
             seconds, out = run(config, tasks)
             same = out == reference
             identical &= same
-            rows.append({"repeat": rep, "config": config, "episodes": len(tasks), "seconds": round(seconds, 2),
-                         "episodes_per_s": round(len(tasks) / seconds, 3), "rows_identical": same})  # fmt: skip
-            print(f"repeat {rep} {config:8s}: {len(tasks)} episodes in {seconds:6.2f} s = "
-                  f"{len(tasks) / seconds:6.3f} episodes/s, rows identical to the reference: {same}")  # fmt: skip
+            rows.append(
+                {
+                    "repeat": rep,
+                    "config": config,
+                    "episodes": len(tasks),
+                    "seconds": round(seconds, 2),
+                    "episodes_per_s": round(len(tasks) / seconds, 3),
+                    "rows_identical": same,
+                }
+            )
+            print(
+                f"repeat {rep} {config:8s}: {len(tasks)} episodes in {seconds:6.2f} s = "
+                f"{len(tasks) / seconds:6.3f} episodes/s, rows identical to the reference: {same}"
+            )
     rate = {c: statistics.median(r["episodes_per_s"] for r in rows if r["config"] == c) for c in args.configs}
     base = rate.get("local-1")
     print()
@@ -111,8 +121,9 @@ def main(argv: list[str] | None = None) -> int:
     return 0 if identical else 1
 
 
-def write(args: argparse.Namespace, tasks: list[Any], rows: list[dict[str, Any]], rate: dict[str, float],
-          identical: bool) -> None:  # fmt: skip
+def write(
+    args: argparse.Namespace, tasks: list[Any], rows: list[dict[str, Any]], rate: dict[str, float], identical: bool
+) -> None:
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     with (out / "throughput.csv").open("w", newline="") as fh:
@@ -146,8 +157,10 @@ def write(args: argparse.Namespace, tasks: list[Any], rows: list[dict[str, Any]]
         "| ---: | --- | ---: | ---: | ---: | --- |",
     ]
     for r in rows:
-        lines.append(f"| {r['repeat']} | {r['config']} | {r['episodes']} | {r['seconds']} | {r['episodes_per_s']} "
-                     f"| {r['rows_identical']} |")  # fmt: skip
+        lines.append(
+            f"| {r['repeat']} | {r['config']} | {r['episodes']} | {r['seconds']} | {r['episodes_per_s']} "
+            f"| {r['rows_identical']} |"
+        )
     (out / "report.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {out / 'throughput.csv'} and {out / 'report.md'}")
 

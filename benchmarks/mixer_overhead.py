@@ -57,8 +57,15 @@ def record_observations(n_slots: int = 64, steps: int = 300, seed: int = 0) -> n
     from mrmel_sb3.ecodriving.experts import IDMExpert
     from mrmel_sb3.ecodriving.vec_env import EcoDrivingVecEnv
 
-    env = EcoDrivingVecEnv([benchmark_context(penetration=1.0)], n_sims=1, slots_per_sim=n_slots,
-                           horizon=25.0 + steps * 0.5 + 10, warmup=25.0, seed=seed, start_method="inprocess")  # fmt: skip
+    env = EcoDrivingVecEnv(
+        [benchmark_context(penetration=1.0)],
+        n_sims=1,
+        slots_per_sim=n_slots,
+        horizon=25.0 + steps * 0.5 + 10,
+        warmup=25.0,
+        seed=seed,
+        start_method="inprocess",
+    )
     idm = IDMExpert(env.layout)
     obs = env.reset()
     bank = []
@@ -178,16 +185,24 @@ def mixer_rows(bank: np.ndarray, steps: int, repeats: int) -> list[dict[str, Any
                     t_plain.append(_time_steps(plain, raw_actions, steps))
                     t_mixed.append(_time_steps(wrapped, mix_actions, steps))
                 inner_us, mixed_us = statistics.median(t_plain), statistics.median(t_mixed)
-                rows.append({
-                    "inner": inner_kind, "n_envs": n, "K": k, "experts": "+".join(names),
-                    "inner_us_per_step": round(inner_us, 2), "mrmel_us_per_step": round(mixed_us, 2),
-                    "overhead_us_per_step": round(mixed_us - inner_us, 2),
-                    "overhead_us_per_env_step": round((mixed_us - inner_us) / n, 3),
-                    "ratio_mrmel_over_inner": round(mixed_us / inner_us, 3),
-                })  # fmt: skip
-                print(f"{inner_kind:6s} n_envs={n:4d} K={k}: inner {inner_us:9.1f} µs/step, "
-                      f"MRMEL {mixed_us:9.1f} µs/step, overhead {mixed_us - inner_us:8.1f} µs "
-                      f"({(mixed_us - inner_us) / n:6.2f} µs/env), ratio {mixed_us / inner_us:6.2f}")  # fmt: skip
+                rows.append(
+                    {
+                        "inner": inner_kind,
+                        "n_envs": n,
+                        "K": k,
+                        "experts": "+".join(names),
+                        "inner_us_per_step": round(inner_us, 2),
+                        "mrmel_us_per_step": round(mixed_us, 2),
+                        "overhead_us_per_step": round(mixed_us - inner_us, 2),
+                        "overhead_us_per_env_step": round((mixed_us - inner_us) / n, 3),
+                        "ratio_mrmel_over_inner": round(mixed_us / inner_us, 3),
+                    }
+                )
+                print(
+                    f"{inner_kind:6s} n_envs={n:4d} K={k}: inner {inner_us:9.1f} µs/step, "
+                    f"MRMEL {mixed_us:9.1f} µs/step, overhead {mixed_us - inner_us:8.1f} µs "
+                    f"({(mixed_us - inner_us) / n:6.2f} µs/env), ratio {mixed_us / inner_us:6.2f}"
+                )
                 plain.close()
                 wrapped.close()
     return rows
@@ -212,10 +227,17 @@ def expert_rows(bank: np.ndarray, repeats: int) -> list[dict[str, Any]]:
                 times[expert.name].append((time.perf_counter() - start) / (calls * batch) * 1e9)  # µs / 1000 slots
         for expert in experts:
             us = statistics.median(times[expert.name])
-            rows.append({"expert": expert.name, "batch": batch, "us_per_1000_slots": round(us, 2),
-                         "us_per_call": round(us * batch / 1000, 2)})  # fmt: skip
+            rows.append(
+                {
+                    "expert": expert.name,
+                    "batch": batch,
+                    "us_per_1000_slots": round(us, 2),
+                    "us_per_call": round(us * batch / 1000, 2),
+                }
+            )
             print(
-                f"expert {expert.name:9s} batch {batch:5d}: {us:9.2f} µs per 1000 slots ({us * batch / 1000:7.2f} µs/call)"
+                f"expert {expert.name:9s} batch {batch:5d}: {us:9.2f} µs per 1000 slots ({us * batch / 1000:7.2f} "
+                "µs/call)"
             )
     return rows
 
@@ -247,10 +269,17 @@ def write(out: Path, mixer: list[dict[str, Any]], experts: list[dict[str, Any]],
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in mixer:
-        lines.append(f"| {r['inner']} | {r['n_envs']} | {r['K']} | {r['inner_us_per_step']} | {r['mrmel_us_per_step']} "
-                     f"| {r['overhead_us_per_step']} | {r['overhead_us_per_env_step']} | {r['ratio_mrmel_over_inner']} |")  # fmt: skip
-    lines += ["", "## Eco-driving experts: cost of `act`", "",
-              "| expert | batch | µs per 1000 slots | µs per call |", "| --- | ---: | ---: | ---: |"]  # fmt: skip
+        lines.append(
+            f"| {r['inner']} | {r['n_envs']} | {r['K']} | {r['inner_us_per_step']} | {r['mrmel_us_per_step']} "
+            f"| {r['overhead_us_per_step']} | {r['overhead_us_per_env_step']} | {r['ratio_mrmel_over_inner']} |"
+        )
+    lines += [
+        "",
+        "## Eco-driving experts: cost of `act`",
+        "",
+        "| expert | batch | µs per 1000 slots | µs per call |",
+        "| --- | ---: | ---: | ---: |",
+    ]
     for r in experts:
         lines.append(f"| {r['expert']} | {r['batch']} | {r['us_per_1000_slots']} | {r['us_per_call']} |")
     (out / "report.md").write_text("\n".join(lines) + "\n")

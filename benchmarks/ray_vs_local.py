@@ -135,7 +135,8 @@ def main() -> None:
         "",
         f"{platform.node()} ({os.cpu_count()} cores), {time.strftime('%Y-%m-%d')}; {args.n_sims} simulations × "
         f"{args.slots} slots, {len(scenarios)} Salt Lake City training tasks, GLOSA actions, {args.reps} interleaved "
-        f"repetitions of {args.steps} steps (chunks of {args.chunk}) after {args.skip} steps of filling. Observations identical on both sides: {identical}.",
+        f"repetitions of {args.steps} steps (chunks of {args.chunk}) after {args.skip} steps of filling. "
+        f"Observations identical on both sides: {identical}.",
         "",
         "| side | env steps/s | AV decisions/s | ms per step (all simulations) |",
         "|---|---|---|---|",
@@ -147,7 +148,8 @@ def main() -> None:
     lines += [
         "",
         f"**ray / local steps per second: {med_ratio:.2f}** (median; range {min(ratios):.2f}–{max(ratios):.2f}). "
-        f"Extra time per step with Ray: {statistics.median(r[2] - loc[2] for r, loc in zip(rates['ray'], rates['local'])):.2f} ms.",
+        "Extra time per step with Ray: "
+        f"{statistics.median(r[2] - loc[2] for r, loc in zip(rates['ray'], rates['local'])):.2f} ms.",
         "",
         f"Bytes pickled per step reply of one simulation ({args.slots} slots, {avs:.1f} AVs on average): "
         f"**{packed:.0f} B** packed (occupied rows only, empty slots' infos as bits) against {unpacked:.0f} B "

@@ -70,8 +70,9 @@ def soak_scenarios(fixtures: bool = True) -> list:
                 for i, (lanes, length) in enumerate(legs)
             )
             for penetration in (0.3, 1.0):
-                ctx = make_context(f"soak-{name}-{demand:g}", approaches, cycle=60.0, n_green_phases=2,
-                                   penetration=penetration)  # fmt: skip
+                ctx = make_context(
+                    f"soak-{name}-{demand:g}", approaches, cycle=60.0, n_green_phases=2, penetration=penetration
+                )
                 out.append(ctx)
     if fixtures and FIXTURES.is_dir():
         out += list(ScenarioSet.from_intersectionzoo(FIXTURES, penetration=0.5))
@@ -92,8 +93,15 @@ def run(args: argparse.Namespace) -> dict:
     rss_start = rss_mb()
     scenarios = soak_scenarios(fixtures=not args.no_fixtures)
     rng = np.random.default_rng(args.seed)
-    sim = SlotSimulation(scenarios, n_slots=args.slots, horizon=args.horizon_max, warmup=args.warmup,
-                         seed=args.seed, cache_dir=args.cache_dir, auto_restart=False)  # fmt: skip
+    sim = SlotSimulation(
+        scenarios,
+        n_slots=args.slots,
+        horizon=args.horizon_max,
+        warmup=args.warmup,
+        seed=args.seed,
+        cache_dir=args.cache_dir,
+        auto_restart=False,
+    )
     idm = IDMExpert(sim.layout)
     rows: list[dict] = []
     t0 = time.perf_counter()
@@ -111,23 +119,28 @@ def run(args: argparse.Namespace) -> dict:
         m = sim.metrics()
         if args.gc:
             gc.collect()
-        rows.append({
-            "episode": episode,
-            "scenario": m.scenario,
-            "penetration": float(sim.context.penetration),
-            "seed": m.seed,
-            "horizon_s": round(sim.horizon, 1),
-            "steps": steps,
-            "wall_s": round(time.perf_counter() - t, 3),
-            "rss_mb": round(rss_mb(), 2),
-            "departed": m.n_departed,
-            "throughput": m.throughput,
-            "teleports": m.teleports,
-            "collisions": m.collisions,
-        })  # fmt: skip
+        rows.append(
+            {
+                "episode": episode,
+                "scenario": m.scenario,
+                "penetration": float(sim.context.penetration),
+                "seed": m.seed,
+                "horizon_s": round(sim.horizon, 1),
+                "steps": steps,
+                "wall_s": round(time.perf_counter() - t, 3),
+                "rss_mb": round(rss_mb(), 2),
+                "departed": m.n_departed,
+                "throughput": m.throughput,
+                "teleports": m.teleports,
+                "collisions": m.collisions,
+            }
+        )
         if episode == 0 or (episode + 1) % max(1, args.episodes // 10) == 0:
-            print(f"episode {episode + 1:4d}/{args.episodes}: RSS {rows[-1]['rss_mb']:.1f} MB, "
-                  f"{rows[-1]['scenario']}, teleports {m.teleports}, collisions {m.collisions}", flush=True)  # fmt: skip
+            print(
+                f"episode {episode + 1:4d}/{args.episodes}: RSS {rows[-1]['rss_mb']:.1f} MB, "
+                f"{rows[-1]['scenario']}, teleports {m.teleports}, collisions {m.collisions}",
+                flush=True,
+            )
     sim.close()
     gc.collect()
     total = time.perf_counter() - t0
@@ -180,8 +193,10 @@ def _plot(path: Path, ep: np.ndarray, rss: np.ndarray, w: int, summary: dict) ->
     ax.axhline(summary["rss_start_mb"], color="tab:green", ls=":", lw=0.8, label="RSS at start")
     ax.set_xlabel("sim episode")
     ax.set_ylabel("resident memory (MB)")
-    ax.set_title(f"soak: {summary['episodes']} SUMO restarts ({summary['restart']}), "
-                 f"{summary['growth_kb_per_episode']:+.1f} KB/episode")  # fmt: skip
+    ax.set_title(
+        f"soak: {summary['episodes']} SUMO restarts ({summary['restart']}), "
+        f"{summary['growth_kb_per_episode']:+.1f} KB/episode"
+    )
     ax.legend(fontsize=8, loc="lower right")
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -213,8 +228,10 @@ def _report(path: Path, args: argparse.Namespace, s: dict, rows: list[dict]) -> 
         f"| RSS after {s['warmup_episodes']} warm-up episodes | {s['rss_after_warmup_mb']:.1f} MB |",
         f"| RSS at the end (SUMO closed) | {s['rss_end_mb']:.1f} MB |",
         f"| growth after the warm-up (slope) | {s['growth_kb_per_episode']:+.1f} KB/episode |",
-        f"| teleports per episode | {s['teleports_per_episode']:.3f} ({s['episodes_with_teleports']} episodes with any) |",
-        f"| collisions per episode | {s['collisions_per_episode']:.3f} ({s['episodes_with_collisions']} episodes with any) |",
+        f"| teleports per episode | {s['teleports_per_episode']:.3f} ({s['episodes_with_teleports']} episodes with "
+        "any) |",
+        f"| collisions per episode | {s['collisions_per_episode']:.3f} ({s['episodes_with_collisions']} episodes "
+        "with any) |",
         "",
         "Per scenario:",
         "",
@@ -222,8 +239,10 @@ def _report(path: Path, args: argparse.Namespace, s: dict, rows: list[dict]) -> 
         "|---|---:|---:|---:|---:|",
     ]
     for name, rs in sorted(by_scenario.items()):
-        lines.append(f"| {name} | {len(rs)} | {np.mean([r['wall_s'] for r in rs]):.2f} | "
-                     f"{sum(r['teleports'] for r in rs)} | {sum(r['collisions'] for r in rs)} |")  # fmt: skip
+        lines.append(
+            f"| {name} | {len(rs)} | {np.mean([r['wall_s'] for r in rs]):.2f} | "
+            f"{sum(r['teleports'] for r in rs)} | {sum(r['collisions'] for r in rs)} |"
+        )
     lines += ["", "![RSS over episodes](soak.png)", ""]
     path.write_text("\n".join(lines))
 
@@ -236,8 +255,12 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--warmup", type=float, default=25.0, help="uncontrolled warm-up of each episode (s)")
     p.add_argument("--slots", type=int, default=32, help="AV slots")
     p.add_argument("--warmup-episodes", type=int, default=20, help="episodes before the growth is measured")
-    p.add_argument("--restart", choices=("load", "close"), default="load",
-                   help="how SUMO restarts: libsumo.load (training) or close + start (fault recovery)")  # fmt: skip
+    p.add_argument(
+        "--restart",
+        choices=("load", "close"),
+        default="load",
+        help="how SUMO restarts: libsumo.load (training) or close + start (fault recovery)",
+    )
     p.add_argument("--gc", action="store_true", help="gc.collect() after every episode")
     p.add_argument("--no-fixtures", action="store_true", help="only generated scenarios")
     p.add_argument("--seed", type=int, default=0)

@@ -38,8 +38,14 @@ def main() -> None:
     tasks_all = ScenarioSet.from_intersectionzoo("salt-lake-city")
     pick = np.random.default_rng(2026).choice(len(tasks_all), size=args.n_tasks, replace=False)
     scenarios = [tasks_all[int(i)] for i in sorted(pick)]
-    common = {"city": "salt-lake-city", "seeds": args.seeds, "horizon": args.horizon, "warmup": 25.0,
-              "penetrations": [0.3, 1.0], "scenario_source": "salt-lake-city"}  # fmt: skip
+    common = {
+        "city": "salt-lake-city",
+        "seeds": args.seeds,
+        "horizon": args.horizon,
+        "warmup": 25.0,
+        "penetrations": [0.3, 1.0],
+        "scenario_source": "salt-lake-city",
+    }
     tasks = make_tasks(scenarios, method="idm", controller="baseline", **common)
     tasks += make_tasks(scenarios, method="sumo", controller="sumo", **common)
     tasks += make_tasks(scenarios, method="glosa", controller="glosa", **common)
@@ -59,8 +65,10 @@ def main() -> None:
             col = np.mean([float(r["collisions"]) for r in sel])
             tel = np.mean([float(r["teleports"]) for r in sel])
             unc = np.mean([float(r["uncontrolled_av_share"]) for r in sel])
-            lines.append(f"{method} p={pen:g}: collisions/episode {col:.3f}, teleports/episode {tel:.3f}, "
-                         f"uncontrolled AV share {unc:.4f} ({len(sel)} episodes)")  # fmt: skip
+            lines.append(
+                f"{method} p={pen:g}: collisions/episode {col:.3f}, teleports/episode {tel:.3f}, "
+                f"uncontrolled AV share {unc:.4f} ({len(sel)} episodes)"
+            )
     (out / "summary.txt").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     print((out / "table.md").read_text())

@@ -130,19 +130,36 @@ def build(side: str, cfg: Any, train_set: Any) -> tuple[Any, Any]:
 
     raw = factory.make_env(cfg, factory.with_penetrations(train_set, cfg.env.penetration), seed=cfg.train.seed)
     if side in ("mrmel", "mrmel_all_slots"):
-        model = factory.make_model(cfg, factory.wrap_env(cfg, raw), None, seed=cfg.train.seed,
-                                   active_slots_only=side == "mrmel")  # fmt: skip
+        model = factory.make_model(
+            cfg, factory.wrap_env(cfg, raw), None, seed=cfg.train.seed, active_slots_only=side == "mrmel"
+        )
         return raw, model
     env = VecNormalize(raw, norm_obs=False, norm_reward=cfg.ppo.normalize_reward, gamma=cfg.ppo.gamma)
     p, o = cfg.policy, cfg.ppo
-    model = PPO("MlpPolicy", env, learning_rate=o.learning_rate, n_steps=o.n_steps, batch_size=o.batch_size,
-                n_epochs=o.n_epochs, gamma=o.gamma, gae_lambda=o.gae_lambda, clip_range=o.clip_range,
-                ent_coef=o.ent_coef, vf_coef=o.vf_coef, max_grad_norm=o.max_grad_norm,
-                rollout_buffer_class=ActiveAgentRolloutBuffer,
-                rollout_buffer_kwargs={"active_index": raw.layout.index("active")},
-                policy_kwargs={"net_arch": {"pi": list(p.net_arch), "vf": list(p.net_arch)},
-                               "activation_fn": factory.ACTIVATIONS[p.activation], "log_std_init": p.log_std_init},
-                seed=cfg.train.seed, device="cpu", verbose=0)  # fmt: skip
+    model = PPO(
+        "MlpPolicy",
+        env,
+        learning_rate=o.learning_rate,
+        n_steps=o.n_steps,
+        batch_size=o.batch_size,
+        n_epochs=o.n_epochs,
+        gamma=o.gamma,
+        gae_lambda=o.gae_lambda,
+        clip_range=o.clip_range,
+        ent_coef=o.ent_coef,
+        vf_coef=o.vf_coef,
+        max_grad_norm=o.max_grad_norm,
+        rollout_buffer_class=ActiveAgentRolloutBuffer,
+        rollout_buffer_kwargs={"active_index": raw.layout.index("active")},
+        policy_kwargs={
+            "net_arch": {"pi": list(p.net_arch), "vf": list(p.net_arch)},
+            "activation_fn": factory.ACTIVATIONS[p.activation],
+            "log_std_init": p.log_std_init,
+        },
+        seed=cfg.train.seed,
+        device="cpu",
+        verbose=0,
+    )
     return raw, model
 
 
@@ -174,8 +191,13 @@ def chunk(model: Any, steps: int, active_index: int) -> dict[str, float]:
     start = time.perf_counter()
     model.learn(steps, callback=callback, reset_num_timesteps=False, progress_bar=False)
     end = time.perf_counter()
-    return {"seconds": end - start, "rollout_s": marks["rollout_end"] - start, "update_s": end - marks["rollout_end"],
-            "timesteps": model.num_timesteps - before_steps, "decisions": model.av_decisions - before}  # fmt: skip
+    return {
+        "seconds": end - start,
+        "rollout_s": marks["rollout_end"] - start,
+        "update_s": end - marks["rollout_end"],
+        "timesteps": model.num_timesteps - before_steps,
+        "decisions": model.av_decisions - before,
+    }
 
 
 def profile_chunk(model: Any, steps: int, active_index: int) -> dict[str, float]:
@@ -260,15 +282,25 @@ def main(argv: list[str] | None = None) -> int:
             order = SIDES[rep % len(SIDES) :] + SIDES[: rep % len(SIDES)]
             for side in order:
                 c = chunk(sides[side][1], rollout, active_index)
-                rows.append({"repeat": rep, "method": side, "timesteps": c["timesteps"], "decisions": c["decisions"],
-                             "seconds": round(c["seconds"], 3), "rollout_s": round(c["rollout_s"], 3),
-                             "update_s": round(c["update_s"], 3),
-                             "decisions_per_s": round(c["decisions"] / c["seconds"], 1),
-                             "active_fraction": round(c["decisions"] / c["timesteps"], 4)})  # fmt: skip
-                print(f"repeat {rep} {side:15s}: {c['decisions']:6d} decisions in {c['seconds']:6.2f} s "
-                      f"(rollout {c['rollout_s']:5.2f}, update {c['update_s']:5.2f}) = "
-                      f"{c['decisions'] / c['seconds']:7.1f} decisions/s, active {c['decisions'] / c['timesteps']:.1%}",
-                      flush=True)  # fmt: skip
+                rows.append(
+                    {
+                        "repeat": rep,
+                        "method": side,
+                        "timesteps": c["timesteps"],
+                        "decisions": c["decisions"],
+                        "seconds": round(c["seconds"], 3),
+                        "rollout_s": round(c["rollout_s"], 3),
+                        "update_s": round(c["update_s"], 3),
+                        "decisions_per_s": round(c["decisions"] / c["seconds"], 1),
+                        "active_fraction": round(c["decisions"] / c["timesteps"], 4),
+                    }
+                )
+                print(
+                    f"repeat {rep} {side:15s}: {c['decisions']:6d} decisions in {c['seconds']:6.2f} s "
+                    f"(rollout {c['rollout_s']:5.2f}, update {c['update_s']:5.2f}) = "
+                    f"{c['decisions'] / c['seconds']:7.1f} decisions/s, active {c['decisions'] / c['timesteps']:.1%}",
+                    flush=True,
+                )
             gflops.append(matmul_gflops(args.matmul_reps))
         profiles = {s: profile_chunk(sides[s][1], rollout, active_index) for s in SIDES}
     finally:
@@ -278,8 +310,11 @@ def main(argv: list[str] | None = None) -> int:
 
     rate = {s: statistics.median(r["decisions_per_s"] for r in rows if r["method"] == s) for s in SIDES}
     by_rep = [{r["method"]: r["decisions_per_s"] for r in rows if r["repeat"] == rep} for rep in range(args.repeats)]
-    pairs = {"mrmel/ppo": ("mrmel", "ppo"), "mrmel_all_slots/ppo": ("mrmel_all_slots", "ppo"),
-             "mrmel/mrmel_all_slots": ("mrmel", "mrmel_all_slots")}  # fmt: skip
+    pairs = {
+        "mrmel/ppo": ("mrmel", "ppo"),
+        "mrmel_all_slots/ppo": ("mrmel_all_slots", "ppo"),
+        "mrmel/mrmel_all_slots": ("mrmel", "mrmel_all_slots"),
+    }
     ratios = {k: [b[a] / b[c] for b in by_rep] for k, (a, c) in pairs.items()}
     secs = [{r["method"]: r["seconds"] for r in rows if r["repeat"] == rep} for rep in range(args.repeats)]
     ratios["slot-steps/s mrmel/ppo"] = [b["ppo"] / b["mrmel"] for b in secs]  # same slot-steps per chunk
@@ -303,15 +338,16 @@ def main(argv: list[str] | None = None) -> int:
         bound_rows[f"{s}_fraction_of_bound"] = round(rate[s] / bound[s], 4)
         bound_rows[f"{s}_sumo_wait_fraction"] = round(sumo[s], 4)
 
-    print("\nAV decisions/s (median, learning included): "
-          + ", ".join(f"{s} {rate[s]:.1f}" for s in SIDES))  # fmt: skip
+    print("\nAV decisions/s (median, learning included): " + ", ".join(f"{s} {rate[s]:.1f}" for s in SIDES))
     for k, v in ratios.items():
         print(f"ratio {k}: {statistics.median(v):.3f} (per repetition {', '.join(f'{r:.3f}' for r in v)})")
     print(f"matmul {gf:.1f} GFLOP/s (median of {len(gflops)}: {bound_rows['matmul_gflops_all']})")
     for s in SIDES:
-        print(f"{s:15s}: {fwd[s][0] / 1e6:.3f} MFLOP forward/row, {per_decision[s] / 1e6:.2f} MFLOP/decision, "
-              f"bound {bound[s]:.0f} decisions/s, measured {rate[s] / bound[s]:.1%} of it; "
-              f"waiting for SUMO {sumo[s]:.0%} of learn (profile)")  # fmt: skip
+        print(
+            f"{s:15s}: {fwd[s][0] / 1e6:.3f} MFLOP forward/row, {per_decision[s] / 1e6:.2f} MFLOP/decision, "
+            f"bound {bound[s]:.0f} decisions/s, measured {rate[s] / bound[s]:.1%} of it; "
+            f"waiting for SUMO {sumo[s]:.0%} of learn (profile)"
+        )
     print("\nmain-process profile of one chunk (cumulative s):")
     for label, _, _ in PROBES:
         print(f"  {label:72s} " + "  ".join(f"{s} {profiles[s][label]:7.3f}" for s in SIDES))
@@ -320,10 +356,22 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def write(args: argparse.Namespace, cfg: Any, threads: int, rollout: int, rows: list[dict[str, Any]],
-          rate: dict[str, float], ratios: dict[str, list[float]], profiles: dict[str, dict[str, float]],
-          fwd: dict[str, tuple[int, list[str]]], per_decision: dict[str, int], bound: dict[str, float],
-          sumo: dict[str, float], bound_rows: dict[str, Any], wall: float) -> None:  # fmt: skip
+def write(
+    args: argparse.Namespace,
+    cfg: Any,
+    threads: int,
+    rollout: int,
+    rows: list[dict[str, Any]],
+    rate: dict[str, float],
+    ratios: dict[str, list[float]],
+    profiles: dict[str, dict[str, float]],
+    fwd: dict[str, tuple[int, list[str]]],
+    per_decision: dict[str, int],
+    bound: dict[str, float],
+    sumo: dict[str, float],
+    bound_rows: dict[str, Any],
+    wall: float,
+) -> None:
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     with (out / "throughput.csv").open("w", newline="") as fh:
@@ -419,8 +467,10 @@ def write(args: argparse.Namespace, cfg: Any, threads: int, rollout: int, rows: 
         "| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in rows:
-        lines.append(f"| {r['repeat']} | {r['method']} | {r['timesteps']} | {r['decisions']} | {r['seconds']} "
-                     f"| {r['rollout_s']} | {r['update_s']} | {r['decisions_per_s']} | {r['active_fraction']} |")  # fmt: skip
+        lines.append(
+            f"| {r['repeat']} | {r['method']} | {r['timesteps']} | {r['decisions']} | {r['seconds']} "
+            f"| {r['rollout_s']} | {r['update_s']} | {r['decisions_per_s']} | {r['active_fraction']} |"
+        )
     lines += [
         "",
         "## Where the main process spends its time (cProfile of one more chunk per side, cumulative seconds)",

@@ -19,15 +19,12 @@ _EXPORTS: dict[str, str] = {
     "ActiveAgentDictRolloutBuffer": "mrmel_sb3.buffers",
     "ActiveAgentRolloutBuffer": "mrmel_sb3.buffers",
     "ActiveDecisionBudget": "mrmel_sb3.callbacks",
-    "ContextGate": "mrmel_sb3.context_gate",
-    "CounterfactualGatePPO": "mrmel_sb3.counterfactual",
     "ExpertUsageCallback": "mrmel_sb3.callbacks",
     "MRMELDistribution": "mrmel_sb3.distributions",
     "ConstantExpert": "mrmel_sb3.experts",
     "Expert": "mrmel_sb3.experts",
     "FunctionExpert": "mrmel_sb3.experts",
     "ZeroExpert": "mrmel_sb3.experts",
-    "ExpertHold": "mrmel_sb3.hold",
     "ExpertMixer": "mrmel_sb3.mixer",
     "MixedAction": "mrmel_sb3.mixer",
     "MRMELController": "mrmel_sb3.mixer",
@@ -50,10 +47,7 @@ __all__ = [
     "ActiveDecisionBudget",
     "ActiveVecNormalize",
     "ConstantExpert",
-    "ContextGate",
-    "CounterfactualGatePPO",
     "Expert",
-    "ExpertHold",
     "ExpertMixer",
     "ExpertUsageCallback",
     "FunctionExpert",
@@ -88,10 +82,8 @@ def __dir__() -> list[str]:
 if TYPE_CHECKING:
     from mrmel_sb3.buffers import ActiveAgentDictRolloutBuffer, ActiveAgentRolloutBuffer
     from mrmel_sb3.callbacks import ActiveDecisionBudget, ExpertUsageCallback
-    from mrmel_sb3.counterfactual import CounterfactualGatePPO
     from mrmel_sb3.distributions import MRMELDistribution
     from mrmel_sb3.experts import ConstantExpert, Expert, FunctionExpert, ZeroExpert
-    from mrmel_sb3.hold import ExpertHold
     from mrmel_sb3.mixer import ExpertMixer, MixedAction, MRMELController
     from mrmel_sb3.normalize import ActiveVecNormalize
     from mrmel_sb3.policies import PAPER_POLICY_KWARGS, PAPER_PPO_KWARGS, MRMELPolicy

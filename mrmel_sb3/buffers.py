@@ -46,7 +46,8 @@ class _ActiveSamplesMixin:
         if isinstance(observation_space, spaces.Dict):
             if active_key is None or active_key not in observation_space.spaces:
                 raise ValueError(
-                    f"ActiveAgentRolloutBuffer: active_key={active_key!r} is not a key of {list(observation_space.spaces)};"
+                    f"ActiveAgentRolloutBuffer: active_key={active_key!r} is not a key of "
+                    f"{list(observation_space.spaces)};"
                     " name the Dict key that holds the active flag"
                 )
             space = observation_space.spaces[active_key]
@@ -57,7 +58,8 @@ class _ActiveSamplesMixin:
         size = space.shape[0]
         if not -size <= active_index < size:
             raise ValueError(
-                f"ActiveAgentRolloutBuffer: active_index={active_index} is out of range for an observation of {size} entries"
+                f"ActiveAgentRolloutBuffer: active_index={active_index} is out of range for an observation of {size} "
+                "entries"
             )
         self.active_index = active_index
         self.active_key = active_key
@@ -94,9 +96,8 @@ class _ActiveSamplesMixin:
     def get_indexed(self, batch_size: int | None = None) -> Generator[tuple[np.ndarray, Any], None, None]:
         """Like ``get()``, with each minibatch's flat sample indices (stable across epochs of one rollout).
 
-        An algorithm that keeps per-sample quantities of its own across epochs (e.g.
-        :class:`~mrmel_sb3.CounterfactualGatePPO`'s old log-probability of each part of the action) indexes
-        them with these.
+        An algorithm that keeps per-sample quantities of its own across epochs (e.g. the old
+        log-probability of each part of the action) indexes them with these.
 
         :param batch_size: minibatch size (``None``: one batch of every active sample)
         :return: pairs ``(indices, samples)``

@@ -53,8 +53,6 @@ def _parser() -> argparse.ArgumentParser:
                    help="CO2 model: sumo (HBEFA4, default) or neuralmoves (the paper's MOVES surrogates)")  # fmt: skip
     p.add_argument("--residual-scale", type=float, default=1.0,
                    help="factor on a trained model's residual; 0 applies its chosen experts alone, an ablation (default: %(default)s)")  # fmt: skip
-    p.add_argument("--min-confidence", type=float, default=0.0,
-                   help="hard gating: use the pool's first expert where the gate's most likely one has a lower probability (default: %(default)s, never)")  # fmt: skip
     p.add_argument("--workers", type=int, default=1, help="local worker processes (default: %(default)s)")
     p.add_argument(
         "--backend", choices=BACKENDS, default="local", help="where to run the episodes (default: %(default)s)"
@@ -107,7 +105,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", nargs="+", default=None,
                    help="methods to train and evaluate (default: the paper's table, the paper's MRMEL and the recipe's)")  # fmt: skip
     p.add_argument("--variants", action="store_true",
-                   help="add our MRMEL variants: residual per expert, expert hold, soft gating (behind the recipe on validation) and the task-level gate")  # fmt: skip
+                   help="add our MRMEL variant: soft gating (behind the recipe on validation)")  # fmt: skip
     p.add_argument("--configs", default=None, help="folder of the YAML configs (default: the packaged ones)")
     p.add_argument("--train-seeds", type=int, default=1,
                    help="independently trained models of each --seeded-methods method (default: %(default)s)")  # fmt: skip

@@ -36,8 +36,9 @@ class Expert(Protocol):
     - ``reset_envs(indices)``: called with the indices of the envs that finished an episode at a step
       (SB3 VecEnvs reset those automatically), before the expert sees their first observation;
     - ``hands_over = True``: choosing this expert hands the step to the task's own controller (for
-      example SUMO's driver model). The mixer then applies NaN to that env, which the task must accept as
-      "no command" (see :func:`hands_over` and :class:`~mrmel_sb3.MRMELVecEnv`), and no residual. ``act``
+      example SUMO's driver model). The mixer then applies :data:`HAND_OVER` (NaN) to that env, which the
+      task must accept as "no command" (see :func:`hands_over` and :class:`~mrmel_sb3.MRMELVecEnv`), and no
+      residual. ``act``
       still returns a finite estimate of what that controller will do: the policy sees it as the expert's
       nominal action.
     """
@@ -55,8 +56,22 @@ class Expert(Protocol):
         ...
 
 
-#: attribute a VecEnv sets to ``True`` when a NaN action means "the task's own controller acts this step"
+#: The hand-over action: an env whose action is this (NaN) gives its step to the task's own controller
+#: (the eco-driving env: that AV's step goes to SUMO's driver), with no residual. The mixer writes it where
+#: the chosen expert :func:`hands_over`; a task that accepts it sets :data:`ACCEPTS_HANDOVER` and tests
+#: its actions with :func:`is_hand_over`. It lives in the core because the core's mixer produces it.
+HAND_OVER: float = float("nan")
+#: attribute a VecEnv sets to ``True`` when it accepts :data:`HAND_OVER` ("the task's own controller acts")
 ACCEPTS_HANDOVER = "accepts_handover"
+
+
+def is_hand_over(actions: np.ndarray) -> np.ndarray:
+    """Where an action batch holds :data:`HAND_OVER`, elementwise (any other value, inf included, is not).
+
+    :param actions: actions (any shape)
+    :return: booleans of the same shape
+    """
+    return np.isnan(actions)
 
 
 def hands_over(expert: Any) -> bool:

@@ -17,8 +17,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from mrmel_sb3.experts import Expert, batch_size, hands_over
-from mrmel_sb3.hold import ExpertHold
+from mrmel_sb3.experts import HAND_OVER, Expert, batch_size, hands_over
 from mrmel_sb3.policies import MASK_KEY, NOMINAL_KEY
 from mrmel_sb3.registry import ExpertSpec, make_experts
 from mrmel_sb3.spaces import GATINGS, Gating, MRMELActionSpace, _fmt
@@ -74,11 +73,13 @@ class ExpertMixer:
     ) -> None:
         if not isinstance(inner_action_space, spaces.Box) or len(inner_action_space.shape) != 1:
             raise ValueError(
-                f"MRMELVecEnv: inner action space {inner_action_space} is not supported; need a 1-d gymnasium.spaces.Box"
+                f"MRMELVecEnv: inner action space {inner_action_space} is not supported; need a 1-d "
+                "gymnasium.spaces.Box"
             )
         if not (np.all(np.isfinite(inner_action_space.low)) and np.all(np.isfinite(inner_action_space.high))):
             raise ValueError(
-                f"MRMELVecEnv: inner action space {inner_action_space} has infinite bounds; finite bounds are needed to clip"
+                f"MRMELVecEnv: inner action space {inner_action_space} has infinite bounds; finite bounds are needed "
+                "to clip"
             )
         try:
             built = make_experts(experts, action_dim=int(inner_action_space.shape[0]))
@@ -297,7 +298,8 @@ class ExpertMixer:
         actions = np.asarray(actions, dtype=np.float32).reshape(n, -1)
         if actions.shape[1] != self.action_space.shape[0]:
             raise ValueError(
-                f"MRMELVecEnv: actions of shape {actions.shape} are invalid; expected ({n}, {self.action_space.shape[0]})"
+                f"MRMELVecEnv: actions of shape {actions.shape} are invalid; expected ({n}, "
+                f"{self.action_space.shape[0]})"
             )
         if not np.all(np.isfinite(actions)):
             bad = np.flatnonzero(~np.isfinite(actions).all(axis=1))
@@ -325,7 +327,7 @@ class ExpertMixer:
         applied = np.clip(used + residual, self.inner_low, self.inner_high)
         if self.hands_over.any():
             released = self.hands_over[expert]
-            applied[released] = np.nan  # the task's own controller acts, without a residual
+            applied[released] = HAND_OVER  # the task's own controller acts, without a residual
             residual[released] = 0.0
         return MixedAction(applied=applied, expert=expert, weights=weights, nominal=used, residual=residual)
 
@@ -334,21 +336,16 @@ class MRMELController:
     """A trained MRMEL model as a plain controller ``raw observation batch -> applied actions``.
 
     For simulators that are not a VecEnv (evaluation loops, deployment). It applies the same mixing as
-    :class:`~mrmel_sb3.MRMELVecEnv` with the same experts, bounds, gating and expert hold.
+    :class:`~mrmel_sb3.MRMELVecEnv` with the same experts, bounds and gating.
 
     :param model: a trained SB3 model (``PPO``/``A2C``) with an ``MRMELPolicy``
     :param mixer: the mixer the model was trained with (same experts in the same order)
     :param deterministic: mean residual and most likely expert (``True``) or sampled actions
     :param vec_normalize: the ``VecNormalize`` the model was trained under, if it normalised observations
-    :param hold_steps: the ``hold_steps`` the model was trained with (the mixer must append the mask)
-    :param active_index: with a hold, the index of the active flag in a flat observation (a row without
-        an agent holds nothing); ``None``: every row is an agent
+    :param active_index: index of the active flag in a flat observation, so that :meth:`expert_shares`
+        counts agent rows only; ``None``: every row is an agent
     :param residual_scale: factor on the residual (``0``: the chosen nominal alone, an ablation of the
         residual; see :meth:`ExpertMixer.combine`)
-    :param min_confidence: hard gating, deterministic: where the gate's most likely expert has a
-        probability below this, ``fallback_expert`` is used instead (the gate departs from the fallback
-        only where it is sure); ``0`` never falls back
-    :param fallback_expert: index of the expert to fall back to (default the pool's first)
     """
 
     def __init__(
@@ -357,51 +354,22 @@ class MRMELController:
         mixer: ExpertMixer,
         deterministic: bool = True,
         vec_normalize: Any = None,
-        hold_steps: int = 1,
         active_index: int | None = None,
         residual_scale: float = 1.0,
-        min_confidence: float = 0.0,
-        fallback_expert: int = 0,
     ) -> None:
         if model.action_space != mixer.action_space:
             raise ValueError(
                 f"MRMELController: the model's action space {model.action_space} does not match the mixer's "
                 f"{mixer.action_space}; use the experts (and gating) the model was trained with"
             )
-        if hold_steps != 1 and not mixer.append_expert_mask:
-            raise ValueError(
-                f"MRMELController: hold_steps={hold_steps!r} needs a mixer with append_expert_mask=True "
-                "(the hold reaches the policy through the mask)"
-            )
         if not (np.isfinite(residual_scale) and residual_scale >= 0):
             raise ValueError(f"MRMELController: residual_scale={residual_scale!r} is invalid; must be finite and >= 0")
-        if not 0.0 <= min_confidence <= 1.0:
-            raise ValueError(f"MRMELController: min_confidence={min_confidence!r} is invalid; must be in [0, 1]")
-        if min_confidence > 0:
-            if not 0 <= fallback_expert < mixer.n_experts:
-                raise ValueError(
-                    f"MRMELController: fallback_expert={fallback_expert!r} is invalid; allowed 0..{mixer.n_experts - 1}"
-                )
-            policy = model.policy
-            if (
-                mixer.gating != "hard"
-                or not deterministic
-                or not hasattr(policy, "expert_probabilities")
-            ):
-                raise ValueError(
-                    f"MRMELController: min_confidence={min_confidence!r} needs hard gating, deterministic=True and an "
-                    "MRMELPolicy with one residual (the fallback keeps the residual)"
-                )
         self.model = model
         self.mixer = mixer
         self.deterministic = deterministic
         self.residual_scale = float(residual_scale)
-        self.min_confidence = float(min_confidence)
-        self.fallback_expert = int(fallback_expert)
         self.vec_normalize = vec_normalize
-        self.hold_steps = int(hold_steps)
         self.active_index = active_index
-        self.hold: ExpertHold | None = None  # sized at the first batch
         self.last: MixedAction | None = None
         #: summed expert weights over the agent rows seen so far (one-hots for hard gating)
         self.usage = np.zeros(mixer.n_experts, dtype=np.float64)
@@ -412,38 +380,19 @@ class MRMELController:
         :param obs: raw observation batch of the task
         """
         nominal, available = self.mixer.evaluate(obs)
-        if self.hold_steps != 1:
-            if self.hold is None or self.hold.n_envs != len(nominal):
-                self.hold = ExpertHold(len(nominal), self.mixer.n_experts, self.hold_steps)
-            available = self.hold.mask(available)
         policy_obs = self.mixer.augment(obs, nominal, available)
         if self.vec_normalize is not None:
             policy_obs = self.vec_normalize.normalize_obs(policy_obs)
         actions, _ = self.model.predict(policy_obs, deterministic=self.deterministic)
-        if self.min_confidence > 0:
-            actions = self._fall_back(policy_obs, np.array(actions, dtype=np.float32))
         self.last = self.mixer.combine(actions, nominal, self.residual_scale)
         active = None if self.active_index is None else np.asarray(obs)[:, self.active_index] > 0.5
         self.usage += (self.last.weights if active is None else self.last.weights[active]).sum(axis=0)
-        if self.hold is not None:
-            self.hold.update(self.last.expert, active)
         return self.last.applied
 
     @property
     def hands_over(self) -> bool:
         """Whether some expert of the pool hands steps over to the task (its actions may then hold NaN)."""
         return bool(self.mixer.hands_over.any())
-
-    def _fall_back(self, policy_obs: Any, actions: np.ndarray) -> np.ndarray:
-        # one more actor pass for the probabilities: evaluation only, where it costs little
-        policy = self.model.policy
-        probs = policy.expert_probabilities(policy.obs_to_tensor(policy_obs)[0]).cpu().numpy()
-        unsure = probs.max(axis=1) < self.min_confidence
-        if unsure.any():
-            tail = actions[:, self.mixer.action_space.expert_slice]  # a view: writes reach ``actions``
-            tail[unsure] = 0.0
-            tail[unsure, self.fallback_expert] = 1.0
-        return actions
 
     def expert_shares(self) -> dict[str, float]:
         """Share of each expert over the agent rows seen so far (the active rows, given ``active_index``).
@@ -452,11 +401,3 @@ class MRMELController:
         """
         total = float(self.usage.sum())
         return {name: (float(u) / total if total else 0.0) for name, u in zip(self.mixer.expert_names, self.usage)}
-
-    def end_episodes(self, rows: np.ndarray) -> None:
-        """Tell the controller that these rows' agents are gone (a slot's vehicle left): holds end.
-
-        :param rows: row indices
-        """
-        if self.hold is not None:
-            self.hold.release(rows)

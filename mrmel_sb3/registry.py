@@ -2,14 +2,14 @@
 
 An *expert spec* is one of:
 
-- a built-in name: ``"zero"``, ``"const_acc"``, ``"const_dec"`` (task-independent), ``"glosa"``, ``"idm"``
-  (the human driver), ``"idm_av"`` (IDM with the AV vType's parameters: what SUMO does with an AV left to
-  itself; not in the paper's pool), ``"sumo"`` (hands the step over to SUMO's own driver of the AV,
-  :class:`~mrmel_sb3.ecodriving.experts.SUMODriverExpert`; not in the paper's pool) (eco-driving; they
-  need the ``sumo`` extra and are imported only when used);
+- a registered name: ``"zero"``, ``"const_acc"``, ``"const_dec"`` (task-independent, always there), or a
+  name a task package registered with :func:`register_expert` when it was imported: ``import
+  mrmel_sb3.ecodriving`` (the ``sumo`` extra) adds ``"glosa"``, ``"idm"`` (the human driver), ``"idm_av"``
+  (IDM with the AV vType's parameters: what SUMO does with an AV left to itself) and ``"sumo"`` (hands the
+  step over to SUMO's own driver of the AV); the last two are not in the paper's pool;
 - an import path ``"package.module:Factory"`` (or ``"package.module.Factory"``): a class or function
   called with the spec's keyword arguments, e.g. ``"mrmel_sb3.experts_pendulum:BalanceExpert"``;
-- a mapping ``{"name": <built-in name or import path>, **kwargs}``: keyword arguments for the factory;
+- a mapping ``{"name": <registered name or import path>, **kwargs}``: keyword arguments for the factory;
   the optional key ``"label"`` is passed as the factory's ``name`` argument (the expert's name in logs),
   e.g. ``{"name": "const_acc", "value": 0.2, "label": "acc_0.2"}``;
 - an expert object, used as is.
@@ -36,8 +36,8 @@ from mrmel_sb3.experts import ConstantExpert, Expert, ZeroExpert
 
 ExpertSpec = str | Mapping[str, Any] | Expert
 
-#: Built-in expert names, in the paper's order.
-BUILTIN_EXPERTS: tuple[str, ...] = ("glosa", "idm", "const_acc", "const_dec", "zero", "idm_av", "sumo")
+#: The task-independent expert names, registered by this module.
+CORE_EXPERTS: tuple[str, ...] = ("const_acc", "const_dec", "zero")
 #: Keys of a mapping spec that are not keyword arguments of the factory.
 NAME_KEY = "name"
 LABEL_KEY = "label"
@@ -48,15 +48,21 @@ class ExpertContext:
     """What the registry knows about the task when it builds a built-in expert.
 
     :param action_dim: dimension d of the task's action (size of ``zero``, of the ``const_*`` vectors)
-    :param layout: eco-driving ``ObservationLayout`` read by ``glosa`` and ``idm`` (default layout when ``None``)
+    :param layout: the task's observation layout, for the experts that read it (the eco-driving
+        ``ObservationLayout`` of ``glosa`` and ``idm``; their default layout when ``None``)
     """
 
     action_dim: int = 1
     layout: Any = None
 
 
-def _call(who: str, factory: Callable[..., Any], kwargs: Mapping[str, Any]) -> Any:
-    """Call ``factory(**kwargs)`` after checking the keywords against its signature (clear message, no masking)."""
+def call_checked(who: str, factory: Callable[..., Any], kwargs: Mapping[str, Any]) -> Any:
+    """``factory(**kwargs)`` after checking the keywords against its signature (one clear message).
+
+    :param who: the expert, as named in the message
+    :param factory: the class or function to call
+    :param kwargs: its keyword arguments
+    """
     try:
         inspect.signature(factory).bind(**kwargs)
     except TypeError as err:
@@ -78,70 +84,54 @@ def _zero(context: ExpertContext, kwargs: dict[str, Any]) -> Expert:
     def zero(action_dim: int | None = None, name: str = "zero") -> Expert:
         return ZeroExpert(context.action_dim if action_dim is None else action_dim, name=name)
 
-    return _call("'zero'", zero, kwargs)
+    return call_checked("'zero'", zero, kwargs)
 
 
 def _const_acc(context: ExpertContext, kwargs: dict[str, Any]) -> Expert:
     def const_acc(value: float = 0.1, name: str = "const_acc") -> Expert:
         return _constant(context, value, name, +1.0)
 
-    return _call("'const_acc'", const_acc, kwargs)
+    return call_checked("'const_acc'", const_acc, kwargs)
 
 
 def _const_dec(context: ExpertContext, kwargs: dict[str, Any]) -> Expert:
     def const_dec(value: float = 0.1, name: str = "const_dec") -> Expert:
         return _constant(context, value, name, -1.0)
 
-    return _call("'const_dec'", const_dec, kwargs)
+    return call_checked("'const_dec'", const_dec, kwargs)
 
 
-def _eco_layout(context: ExpertContext) -> Any:
-    # Imported here: the eco-driving subpackage is optional (sumo extra) and the core must import without it.
-    from mrmel_sb3.ecodriving.observation import ObservationLayout
+#: Builds a registered expert from the task context and the spec's keyword arguments.
+ExpertBuilder = Callable[[ExpertContext, dict[str, Any]], Expert]
 
-    return context.layout if context.layout is not None else ObservationLayout()
-
-
-def _glosa(context: ExpertContext, kwargs: dict[str, Any]) -> Expert:
-    from mrmel_sb3.ecodriving.experts import GLOSAExpert
-
-    return _call("'glosa'", GLOSAExpert, {"layout": _eco_layout(context), **kwargs})
+_BUILTINS: dict[str, ExpertBuilder] = {"const_acc": _const_acc, "const_dec": _const_dec, "zero": _zero}
 
 
-def _idm(context: ExpertContext, kwargs: dict[str, Any]) -> Expert:
-    from mrmel_sb3.ecodriving.experts import IDMExpert
+def register_expert(name: str, builder: ExpertBuilder) -> None:
+    """Make ``name`` a spec that builds an expert (a task package registers its experts when imported).
 
-    return _call("'idm'", IDMExpert, {"layout": _eco_layout(context), **kwargs})
+    Registering a name again with the same builder does nothing (a module imported twice); another
+    builder for a taken name is refused.
 
-
-def _idm_av(context: ExpertContext, kwargs: dict[str, Any]) -> Expert:
-    # What SUMO does with an AV left to itself: its IDM with the AV vType's parameters (not in the paper's
-    # pool, whose IDM is the human driver).
-    from mrmel_sb3.ecodriving.experts import IDMExpert, av_idm_params
-
-    defaults = {**av_idm_params(), "name": "idm_av"}
-    return _call("'idm_av'", IDMExpert, {"layout": _eco_layout(context), **defaults, **kwargs})
-
-
-def _sumo(context: ExpertContext, kwargs: dict[str, Any]) -> Expert:
-    from mrmel_sb3.ecodriving.experts import SUMODriverExpert
-
-    return _call("'sumo'", SUMODriverExpert, {"layout": _eco_layout(context), **kwargs})
+    :param name: the spec name (no ``:`` or ``.``, which spell import paths)
+    :param builder: ``builder(context, kwargs) -> expert``; ``kwargs`` are the spec's keyword arguments
+    """
+    if not name or is_import_path(name):
+        raise ValueError(f"register_expert: name={name!r} is invalid; use a plain name without ':' or '.'")
+    known = _BUILTINS.get(name)
+    if known is not None and known is not builder:
+        raise ValueError(f"register_expert: expert {name!r} is already registered to {known!r}")
+    _BUILTINS[name] = builder
 
 
-_BUILTINS: dict[str, Callable[[ExpertContext, dict[str, Any]], Expert]] = {
-    "glosa": _glosa,
-    "idm": _idm,
-    "const_acc": _const_acc,
-    "const_dec": _const_dec,
-    "zero": _zero,
-    "idm_av": _idm_av,
-    "sumo": _sumo,
-}
+def registered_experts() -> tuple[str, ...]:
+    """Names of the registered experts, in registration order (the core's first)."""
+    return tuple(_BUILTINS)
 
 
 def _allowed() -> str:
-    return f"allowed: {list(BUILTIN_EXPERTS)} or an import path 'package.module:Class'"
+    hint = "" if "glosa" in _BUILTINS else " (the eco-driving experts register on `import mrmel_sb3.ecodriving`)"
+    return f"allowed: {list(_BUILTINS)} or an import path 'package.module:Class'{hint}"
 
 
 def is_import_path(name: str) -> bool:
@@ -177,9 +167,9 @@ def resolve_import_path(path: str) -> Any:
 def make_expert(spec: ExpertSpec, action_dim: int = 1, layout: Any = None) -> Expert:
     """Build one expert from a spec (see the module docstring).
 
-    :param spec: built-in name, import path, ``{"name": ..., **kwargs}`` mapping, or an expert object
-    :param action_dim: the task's action dimension d (for built-ins)
-    :param layout: eco-driving observation layout (for ``glosa`` / ``idm``)
+    :param spec: registered name, import path, ``{"name": ..., **kwargs}`` mapping, or an expert object
+    :param action_dim: the task's action dimension d (for registered experts)
+    :param layout: the task's observation layout (for registered experts that read it)
     :return: the expert
     """
     if isinstance(spec, str):
@@ -206,7 +196,7 @@ def make_expert(spec: ExpertSpec, action_dim: int = 1, layout: Any = None) -> Ex
     factory = resolve_import_path(name)
     if not callable(factory):
         raise ValueError(f"expert {name!r} is not callable (it is {factory!r}); name a class or a factory function")
-    expert = _call(repr(name), factory, kwargs)
+    expert = call_checked(repr(name), factory, kwargs)
     if not isinstance(getattr(expert, "name", None), str) or not callable(getattr(expert, "act", None)):
         raise ValueError(
             f"expert {name!r} built {expert!r}, which is not an expert (needs a str `name` and `act(obs)`)"
@@ -218,8 +208,8 @@ def make_experts(specs: Sequence[ExpertSpec], action_dim: int = 1, layout: Any =
     """Build a pool of experts from specs, in order.
 
     :param specs: one spec per expert (see the module docstring)
-    :param action_dim: the task's action dimension d (for built-ins)
-    :param layout: eco-driving observation layout (for ``glosa`` / ``idm``)
+    :param action_dim: the task's action dimension d (for registered experts)
+    :param layout: the task's observation layout (for registered experts that read it)
     :return: the experts
     """
     if isinstance(specs, str | Mapping) or not isinstance(specs, Sequence):

@@ -121,7 +121,8 @@ class MRMELActionSpace(spaces.Box):
         actions = np.asarray(actions, dtype=np.float32)
         if actions.shape[-1] != self.shape[0]:
             raise ValueError(
-                f"MRMELActionSpace.to_dict: action of shape {actions.shape} is invalid; last dim must be {self.shape[0]}"
+                f"MRMELActionSpace.to_dict: action of shape {actions.shape} is invalid; last dim must be "
+                f"{self.shape[0]}"
             )
         return {"residual": actions[..., self.residual_slice].copy(), "expert": self.expert_index(actions)}
 

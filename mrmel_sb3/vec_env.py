@@ -25,7 +25,6 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 from mrmel_sb3.experts import ACCEPTS_HANDOVER, Expert
-from mrmel_sb3.hold import ExpertHold
 from mrmel_sb3.mixer import OBS_KEY, ExpertMixer
 from mrmel_sb3.registry import ExpertSpec
 from mrmel_sb3.spaces import Gating
@@ -102,9 +101,6 @@ class MRMELVecEnv(VecEnvWrapper):
     :param experts_on_active_only: with ``active_key``, ask the experts about the active envs only (the
         others get nominal 0): in a slot env with mostly empty slots the experts then cost what the agents
         cost. Leave ``False`` for experts that keep per-env state indexed by the batch row
-    :param hold_steps: keep each chosen expert for this many steps (hard gating; ``1``: choose every
-        step, the paper). The expert mask is then appended, and on held steps it offers the held expert
-        only (see :class:`~mrmel_sb3.hold.ExpertHold`); an episode end or an inactive env ends a hold
     """
 
     def __init__(
@@ -118,13 +114,8 @@ class MRMELVecEnv(VecEnvWrapper):
         active_key: int | tuple[str, int] | None = None,
         check_finite: bool = True,
         experts_on_active_only: bool = False,
-        hold_steps: int = 1,
     ) -> None:
         self.experts_on_active_only = bool(experts_on_active_only)
-        if hold_steps != 1 and gating != "hard":
-            raise ValueError(
-                f"MRMELVecEnv: hold_steps={hold_steps!r} needs gating='hard'; soft gating has no choice to hold"
-            )
         self.mixer = ExpertMixer(
             experts,
             venv.action_space,
@@ -132,13 +123,13 @@ class MRMELVecEnv(VecEnvWrapper):
             residual_bounds=residual_bounds,
             gating=gating,
             append_nominal_actions=append_nominal_actions,
-            # a hold is offered to the policy through the mask
-            append_expert_mask=append_expert_mask or hold_steps != 1,
+            append_expert_mask=append_expert_mask,
             check_finite=check_finite,
         )
         if self.mixer.hands_over.any() and not getattr(venv.unwrapped, ACCEPTS_HANDOVER, False):
             raise ValueError(
-                f"MRMELVecEnv: experts {self.mixer.handing_over} hand the step over to the task's own controller (a NaN action), but "
+                f"MRMELVecEnv: experts {self.mixer.handing_over} hand the step over to the task's own controller (a "
+                "NaN action), but "
                 f"{type(venv.unwrapped).__name__} does not accept that; it must set {ACCEPTS_HANDOVER} = True"
             )
         super().__init__(venv, observation_space=self.mixer.observation_space, action_space=self.mixer.action_space)
@@ -152,8 +143,6 @@ class MRMELVecEnv(VecEnvWrapper):
         #: final action each env sent to the inner env at the last step, shape (n_envs, d)
         self.last_applied_action = np.zeros((self.num_envs, self.mixer.action_dim), dtype=np.float32)
         self.stats = ExpertUsageStats(self.mixer.expert_names, self.mixer.action_dim)
-        #: the hold state, or ``None`` when every step chooses
-        self.hold = ExpertHold(self.num_envs, self.mixer.n_experts, hold_steps) if hold_steps != 1 else None
 
     # Mixer settings, read-only views ----------------------------------------------------------------
     @property
@@ -192,8 +181,6 @@ class MRMELVecEnv(VecEnvWrapper):
         # experts only see the active slots when asked to (stateless experts: the same answers, less work)
         active = self._active() if self.experts_on_active_only and self.active_key is not None else None
         self._nominal, available = self.mixer.evaluate(obs, active)
-        if self.hold is not None:
-            available = self.hold.mask(available)
         return self.mixer.augment(obs, self._nominal, available)
 
     def _active(self) -> np.ndarray:
@@ -210,8 +197,6 @@ class MRMELVecEnv(VecEnvWrapper):
             reset = getattr(expert, "reset", None)
             if reset is not None:
                 reset(self.num_envs)
-        if self.hold is not None:
-            self.hold.reset()
         return self._observe(self.venv.reset())
 
     def step_async(self, actions: np.ndarray | dict[str, np.ndarray]) -> None:
@@ -223,8 +208,6 @@ class MRMELVecEnv(VecEnvWrapper):
         self.last_applied_action = mixed.applied
         active = self._active()
         self.stats.update(mixed.weights[active], self._nominal[active], mixed.residual[active])
-        if self.hold is not None:
-            self.hold.update(mixed.expert, active)
         self.venv.step_async(mixed.applied)
 
     def step_wait(self) -> VecEnvStepReturn:
@@ -246,8 +229,6 @@ class MRMELVecEnv(VecEnvWrapper):
             augmented = self.mixer.augment(batch, *self.mixer.evaluate(batch))
             for row, i in enumerate(ended):
                 infos[i]["terminal_observation"] = {k: v[row] for k, v in augmented.items()}
-        if len(finished) and self.hold is not None:
-            self.hold.release(finished)  # a new episode (a new vehicle in the slot) chooses afresh
         if len(finished):
             # The inner VecEnv auto-reset these envs: stateful experts start their episode afresh
             # before they see its first observation (in _observe below).

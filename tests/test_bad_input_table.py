@@ -83,8 +83,14 @@ class Assets:
             from stable_baselines3.common.vec_env import DummyVecEnv
 
             path = self.root / "plain_ppo.zip"
-            PPO("MlpPolicy", DummyVecEnv([_FakeEcoEnv]), n_steps=8, batch_size=8, policy_kwargs={"net_arch": [4]},
-                device="cpu").save(path)  # fmt: skip
+            PPO(
+                "MlpPolicy",
+                DummyVecEnv([_FakeEcoEnv]),
+                n_steps=8,
+                batch_size=8,
+                policy_kwargs={"net_arch": [4]},
+                device="cpu",
+            ).save(path)
             return path.read_bytes()
 
         return self._once("plain", make)
@@ -358,16 +364,12 @@ TABLE: list[Any] = [
         id="flag-penetration-negative",
     ),
     pytest.param(
-        Row("cli", _evaluate_idm("--residual-scale", "0"), ("--residual-scale=0.0 is invalid for 'idm'", "trained model")),
+        Row(
+            "cli",
+            _evaluate_idm("--residual-scale", "0"),
+            ("--residual-scale=0.0 is invalid for 'idm'", "trained model"),
+        ),
         id="flag-residual-scale-no-model",
-    ),
-    pytest.param(
-        Row("cli", _evaluate_idm("--min-confidence", "0.5"), ("--min-confidence=0.5 is invalid for 'idm'", "trained model")),
-        id="flag-min-confidence-no-model",
-    ),
-    pytest.param(
-        Row("cli", _evaluate_idm("--min-confidence", "2"), ("--min-confidence=2.0 is invalid", "must be in [0, 1]")),
-        id="flag-min-confidence-range",
     ),
     pytest.param(
         Row("cli", _evaluate_idm("--n-scenarios", "0"), ("--n-scenarios=0 is invalid", "must be >= 1")),

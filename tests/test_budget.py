@@ -23,9 +23,18 @@ def _model(gating: str = "hard") -> PPO:
     venv = DummyVecEnv([lambda i=i: ActiveFlagEnv(episode_length=4, offset=i) for i in range(3)])
     venv.seed(0)
     env = MRMELVecEnv(venv, [ConstantExpert(0.5, name="half"), ZeroExpert()], gating=gating, active_key=2)
-    return PPO(MRMELPolicy, env, n_steps=12, batch_size=6, n_epochs=1, seed=0, device="cpu",
-               policy_kwargs={"net_arch": [8]}, rollout_buffer_class=ActiveAgentRolloutBuffer,
-               rollout_buffer_kwargs={"active_index": 2})  # fmt: skip
+    return PPO(
+        MRMELPolicy,
+        env,
+        n_steps=12,
+        batch_size=6,
+        n_epochs=1,
+        seed=0,
+        device="cpu",
+        policy_kwargs={"net_arch": [8]},
+        rollout_buffer_class=ActiveAgentRolloutBuffer,
+        rollout_buffer_kwargs={"active_index": 2},
+    )
 
 
 class CountActive(BaseCallback):
@@ -73,11 +82,14 @@ def test_count_survives_save_and_load(tmp_path):
     assert loaded.av_decisions >= spent + 30
 
 
-@pytest.mark.parametrize(("kwargs", "match"), [
-    ({"budget": 0, "active_index": 2}, "budget=0 is invalid"),
-    ({"budget": 10}, "exactly one of active_index and active_key"),
-    ({"budget": 10, "active_index": 2, "active_key": "x"}, "exactly one of"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"budget": 0, "active_index": 2}, "budget=0 is invalid"),
+        ({"budget": 10}, "exactly one of active_index and active_key"),
+        ({"budget": 10, "active_index": 2, "active_key": "x"}, "exactly one of"),
+    ],
+)
 def test_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         ActiveDecisionBudget(**kwargs)
@@ -99,8 +111,17 @@ def test_a_run_without_any_decision_stops_with_an_error():
 
     venv = DummyVecEnv([Empty for _ in range(2)])
     env = MRMELVecEnv(venv, [ZeroExpert()], active_key=2)
-    model = PPO(MRMELPolicy, env, n_steps=4, batch_size=8, n_epochs=1, device="cpu", policy_kwargs={"net_arch": [8]},
-                rollout_buffer_class=ActiveAgentRolloutBuffer, rollout_buffer_kwargs={"active_index": 2})  # fmt: skip
+    model = PPO(
+        MRMELPolicy,
+        env,
+        n_steps=4,
+        batch_size=8,
+        n_epochs=1,
+        device="cpu",
+        policy_kwargs={"net_arch": [8]},
+        rollout_buffer_class=ActiveAgentRolloutBuffer,
+        rollout_buffer_kwargs={"active_index": 2},
+    )
     with (
         pytest.raises(RuntimeError, match="3 rollouts in a row without any agent decision"),
         pytest.warns(RuntimeWarning),

@@ -111,9 +111,16 @@ def _active_env(append_mask: bool = False) -> MRMELVecEnv:
 def test_ppo_trains_on_active_samples_only(dict_obs: bool) -> None:
     env = _active_env(append_mask=dict_obs)
     model = PPO(
-        MRMELPolicy, env, n_steps=12, batch_size=6, n_epochs=2, seed=0, device="cpu",
-        policy_kwargs={"net_arch": [8]}, rollout_buffer_class=ActiveAgentRolloutBuffer,
-    )  # fmt: skip
+        MRMELPolicy,
+        env,
+        n_steps=12,
+        batch_size=6,
+        n_epochs=2,
+        seed=0,
+        device="cpu",
+        policy_kwargs={"net_arch": [8]},
+        rollout_buffer_class=ActiveAgentRolloutBuffer,
+    )
     buffer = model.rollout_buffer
     assert isinstance(buffer, ActiveAgentDictRolloutBuffer if dict_obs else ActiveAgentRolloutBuffer)
     # Collect by hand to count the active samples of the rollout.
@@ -142,9 +149,14 @@ def test_ppo_trains_on_active_samples_only(dict_obs: bool) -> None:
 
 def test_a2c_with_active_buffer() -> None:
     model = A2C(
-        MRMELPolicy, _active_env(), n_steps=6, seed=0, device="cpu", policy_kwargs={"net_arch": [8]},
+        MRMELPolicy,
+        _active_env(),
+        n_steps=6,
+        seed=0,
+        device="cpu",
+        policy_kwargs={"net_arch": [8]},
         rollout_buffer_class=ActiveAgentRolloutBuffer,
-    )  # fmt: skip
+    )
     model.learn(36)
     assert model.num_timesteps == 36
     assert 0.0 < model.rollout_buffer.active_fraction < 1.0
@@ -167,9 +179,16 @@ class EmptySlotEnv(gym.Env):
 def test_rollout_without_active_samples_is_a_neutral_update() -> None:
     env = MRMELVecEnv(DummyVecEnv([EmptySlotEnv, EmptySlotEnv]), [ZeroExpert()])
     model = PPO(
-        MRMELPolicy, env, n_steps=4, batch_size=8, device="cpu", policy_kwargs={"net_arch": [8]},
-        rollout_buffer_class=ActiveAgentRolloutBuffer, ent_coef=0.0, seed=0,
-    )  # fmt: skip
+        MRMELPolicy,
+        env,
+        n_steps=4,
+        batch_size=8,
+        device="cpu",
+        policy_kwargs={"net_arch": [8]},
+        rollout_buffer_class=ActiveAgentRolloutBuffer,
+        ent_coef=0.0,
+        seed=0,
+    )
     before = {k: v.clone() for k, v in model.policy.state_dict().items()}
     with pytest.warns(RuntimeWarning, match="no active sample in this rollout .* the update is neutral"):
         model.learn(8)  # one rollout: a fresh optimiser has no momentum, so nothing may move
@@ -216,9 +235,18 @@ def test_ppo_rollout_keeps_vehicles_apart_at_a_handover(truncate: bool) -> None:
     venv = DummyVecEnv([lambda: HandoverSlotEnv(length=3, truncate=truncate) for _ in range(2)])
     env = MRMELVecEnv(venv, [ConstantExpert(0.5, name="half"), ZeroExpert()])
     model = PPO(
-        MRMELPolicy, env, n_steps=8, batch_size=8, n_epochs=1, gamma=gamma, gae_lambda=0.95, seed=0, device="cpu",
-        policy_kwargs={"net_arch": [8]}, rollout_buffer_class=ActiveAgentRolloutBuffer,
-    )  # fmt: skip
+        MRMELPolicy,
+        env,
+        n_steps=8,
+        batch_size=8,
+        n_epochs=1,
+        gamma=gamma,
+        gae_lambda=0.95,
+        seed=0,
+        device="cpu",
+        policy_kwargs={"net_arch": [8]},
+        rollout_buffer_class=ActiveAgentRolloutBuffer,
+    )
     buffer = model.rollout_buffer
     _, callback = model._setup_learn(16, callback=None)
     model.collect_rollouts(model.env, callback, buffer, model.n_steps)

@@ -63,9 +63,17 @@ def read_scalars(log_dir: str) -> dict[str, list[tuple[int, float]]]:
 
 def train_logged(env: Any, tmp_path: Any, n_rollouts: int = 3, **ppo_kwargs: Any) -> tuple[dict, ChoiceCounter]:
     model = PPO(
-        MRMELPolicy, env, n_steps=8, batch_size=16, n_epochs=1, seed=0, device="cpu",
-        policy_kwargs={"net_arch": [8]}, tensorboard_log=str(tmp_path), **ppo_kwargs,
-    )  # fmt: skip
+        MRMELPolicy,
+        env,
+        n_steps=8,
+        batch_size=16,
+        n_epochs=1,
+        seed=0,
+        device="cpu",
+        policy_kwargs={"net_arch": [8]},
+        tensorboard_log=str(tmp_path),
+        **ppo_kwargs,
+    )
     counter = ChoiceCounter(len(NAMES))
     model.learn(8 * env.num_envs * n_rollouts, callback=CallbackList([ExpertUsageCallback(), counter]))
     return read_scalars(str(tmp_path)), counter
@@ -114,9 +122,17 @@ def test_callback_finds_wrapper_under_vecnormalize_and_logs_active_fraction(tmp_
     mrmel = MRMELVecEnv(venv, [ConstantExpert(0.7, name="c07"), ZeroExpert(name="zero")], active_key=2)
     env = VecNormalize(mrmel, norm_obs=False)
     model = PPO(
-        MRMELPolicy, env, n_steps=8, batch_size=8, n_epochs=1, seed=0, device="cpu", policy_kwargs={"net_arch": [8]},
-        tensorboard_log=str(tmp_path), rollout_buffer_class=ActiveAgentRolloutBuffer,
-    )  # fmt: skip
+        MRMELPolicy,
+        env,
+        n_steps=8,
+        batch_size=8,
+        n_epochs=1,
+        seed=0,
+        device="cpu",
+        policy_kwargs={"net_arch": [8]},
+        tensorboard_log=str(tmp_path),
+        rollout_buffer_class=ActiveAgentRolloutBuffer,
+    )
     model.learn(48, callback=ExpertUsageCallback())
     scalars = read_scalars(str(tmp_path))
     assert "mrmel/active_fraction" in scalars
@@ -139,10 +155,17 @@ def test_callback_without_wrapper_is_refused() -> None:
 def test_residual_and_expert_entropies_are_logged_apart(tmp_path: Any) -> None:
     env = make_env()
     model = PPO(
-        MRMELPolicy, env, n_steps=8, batch_size=16, n_epochs=1, seed=0, device="cpu", ent_coef=0.01,
+        MRMELPolicy,
+        env,
+        n_steps=8,
+        batch_size=16,
+        n_epochs=1,
+        seed=0,
+        device="cpu",
+        ent_coef=0.01,
         policy_kwargs={"net_arch": [8], "residual_entropy_weight": 2.0, "expert_entropy_weight": 0.5},
         tensorboard_log=str(tmp_path),
-    )  # fmt: skip
+    )
     model.learn(16 * 4, callback=ExpertUsageCallback())
     scalars = read_scalars(str(tmp_path))
     residual = dict(scalars["mrmel/residual_entropy"])

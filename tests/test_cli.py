@@ -59,12 +59,37 @@ TINY = [
 ]
 EXPERTS = ("glosa", "idm", "const_acc", "const_dec", "zero")
 ROW_COLUMNS = [
-    "method", "city", "penetration", "scenario", "scenario_index", "seed", "model_seed", "co2_per_vehicle",
-    "throughput", "travel_time", "stops_per_vehicle", "vehicles", "teleports", "collisions", "colliding_vehicles",
-    "sentinel_readings", "uncontrolled_av_share", "latitude", "longitude", "speed_limit", "cycle", "demand",
-    "expert_shares", "horizon", "warmup", "step_length",
-    "n_slots", "scenario_source", "emission_model", "settings_hash",
-]  # fmt: skip
+    "method",
+    "city",
+    "penetration",
+    "scenario",
+    "scenario_index",
+    "seed",
+    "model_seed",
+    "co2_per_vehicle",
+    "throughput",
+    "travel_time",
+    "stops_per_vehicle",
+    "vehicles",
+    "teleports",
+    "collisions",
+    "colliding_vehicles",
+    "sentinel_readings",
+    "uncontrolled_av_share",
+    "latitude",
+    "longitude",
+    "speed_limit",
+    "cycle",
+    "demand",
+    "expert_shares",
+    "horizon",
+    "warmup",
+    "step_length",
+    "n_slots",
+    "scenario_source",
+    "emission_model",
+    "settings_hash",
+]
 EVAL = ["--n-scenarios", "2", "--seeds", "0", "1", "--penetration", "0.5", "--penetration", "1.0", "--horizon", "100"]
 
 
@@ -182,8 +207,10 @@ def test_resume_extends_the_run_and_continues_its_log(
     shutil.copytree(run, copy)
     first = PPO.load(run / "model.zip", device="cpu")
     total = 2 * BUDGET
-    assert cli("train", CONFIG, "--out", copy, *sets([*TINY, f"train.av_decisions={total}"]),
-               "--resume", "--no-progress") == 0  # fmt: skip
+    assert (
+        cli("train", CONFIG, "--out", copy, *sets([*TINY, f"train.av_decisions={total}"]), "--resume", "--no-progress")
+        == 0
+    )
     assert (
         f"resuming mrmel from step_{first.num_timesteps:012d} at {first.av_decisions} AV decisions"
         in capsys.readouterr().out
@@ -246,8 +273,10 @@ def test_evaluate_one_expert_of_the_pools(
     outcome = ("scenario", "penetration", "seed", "co2_per_vehicle", "throughput", "stops_per_vehicle")
     for name in ("glosa", "sumo"):
         path = tmp_path / f"{name}.csv"
-        assert cli("evaluate", f"expert:{name}", "--config", run / "config.yaml", *EVAL, "--workers", "2",
-                   "--out", path) == 0  # fmt: skip
+        assert (
+            cli("evaluate", f"expert:{name}", "--config", run / "config.yaml", *EVAL, "--workers", "2", "--out", path)
+            == 0
+        )
         rows = read_csv(path)[1]
         assert {r["method"] for r in rows} == {f"{name}_expert"}
         assert [tuple(r[k] for k in outcome) for r in rows] == [
@@ -267,8 +296,13 @@ def test_compare_writes_the_table(evaluations: dict[str, Path], tmp_path: Path) 
     assert cli("compare", *evaluations.values(), "--out", out) == 0
     _, rows = read_csv(out / "table.csv")
     assert sorted((r["method"], float(r["penetration"])) for r in rows) == [
-        ("glosa", 0.5), ("glosa", 1.0), ("mrmel", 0.5), ("mrmel", 1.0), ("sumo", 0.5), ("sumo", 1.0),
-    ]  # fmt: skip
+        ("glosa", 0.5),
+        ("glosa", 1.0),
+        ("mrmel", 0.5),
+        ("mrmel", 1.0),
+        ("sumo", 0.5),
+        ("sumo", 1.0),
+    ]
     assert all(int(r["n_scenarios"]) == 2 and int(r["n_seeds"]) == 2 for r in rows)
     md = (out / "table.md").read_text().strip().splitlines()
     assert len(md) == 2 + 3  # header, separator, one row per method (the paper's order, the reference first)
@@ -336,8 +370,9 @@ def test_plot_benefits(evaluations: dict[str, Path], tmp_path: Path, figures: li
     (fig,) = figures
     ax = fig.axes[0]
     rows = read_rows([evaluations["run"], evaluations["idm"]])
-    expected = per_scenario_benefits([r for r in rows if r["method"] == "idm" or float(r["penetration"]) == 1.0],
-                                     "mrmel")  # fmt: skip
+    expected = per_scenario_benefits(
+        [r for r in rows if r["method"] == "idm" or float(r["penetration"]) == 1.0], "mrmel"
+    )
     # The real intersections have latitude/longitude: a map, one point per held-out task coloured by its benefit.
     assert len(expected) == 2 and ax.get_xlabel() == "longitude" and ax.get_ylabel() == "latitude"
     (points,) = ax.collections
@@ -397,12 +432,21 @@ def test_plot_time_space(run: Path, tmp_path: Path, what: str, figures: list) ->
 
 # the console entry ---------------------------------------------------------------------------------
 def test_module_entry_point_exit_status(evaluations: dict[str, Path], tmp_path: Path) -> None:
-    ok = subprocess.run([sys.executable, "-m", "mrmel_sb3.cli", "compare", *map(str, evaluations.values()),
-                         "--out", str(tmp_path)], capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT)  # fmt: skip
+    ok = subprocess.run(
+        [sys.executable, "-m", "mrmel_sb3.cli", "compare", *map(str, evaluations.values()), "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=SUBPROCESS_TIMEOUT,
+    )
     assert ok.returncode == 0, ok.stderr
     assert (tmp_path / "table.md").is_file() and "wrote" in ok.stdout
-    bad = subprocess.run([sys.executable, "-m", "mrmel_sb3.cli", "train", str(CONFIG), "--set", "ppo.bogus=1"],
-                         capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT, cwd=tmp_path)  # fmt: skip
+    bad = subprocess.run(
+        [sys.executable, "-m", "mrmel_sb3.cli", "train", str(CONFIG), "--set", "ppo.bogus=1"],
+        capture_output=True,
+        text=True,
+        timeout=SUBPROCESS_TIMEOUT,
+        cwd=tmp_path,
+    )
     assert bad.returncode == 2
     assert bad.stderr.strip().splitlines() == [bad.stderr.strip()]
     assert bad.stderr.startswith("mrmel-sb3: error: ppo.bogus is an unknown key")
@@ -410,8 +454,12 @@ def test_module_entry_point_exit_status(evaluations: dict[str, Path], tmp_path: 
 
 @pytest.mark.skipif(shutil.which("mrmel-sb3") is None, reason="console script not installed")
 def test_console_script_exit_status(tmp_path: Path) -> None:
-    done = subprocess.run(["mrmel-sb3", "evaluate", "idm", "--n-scenarios", "-1", "--out", str(tmp_path / "x.csv")],
-                          capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT)  # fmt: skip
+    done = subprocess.run(
+        ["mrmel-sb3", "evaluate", "idm", "--n-scenarios", "-1", "--out", str(tmp_path / "x.csv")],
+        capture_output=True,
+        text=True,
+        timeout=SUBPROCESS_TIMEOUT,
+    )
     assert done.returncode == 2
     assert done.stderr.startswith("mrmel-sb3: error: --n-scenarios=-1 is invalid")
 
@@ -448,8 +496,14 @@ def test_baseline_without_config_follows_the_packaged_configs(tmp_path: Path) ->
     (row,) = read_csv(out)[1]
     env = load_config(CONFIG.parent / "mrmel.yaml").env
     # the settings a row of a model trained with the packaged mrmel config would carry (same --horizon)
-    model_row = {"horizon": 60.0, "warmup": env.warmup, "step_length": 0.5, "n_slots": env.slots_per_sim,
-                 "scenario_source": f"{env.dataset}:{env.tasks}:{env.eval_split}", "emission_model": env.emission_model}  # fmt: skip
+    model_row = {
+        "horizon": 60.0,
+        "warmup": env.warmup,
+        "step_length": 0.5,
+        "n_slots": env.slots_per_sim,
+        "scenario_source": f"{env.dataset}:{env.tasks}:{env.eval_split}",
+        "emission_model": env.emission_model,
+    }
     assert row["settings_hash"] == settings_hash(model_row)
 
 
@@ -462,7 +516,21 @@ def test_evaluated_rows_carry_the_models_training_seed(run: Path, tmp_path: Path
     config["train"]["seed"] = 7
     (tmp_path / "seed7.yaml").write_text(yaml.safe_dump(config))
     out = tmp_path / "m.csv"
-    args = ["evaluate", run, "--config", tmp_path / "seed7.yaml", "--n-scenarios", "1", "--seeds", "0",
-            "--penetration", "1.0", "--horizon", "60", "--out", out]  # fmt: skip
+    args = [
+        "evaluate",
+        run,
+        "--config",
+        tmp_path / "seed7.yaml",
+        "--n-scenarios",
+        "1",
+        "--seeds",
+        "0",
+        "--penetration",
+        "1.0",
+        "--horizon",
+        "60",
+        "--out",
+        out,
+    ]
     assert cli(*args) == 0
     assert {r["model_seed"] for r in read_csv(out)[1]} == {"7"}

@@ -31,8 +31,6 @@ PAPER_METHODS = {
     "mrmel",
     "mrmel_soft",
     "mrmel_paper",
-    "mrmel_hold",
-    "mrmel_cf",
 }
 
 
@@ -64,19 +62,10 @@ def test_every_paper_method_has_a_valid_config() -> None:
     assert {(c.env.reward, c.ppo.learning_rate, c.ppo.gamma, c.ppo.n_steps) for c in learned} == {
         (found["mrmel"].env.reward, 3e-4, 0.995, 256)
     }
-    assert found["mrmel_hold"].hold_steps == 10 and found["mrmel"].hold_steps == 1
-    assert found["mrmel_cf"].ppo.gate_credit == "counterfactual" and found["mrmel"].ppo.gate_credit == "joint"
     # The configs run on the built-in real dataset, not on a synthetic profile.
     assert raw["env"]["dataset"] == "salt-lake-city" and raw["env"]["profile"] is None
     assert found["mrmel"].env.dataset == "salt-lake-city" and found["mrmel"].env.profile is None
     assert found["sumo"].controller == "sumo" and not found["sumo"].trains
-    # MRMEL choosing between GLOSA and handing the step over to SUMO's own driver (ours)
-    assert found["mrmel_sumo"].experts == ["glosa", "sumo"] and found["mrmel_sumo"].gating == "hard"
-    # MRMEL with a task-level gate (ours): MRTL's residual policy where the gate picks GLOSA, SUMO elsewhere
-    gated = found["mrmel_taskgate"]
-    assert gated.task_gate.enabled and gated.task_gate.experts == ["glosa", "sumo"] and gated.experts == ["glosa"]
-    assert (gated.ppo, gated.policy, gated.env) == (found["mrtl"].ppo, found["mrtl"].policy, found["mrtl"].env)
-    assert not found["mrmel"].task_gate.enabled
 
 
 def test_overrides_apply_with_yaml_values() -> None:
@@ -96,43 +85,10 @@ def test_overrides_apply_with_yaml_values() -> None:
         (["experts=[glosa, nope]"], r"experts\[1\]='nope' is invalid; allowed"),
         (["ppo.n_steps=abc"], r"ppo\.n_steps='abc' is invalid; expected an integer"),
         (["gating=medium"], r"gating='medium' is invalid"),
-        (["hold_steps=0"], r"hold_steps=0 is invalid; must be an integer >= 1"),
-        (["gating=soft", "hold_steps=4"], r"hold_steps=4 is invalid; needs gating: hard"),
-        (
-            ["ppo.gate_credit=oracle"],
-            r"ppo\.gate_credit='oracle' is invalid; allowed: \['joint', 'counterfactual', 'baseline'\]",
-        ),
-        (
-            ["ppo.gate_credit=counterfactual", "gating=soft"],
-            r"ppo\.gate_credit='counterfactual' is invalid; needs gating: hard",
-        ),
         (
             ["experts=[glosa, sumo]", "policy.expert_prior=null", "gating=soft"],
             r"gating='soft' is invalid; must be hard with the 'sumo' expert",
         ),
-        (["task_gate.experts=[glosa]"], r"task_gate\.experts=\['glosa'\] is invalid; list two or more"),
-        (["task_gate.experts=[glosa, nope]"], r"task_gate\.experts\[1\]='nope' is invalid; allowed"),
-        (
-            ["task_gate.experts=[glosa, sumo]"],
-            r"experts=\['glosa', 'idm', .*a task gate needs a learned method with one",
-        ),
-        (
-            ["experts=[idm]", "policy.expert_prior=null", "task_gate.experts=[glosa, sumo]"],
-            r"experts=\['idm'\] is invalid; a task gate needs .* one of task_gate\.experts",
-        ),
-        (
-            ["experts=[glosa]", "policy.expert_prior=null", "task_gate.experts=[glosa, sumo]", "task_gate.fit_tasks=1"],
-            r"task_gate\.fit_tasks=1 is invalid; must be >= 2",
-        ),
-        (
-            ["experts=[glosa]", "policy.expert_prior=null", "task_gate.experts=[glosa, sumo]", "task_gate.seeds=[]"],
-            r"task_gate\.seeds=\[\] is invalid",
-        ),
-        (
-            ["experts=[glosa]", "policy.expert_prior=null", "task_gate.experts=[glosa, sumo]", "task_gate.l2=-1"],
-            r"task_gate\.l2=-1\.0 is invalid",
-        ),
-        (["task_gate.train_on=half"], r"task_gate\.train_on='half' is invalid; allowed: \['all', 'own'\]"),
         (["env.horizon=10"], r"env\.horizon=10\.0 is invalid; must exceed env\.warmup"),
         (["env.profile=salt-lake-city"], r"env\.profile='salt-lake-city' is invalid; give exactly one"),
         (["env.dataset=null"], r"env\.profile=None is invalid; give exactly one"),

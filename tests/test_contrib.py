@@ -100,8 +100,16 @@ def test_kl_is_differentiable_for_trpo() -> None:
 @pytest.mark.parametrize("gating", ["hard", "soft"])
 def test_trpo_update_moves_the_policy_within_its_trust_region(gating: str) -> None:
     env = point_env(gating=gating)
-    model = TRPO(MRMELPolicy, env, n_steps=32, batch_size=32, target_kl=0.01, seed=0, device="cpu",
-                 policy_kwargs={"net_arch": [8]})  # fmt: skip
+    model = TRPO(
+        MRMELPolicy,
+        env,
+        n_steps=32,
+        batch_size=32,
+        target_kl=0.01,
+        seed=0,
+        device="cpu",
+        policy_kwargs={"net_arch": [8]},
+    )
     old_policy = copy.deepcopy(model.policy)
     model.learn(64)  # one rollout of 32 steps × 2 envs, one TRPO update
     assert model.logger.name_to_value["train/is_line_search_success"] == 1.0
@@ -118,9 +126,17 @@ def test_trpo_update_moves_the_policy_within_its_trust_region(gating: str) -> No
 def test_recurrent_ppo_learns_the_good_expert_and_round_trips(tmp_path: Path) -> None:
     env = point_env(n_envs=4)
     model = RecurrentPPO(
-        MRMELLstmPolicy, env, n_steps=32, batch_size=64, n_epochs=4, learning_rate=3e-3, ent_coef=0.0, seed=0,
-        device="cpu", policy_kwargs={"net_arch": [16], "lstm_hidden_size": 16},
-    )  # fmt: skip
+        MRMELLstmPolicy,
+        env,
+        n_steps=32,
+        batch_size=64,
+        n_epochs=4,
+        learning_rate=3e-3,
+        ent_coef=0.0,
+        seed=0,
+        device="cpu",
+        policy_kwargs={"net_arch": [16], "lstm_hidden_size": 16},
+    )
     model.learn(128)
     share_before = env.expert_usage()["expert_share/p_ctrl"]
     model.learn(4096, reset_num_timesteps=False)
@@ -149,8 +165,16 @@ def test_recurrent_ppo_learns_the_good_expert_and_round_trips(tmp_path: Path) ->
 @pytest.mark.parametrize("kwargs", [{"gating": "soft"}, {"append_expert_mask": True}], ids=["soft", "mask"])
 def test_recurrent_ppo_with_dict_observations(kwargs: dict[str, Any]) -> None:
     env = point_env(**kwargs)
-    model = RecurrentPPO(MRMELLstmPolicy, env, n_steps=8, batch_size=16, n_epochs=1, seed=0, device="cpu",
-                         policy_kwargs={"net_arch": [8], "lstm_hidden_size": 8})  # fmt: skip
+    model = RecurrentPPO(
+        MRMELLstmPolicy,
+        env,
+        n_steps=8,
+        batch_size=16,
+        n_epochs=1,
+        seed=0,
+        device="cpu",
+        policy_kwargs={"net_arch": [8], "lstm_hidden_size": 8},
+    )
     model.learn(32)
     assert model.policy.expert_mask_key == ("expert_mask" if "append_expert_mask" in kwargs else None)
     assert model.policy.pop_entropy_stats()["expert_entropy"] > 0

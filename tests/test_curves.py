@@ -10,8 +10,15 @@ import pytest
 from mrmel_sb3.cli import main
 from mrmel_sb3.experiments.plots import read_curves
 
-HEADER = ["method", "av_decisions", "timesteps", "penetration", "emission_benefit_pct", "throughput_benefit_pct",
-          "n_scenarios"]  # fmt: skip
+HEADER = [
+    "method",
+    "av_decisions",
+    "timesteps",
+    "penetration",
+    "emission_benefit_pct",
+    "throughput_benefit_pct",
+    "n_scenarios",
+]
 
 
 def _run(folder, method: str, slope: float) -> None:

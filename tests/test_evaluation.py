@@ -14,10 +14,26 @@ from mrmel_sb3.experiments.evaluation import EvalTask, make_tasks, run_tasks
 @pytest.fixture(scope="module")
 def tasks(tmp_path_factory: pytest.TempPathFactory) -> list[EvalTask]:
     scenarios = ScenarioSet.from_profile("salt-lake-city", 2, seed=3, length_scale=0.3)
-    glosa = make_tasks(scenarios, method="glosa", city="slc", controller="glosa", penetrations=[0.3, 1.0],
-                       seeds=[0, 1], horizon=90.0, warmup=25.0)  # fmt: skip
-    base = make_tasks(scenarios, method="idm", city="slc", controller="baseline", penetrations=[0.3, 1.0],
-                      seeds=[0, 1], horizon=90.0, warmup=25.0)  # fmt: skip
+    glosa = make_tasks(
+        scenarios,
+        method="glosa",
+        city="slc",
+        controller="glosa",
+        penetrations=[0.3, 1.0],
+        seeds=[0, 1],
+        horizon=90.0,
+        warmup=25.0,
+    )
+    base = make_tasks(
+        scenarios,
+        method="idm",
+        city="slc",
+        controller="baseline",
+        penetrations=[0.3, 1.0],
+        seeds=[0, 1],
+        horizon=90.0,
+        warmup=25.0,
+    )
     return glosa + base
 
 
@@ -44,8 +60,8 @@ def test_local_workers_agree_and_rows_are_complete(
 def test_ray_backend_is_bit_identical_to_local(
     tasks: list[EvalTask], monkeypatch: pytest.MonkeyPatch, tmp_path
 ) -> None:
-    """Every kind of controller (GLOSA, the human baseline, AVs left to SUMO, a trained MRMEL model with
-    its expert hold) gives the same rows on Ray as in the local pool."""
+    """Every kind of controller (GLOSA, the human baseline, AVs left to SUMO, a trained MRMEL model) gives
+    the same rows on Ray as in the local pool."""
     pytest.importorskip("ray")
     from dataclasses import replace
 
@@ -54,8 +70,17 @@ def test_ray_backend_is_bit_identical_to_local(
 
     monkeypatch.setenv("MRMEL_SB3_CACHE", str(tmp_path))
     config = Path(__file__).resolve().parents[1] / "configs" / "mrmel.yaml"
-    cfg = load_config(config, ["hold_steps=3", "env.n_sims=1", "env.slots_per_sim=6", "env.horizon=60",
-                               "policy.net_arch=[16]", "env.penetration=[1.0]", "ppo.batch_size=64"])  # fmt: skip
+    cfg = load_config(
+        config,
+        [
+            "env.n_sims=1",
+            "env.slots_per_sim=6",
+            "env.horizon=60",
+            "policy.net_arch=[16]",
+            "env.penetration=[1.0]",
+            "ppo.batch_size=64",
+        ],
+    )
     raw = factory.make_env(cfg, ScenarioSet.from_profile("salt-lake-city", 1, seed=3, length_scale=0.3), seed=0)
     try:
         factory.make_model(cfg, factory.wrap_env(cfg, raw), None, seed=0).save(tmp_path / "model.zip")
@@ -72,7 +97,6 @@ def test_ray_backend_is_bit_identical_to_local(
             controller="model",
             model_path=str(tmp_path / "model.zip"),
             experts=tuple(cfg.experts),
-            hold_steps=3,
         ),
     ]
     local = run_tasks(subset, workers=2, progress=False)
@@ -92,8 +116,13 @@ def test_ray_tasks_pin_torch_threads_like_local_workers() -> None:
 
     if ray.is_initialized():  # pragma: no cover - another test left Ray running
         ray.shutdown()
-    ray.init(include_dashboard=False, num_cpus=2, log_to_driver=False, _node_ip_address="127.0.0.1",
-             runtime_env={"env_vars": {"OMP_NUM_THREADS": "2"}})  # fmt: skip
+    ray.init(
+        include_dashboard=False,
+        num_cpus=2,
+        log_to_driver=False,
+        _node_ip_address="127.0.0.1",
+        runtime_env={"env_vars": {"OMP_NUM_THREADS": "2"}},
+    )
     try:
         unpinned = ray.get(ray.remote(num_cpus=1)(lambda: __import__("torch").get_num_threads()).remote())
         assert unpinned == 2  # the premise: without pinning a task would use the environment's 2 threads
@@ -113,18 +142,12 @@ def test_bad_backend_and_workers(tasks: list[EvalTask]) -> None:
         EvalTask("m", "c", 0, {}, 0.3, 0, 90.0, 25.0, "pid")
 
 
-@pytest.mark.parametrize(
-    ("gating", "hold", "credit"),
-    [("hard", 1, "joint"), ("soft", 1, "joint"), ("hard", 3, "joint"), ("hard", 1, "counterfactual")],
-    ids=["hard", "soft", "hold3", "counterfactual"],
-)
-def test_evaluated_model_drives_as_in_training(
-    gating: str, hold: int, credit: str, tmp_path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+@pytest.mark.parametrize("gating", ["hard", "soft"])
+def test_evaluated_model_drives_as_in_training(gating: str, tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Evaluation equals training: for the same saved model and the same raw observations, the controller
     that evaluation builds (``make_controller``: ``PPO.load`` + ``make_mixer``) applies exactly the actions
-    the training env stack (``factory.wrap_env``) applies (deterministic policy, hard and soft gating, a
-    hold, and a model of the counterfactual gate credit, which observes the nominal actions)."""
+    the training env stack (``factory.wrap_env``) applies (deterministic policy, hard and soft gating; a
+    soft-gating model observes the nominal actions)."""
     import numpy as np
     import torch as th
 
@@ -135,8 +158,18 @@ def test_evaluated_model_drives_as_in_training(
 
     monkeypatch.setenv("MRMEL_SB3_CACHE", str(tmp_path / "cache"))
     config = Path(__file__).resolve().parents[1] / "configs" / "mrmel.yaml"
-    cfg = load_config(config, [f"gating={gating}", f"hold_steps={hold}", f"ppo.gate_credit={credit}", "env.n_sims=1", "env.slots_per_sim=6", "env.horizon=60",
-                               "policy.net_arch=[16]", "env.penetration=[1.0]", "ppo.batch_size=64"])  # fmt: skip
+    cfg = load_config(
+        config,
+        [
+            f"gating={gating}",
+            "env.n_sims=1",
+            "env.slots_per_sim=6",
+            "env.horizon=60",
+            "policy.net_arch=[16]",
+            "env.penetration=[1.0]",
+            "ppo.batch_size=64",
+        ],
+    )
     scenarios = ScenarioSet.from_profile("salt-lake-city", 1, seed=3, length_scale=0.3)
     raw = factory.make_env(cfg, factory.with_penetrations(scenarios, [1.0]), seed=0)
     try:
@@ -145,8 +178,20 @@ def test_evaluated_model_drives_as_in_training(
         with th.no_grad():  # a head whose most likely expert and residual vary with the observation
             model.policy.action_net.weight.normal_(0.0, 0.3, generator=th.Generator().manual_seed(0))
         model.save(tmp_path / "model.zip")
-        task = EvalTask("m", "slc", 0, scenarios[0].to_dict(), 1.0, 0, 60.0, 25.0, "model",
-                        str(tmp_path / "model.zip"), tuple(cfg.experts), cfg.gating, hold_steps=hold)  # fmt: skip
+        task = EvalTask(
+            "m",
+            "slc",
+            0,
+            scenarios[0].to_dict(),
+            1.0,
+            0,
+            60.0,
+            25.0,
+            "model",
+            str(tmp_path / "model.zip"),
+            tuple(cfg.experts),
+            cfg.gating,
+        )
         controller = make_controller(task)
         mixed = find_mrmel_wrapper(env)
         obs = env.reset()
@@ -155,10 +200,9 @@ def test_evaluated_model_drives_as_in_training(
         for _ in range(40):
             raw_obs = mixed.raw_observation.copy()
             actions, _ = model.predict(obs, deterministic=True)
-            obs, _, dones, _ = env.step(actions)
+            obs, _, _, _ = env.step(actions)
             np.testing.assert_array_equal(controller(raw_obs), mixed.last_applied_action)
             np.testing.assert_array_equal(controller.last.expert, mixed.last_expert)
-            controller.end_episodes(np.flatnonzero(dones))  # what the evaluation loop tells it
             compared += int((raw_obs[:, active] > 0.5).sum())
         assert compared > 0  # AVs were driven, not only empty slots
     finally:
@@ -166,8 +210,8 @@ def test_evaluated_model_drives_as_in_training(
 
 
 def test_evaluation_controller_takes_the_tasks_ablation_options(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """``EvalTask.residual_scale`` and ``EvalTask.min_confidence`` (``evaluate --residual-scale`` and
-    ``--min-confidence``) reach the controller that evaluation builds, and change what it applies."""
+    """``EvalTask.residual_scale`` (``evaluate --residual-scale``) reaches the controller that evaluation
+    builds, and changes what it applies."""
     import numpy as np
 
     from mrmel_sb3.experiments import factory
@@ -176,8 +220,17 @@ def test_evaluation_controller_takes_the_tasks_ablation_options(tmp_path, monkey
 
     monkeypatch.setenv("MRMEL_SB3_CACHE", str(tmp_path / "cache"))
     config = Path(__file__).resolve().parents[1] / "configs" / "mrmel.yaml"
-    cfg = load_config(config, ["env.n_sims=1", "env.slots_per_sim=6", "env.horizon=60", "policy.net_arch=[16]",
-                               "env.penetration=[1.0]", "ppo.batch_size=64"])  # fmt: skip
+    cfg = load_config(
+        config,
+        [
+            "env.n_sims=1",
+            "env.slots_per_sim=6",
+            "env.horizon=60",
+            "policy.net_arch=[16]",
+            "env.penetration=[1.0]",
+            "ppo.batch_size=64",
+        ],
+    )
     scenarios = ScenarioSet.from_profile("salt-lake-city", 1, seed=3, length_scale=0.3)
     raw = factory.make_env(cfg, factory.with_penetrations(scenarios, [1.0]), seed=0)
     try:
@@ -187,16 +240,28 @@ def test_evaluation_controller_takes_the_tasks_ablation_options(tmp_path, monkey
         raw.close()
 
     def controller(**options: float):
-        task = EvalTask("m", "slc", 0, scenarios[0].to_dict(), 1.0, 0, 60.0, 25.0, "model",
-                        str(tmp_path / "model.zip"), tuple(cfg.experts), cfg.gating, **options)  # fmt: skip
+        task = EvalTask(
+            "m",
+            "slc",
+            0,
+            scenarios[0].to_dict(),
+            1.0,
+            0,
+            60.0,
+            25.0,
+            "model",
+            str(tmp_path / "model.zip"),
+            tuple(cfg.experts),
+            cfg.gating,
+            **options,
+        )
         return make_controller(task)
 
-    plain, ablated = controller(), controller(residual_scale=0.0, min_confidence=0.99)
-    assert (plain.residual_scale, plain.min_confidence) == (1.0, 0.0)
-    assert (ablated.residual_scale, ablated.min_confidence) == (0.0, 0.99)
+    plain, ablated = controller(), controller(residual_scale=0.0)
+    assert (plain.residual_scale, ablated.residual_scale) == (1.0, 0.0)
     obs = np.zeros((6, raw.layout.size), dtype=np.float32)
     obs[:, raw.layout.index("active")] = 1.0
     ablated(obs)
-    # the gate starts at its prior (GLOSA 0.6 < 0.99): every row falls back to the first expert, residual 0
-    np.testing.assert_array_equal(ablated.last.expert, 0)
+    # residual 0: every row applies its chosen expert's nominal action alone
     np.testing.assert_array_equal(ablated.last.residual, 0.0)
+    np.testing.assert_array_equal(ablated.last.applied, ablated.last.nominal)

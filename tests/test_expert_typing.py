@@ -84,9 +84,22 @@ def run_mypy(tmp_path: Path, code: str) -> subprocess.CompletedProcess[str]:
     # MYPYPATH first: check this checkout's mrmel_sb3, not an installed copy.
     env = {**os.environ, "MYPYPATH": str(ROOT)}
     return subprocess.run(
-        [sys.executable, "-m", "mypy", "--follow-imports=silent", "--disallow-untyped-defs", "--cache-dir", str(tmp_path / ".mypy_cache"), str(path)],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "mypy",
+            "--follow-imports=silent",
+            "--disallow-untyped-defs",
+            "--cache-dir",
+            str(tmp_path / ".mypy_cache"),
+            str(path),
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
 
 
 @pytest.mark.slow

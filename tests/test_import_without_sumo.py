@@ -64,11 +64,6 @@ SCRIPT = textwrap.dedent(
     # Experts by name: the generic built-ins need no eco-driving module.
     named = MRMELVecEnv(DummyVecEnv([Line]), ["zero", {"name": "const_acc", "value": 0.2}, "const_dec"])
     assert named.expert_names == ("zero", "const_acc", "const_dec")
-    # The task-level gate is generic too: features and costs are arrays.
-    from mrmel_sb3 import ContextGate
-
-    gate = ContextGate(["acc", "zero"], ["x"]).fit(np.array([[0.0], [1.0]]), np.array([[0.0, 1.0], [1.0, 0.0]]))
-    assert gate.choose(np.array([[0.0], [1.0]])).tolist() == [0, 1]
     assert not [n for n in sys.modules if n.startswith("mrmel_sb3.ecodriving")]
     loaded = sorted(n for n in sys.modules if n.split(".")[0] in BLOCKED)
     assert not loaded, loaded

@@ -178,8 +178,13 @@ def interrupted(tmp_path_factory: pytest.TempPathFactory) -> dict:
     run, cache = base / "run", Path(tempfile.mkdtemp(prefix="mrmel-sb3-interrupt-cache-"))
     try:
         log = (base / "first.log").open("w")
-        proc = subprocess.Popen(_command(run, resume=False, budget=FIRST_BUDGET), stdout=log, stderr=subprocess.STDOUT,
-                                env=_env(cache), start_new_session=True)  # fmt: skip
+        proc = subprocess.Popen(
+            _command(run, resume=False, budget=FIRST_BUDGET),
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=_env(cache),
+            start_new_session=True,
+        )
         pgid = proc.pid  # a new session's leader: its group id is its pid
         deadline = time.monotonic() + START_TIMEOUT
         try:
@@ -188,8 +193,10 @@ def interrupted(tmp_path_factory: pytest.TempPathFactory) -> dict:
                 if latest is not None and _step_of(latest) > ROLLOUT:  # at least one PPO update in it
                     break
                 if proc.poll() is not None:
-                    pytest.fail(f"training ended (status {proc.returncode}) before a checkpoint:\n"
-                                f"{(base / 'first.log').read_text()}")  # fmt: skip
+                    pytest.fail(
+                        f"training ended (status {proc.returncode}) before a checkpoint:\n"
+                        f"{(base / 'first.log').read_text()}"
+                    )
                 if time.monotonic() > deadline:
                     pytest.fail(f"no checkpoint after {START_TIMEOUT:.0f} s:\n{(base / 'first.log').read_text()}")
                 time.sleep(0.05)
@@ -216,8 +223,14 @@ def interrupted(tmp_path_factory: pytest.TempPathFactory) -> dict:
         shutil.copytree(newest, snapshot)  # the resumed run deletes old checkpoints (keeps 3)
 
         budget = _decisions_of(newest) + 2 * ROLLOUT
-        resumed = subprocess.run(_command(run, resume=True, budget=budget), capture_output=True, text=True, env=_env(cache),
-                                 timeout=RUN_TIMEOUT, start_new_session=True)  # fmt: skip
+        resumed = subprocess.run(
+            _command(run, resume=True, budget=budget),
+            capture_output=True,
+            text=True,
+            env=_env(cache),
+            timeout=RUN_TIMEOUT,
+            start_new_session=True,
+        )
         return {
             "run": run,
             "status": status,
@@ -383,8 +396,15 @@ def resume_start(interrupted: dict, tmp_path_factory: pytest.TempPathFactory) ->
     (run / "checkpoints" / "latest").write_text(interrupted["newest"].name)
     seen: dict = {}
 
-    def probe(self, total_timesteps, callback=None, log_interval=1, tb_log_name="run", reset_num_timesteps=True,
-              progress_bar=False):  # fmt: skip
+    def probe(
+        self,
+        total_timesteps,
+        callback=None,
+        log_interval=1,
+        tb_log_name="run",
+        reset_num_timesteps=True,
+        progress_bar=False,
+    ):
         env = self.get_env()
         raw = env.unwrapped
         seen["num_timesteps"] = self.num_timesteps
@@ -425,8 +445,10 @@ def test_resume_hands_learn_the_checkpoint(interrupted: dict, resume_start: dict
     ret = resume_start["ret_rms"]
     assert resume_start["training"] is True  # statistics keep updating after the resume
     assert (ret.count, ret.mean.tolist(), ret.var.tolist()) == (
-        vecnorm["ret_rms"].count, vecnorm["ret_rms"].mean.tolist(), vecnorm["ret_rms"].var.tolist()
-    )  # fmt: skip
+        vecnorm["ret_rms"].count,
+        vecnorm["ret_rms"].mean.tolist(),
+        vecnorm["ret_rms"].var.tolist(),
+    )
     assert ret.count == pytest.approx(resume_start["av_decisions"], abs=1e-3)  # not fresh statistics
     assert (resume_start["obs_rms"] is None) == (vecnorm.get("obs_rms") is None)
     with (snapshot / "env_state.pkl").open("rb") as fh:

@@ -14,6 +14,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor, VecNormalize
 
 from mrmel_sb3 import ConstantExpert, MRMELActionSpace, MRMELPolicy, MRMELVecEnv, ZeroExpert, find_mrmel_wrapper
+from mrmel_sb3.experts import is_hand_over
 from mrmel_sb3.vec_env import ExpertUsageStats
 
 
@@ -417,8 +418,9 @@ def test_controller_applies_what_the_vec_env_applies(gating: str, normalize: boo
     inner.seed(3)
     mixed = MRMELVecEnv(inner, experts(), gating=gating, residual_bounds=0.8)
     env = VecNormalize(mixed, norm_obs_keys=["observation"] if gating == "soft" else None) if normalize else mixed
-    model = PPO(MRMELPolicy, env, n_steps=8, batch_size=16, n_epochs=1, seed=0, device="cpu",
-                policy_kwargs={"net_arch": [16]})  # fmt: skip
+    model = PPO(
+        MRMELPolicy, env, n_steps=8, batch_size=16, n_epochs=1, seed=0, device="cpu", policy_kwargs={"net_arch": [16]}
+    )
     model.learn(32)  # VecNormalize statistics that are not the identity
     with th.no_grad():  # a head whose most likely expert and residual vary with the observation
         model.policy.action_net.weight.normal_(0.0, 0.3, generator=th.Generator().manual_seed(0))
@@ -471,40 +473,6 @@ def test_controller_residual_scale_ablation(gating: str) -> None:
         MRMELController(model, mixer, residual_scale=-1.0)
 
 
-def test_controller_min_confidence_falls_back_where_the_gate_is_unsure() -> None:
-    """``min_confidence``: rows whose most likely expert has a lower probability use the fallback expert,
-    the others keep the gate's choice; the residual is unchanged. Refused for soft gating and bad values."""
-    from mrmel_sb3 import ExpertMixer, MRMELController
-
-    experts = [ConstantExpert([0.5, -1.5], name="const"), ZeroExpert(2), ConstantExpert([-0.5, 0.5], name="other")]
-    inner = DummyVecEnv([lambda: PointMassEnv(dim=2, action_low=[-1.0, -2.0], action_high=[1.0, 3.0])] * 8)
-    env = MRMELVecEnv(inner, experts, residual_bounds=0.8)
-    model = PPO(MRMELPolicy, env, n_steps=8, seed=0, device="cpu", policy_kwargs={"net_arch": [16]})
-    with th.no_grad():  # a gate whose confidence varies with the observation
-        model.policy.action_net.weight.normal_(0.0, 2.0, generator=th.Generator().manual_seed(1))
-    mixer = ExpertMixer(experts, inner.action_space, inner.observation_space, residual_bounds=0.8)
-    plain = MRMELController(model, mixer)
-    env.reset()
-    raw = env.raw_observation
-    plain(raw)
-    probs = model.policy.expert_probabilities(model.policy.obs_to_tensor(raw)[0]).numpy()
-    threshold = float(np.median(probs.max(axis=1)))
-    unsure = probs.max(axis=1) < threshold
-    assert unsure.any() and (~unsure).any()
-    fallback = int(plain.last.expert[unsure][0] + 1) % 3  # an expert the gate did not choose there
-    sure = MRMELController(model, mixer, min_confidence=threshold, fallback_expert=fallback)
-    sure(raw)
-    np.testing.assert_array_equal(sure.last.expert[unsure], fallback)
-    np.testing.assert_array_equal(sure.last.expert[~unsure], plain.last.expert[~unsure])
-    np.testing.assert_array_equal(sure.last.residual, plain.last.residual)
-    with pytest.raises(ValueError, match=r"min_confidence=1.5 is invalid; must be in \[0, 1\]"):
-        MRMELController(model, mixer, min_confidence=1.5)
-    with pytest.raises(ValueError, match=r"fallback_expert=3 is invalid; allowed 0..2"):
-        MRMELController(model, mixer, min_confidence=0.5, fallback_expert=3)
-    with pytest.raises(ValueError, match=r"needs hard gating, deterministic=True"):
-        MRMELController(model, mixer, min_confidence=0.5, deterministic=False)
-
-
 # Experts that hand the step over to the task's own controller ----------------------------------------
 class HandOverExpert(ConstantExpert):
     """Estimates 0.3 but, when chosen, leaves the step to the task (``hands_over``)."""
@@ -513,16 +481,16 @@ class HandOverExpert(ConstantExpert):
 
 
 class HandOverPointEnv(DummyVecEnv):
-    """A DummyVecEnv whose task drives itself (action 0) where it receives NaN."""
+    """A DummyVecEnv whose task drives itself (action 0) where it receives :data:`~mrmel_sb3.experts.HAND_OVER`."""
 
     accepts_handover = True
 
     def step_async(self, actions: np.ndarray) -> None:
         self.received = np.array(actions, dtype=np.float32)
-        super().step_async(np.nan_to_num(self.received, nan=0.0))
+        super().step_async(np.where(is_hand_over(self.received), 0.0, self.received))
 
 
-def test_a_chosen_hand_over_expert_sends_nan_and_no_residual() -> None:
+def test_a_chosen_hand_over_expert_sends_the_hand_over_and_no_residual() -> None:
     inner = HandOverPointEnv([lambda: PointMassEnv(dim=1)] * 3)
     env = MRMELVecEnv(inner, [ConstantExpert(0.5, name="c05"), HandOverExpert(0.3, name="task")])
     np.testing.assert_array_equal(env.mixer.hands_over, [False, True])
@@ -531,7 +499,7 @@ def test_a_chosen_hand_over_expert_sends_nan_and_no_residual() -> None:
     # env 0 takes the constant, envs 1 and 2 hand over, all with residual 0.2
     env.step(np.array([[0.2, 1.0, 0.0], [0.2, 0.0, 1.0], [0.2, 0.0, 1.0]], dtype=np.float32))
     np.testing.assert_allclose(inner.received[0], [0.7])
-    assert np.isnan(inner.received[1:]).all()
+    assert is_hand_over(inner.received[1:]).all()
     np.testing.assert_allclose(env.last_residual[:, 0], [0.2, 0.0, 0.0], rtol=1e-6)
     assert env.stats.summary()["residual_abs_mean"] == pytest.approx(0.2 / 3)
     # the nominal the policy would see for the hand-over expert is its finite estimate
@@ -557,8 +525,9 @@ def test_controller_hands_over_like_the_vec_env() -> None:
 
     inner = HandOverPointEnv([lambda: PointMassEnv(dim=2)] * 8)
     mixed = MRMELVecEnv(inner, experts())
-    model = PPO(MRMELPolicy, mixed, n_steps=8, batch_size=16, n_epochs=1, seed=0, device="cpu",
-                policy_kwargs={"net_arch": [16]})  # fmt: skip
+    model = PPO(
+        MRMELPolicy, mixed, n_steps=8, batch_size=16, n_epochs=1, seed=0, device="cpu", policy_kwargs={"net_arch": [16]}
+    )
     obs = mixed.reset()
     with th.no_grad():  # a gate that varies with the observation, centred so that both experts are chosen
         model.policy.action_net.weight.normal_(0.0, 2.0, generator=th.Generator().manual_seed(1))
@@ -573,5 +542,5 @@ def test_controller_hands_over_like_the_vec_env() -> None:
         actions, _ = model.predict(obs, deterministic=True)
         obs, _, _, _ = mixed.step(actions)
         np.testing.assert_array_equal(controller(raw), inner.received)  # NaN where handed over, equal elsewhere
-        handed += int(np.isnan(inner.received).all(axis=1).sum())
+        handed += int(is_hand_over(inner.received).all(axis=1).sum())
     assert 0 < handed < 160

@@ -283,9 +283,16 @@ def test_short_soft_ppo_run(mrmel_soft_1d: MRMELVecEnv, tiny_ppo_kwargs: dict) -
 def test_soft_gate_is_trained_through_the_mean(mrmel_soft_1d: MRMELVecEnv) -> None:
     """With zero entropy bonus, the only gradient to the gate logits is through the Gaussian mean."""
     model = PPO(
-        MRMELPolicy, mrmel_soft_1d, n_steps=16, batch_size=32, n_epochs=1, ent_coef=0.0, seed=0, device="cpu",
+        MRMELPolicy,
+        mrmel_soft_1d,
+        n_steps=16,
+        batch_size=32,
+        n_epochs=1,
+        ent_coef=0.0,
+        seed=0,
+        device="cpu",
         policy_kwargs={"net_arch": [8]},
-    )  # fmt: skip
+    )
     gate_before = model.policy.action_net.weight[1:].detach().clone()
     model.learn(32)
     gate_after = model.policy.action_net.weight[1:].detach()
@@ -307,9 +314,17 @@ def test_ppo_raises_the_better_experts_probability(gating: str) -> None:
     venv = DummyVecEnv([TargetBanditEnv] * 8)
     env = MRMELVecEnv(venv, [ConstantExpert(-0.8, name="bad"), ConstantExpert(0.8, name="good")], gating=gating)
     model = PPO(
-        MRMELPolicy, env, n_steps=16, batch_size=64, n_epochs=4, learning_rate=3e-3, ent_coef=0.0, seed=0,
-        device="cpu", policy_kwargs={"net_arch": [16]},
-    )  # fmt: skip
+        MRMELPolicy,
+        env,
+        n_steps=16,
+        batch_size=64,
+        n_epochs=4,
+        learning_rate=3e-3,
+        ent_coef=0.0,
+        seed=0,
+        device="cpu",
+        policy_kwargs={"net_arch": [16]},
+    )
     obs_tensor = model.policy.obs_to_tensor(env.reset())[0]
 
     def p_good() -> float:

@@ -14,7 +14,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from mrmel_sb3 import ConstantExpert, MRMELVecEnv, ZeroExpert
 from mrmel_sb3.experts_pendulum import BalanceExpert
-from mrmel_sb3.registry import BUILTIN_EXPERTS, make_expert, make_experts
+from mrmel_sb3.registry import CORE_EXPERTS, make_expert, make_experts, register_expert, registered_experts
 
 
 def obs_batch(n: int = 3, dim: int = 1) -> np.ndarray:
@@ -68,7 +68,21 @@ def test_eco_driving_experts_by_name_take_the_layout() -> None:
     glosa, idm = make_experts(["glosa", {"name": "idm", "time_headway": 1.5}], layout=layout)
     assert isinstance(glosa, GLOSAExpert) and glosa.layout is layout
     assert isinstance(idm, IDMExpert) and idm.params["time_headway"] == 1.5 and idm.name == "idm"
-    assert set(BUILTIN_EXPERTS) == {"glosa", "idm", "const_acc", "const_dec", "zero", "idm_av", "sumo"}
+    # importing the eco-driving package registered its experts after the core's
+    assert registered_experts() == (*CORE_EXPERTS, "glosa", "idm", "idm_av", "sumo")
+
+
+def test_register_expert_adds_a_name_once() -> None:
+    def build(context: Any, kwargs: dict[str, Any]) -> ZeroExpert:
+        return ZeroExpert(context.action_dim, name="still")
+
+    register_expert("still_for_test", build)
+    register_expert("still_for_test", build)  # the same builder again: a module imported twice
+    assert make_expert("still_for_test", action_dim=2).name == "still"
+    with pytest.raises(ValueError, match=r"expert 'still_for_test' is already registered"):
+        register_expert("still_for_test", lambda context, kwargs: ZeroExpert())
+    with pytest.raises(ValueError, match=r"name='a.b' is invalid"):
+        register_expert("a.b", build)
 
 
 @pytest.mark.parametrize(
@@ -76,7 +90,7 @@ def test_eco_driving_experts_by_name_take_the_layout() -> None:
     [
         (
             "pid",
-            r"expert 'pid' is unknown; allowed: \['glosa', 'idm', 'const_acc', 'const_dec', 'zero', 'idm_av', 'sumo'\] or an import path",
+            r"expert 'pid' is unknown; allowed: \['const_acc', 'const_dec', 'zero'.*\] or an import path",
         ),
         ({"value": 0.2}, r"a mapping needs a string 'name' key"),
         ({"name": "const_acc", "valu": 0.2}, r"expert 'const_acc': keyword arguments \['valu'\] are invalid"),
@@ -115,9 +129,10 @@ def test_configs_and_factory_use_the_registry() -> None:
     from mrmel_sb3.experiments.config import EXPERT_NAMES
     from mrmel_sb3.experiments.factory import make_experts as factory_make_experts
 
-    assert EXPERT_NAMES == BUILTIN_EXPERTS
-    pool = factory_make_experts(["glosa", "idm", "const_acc", "const_dec", "zero", "idm_av", "sumo"])
-    assert [e.name for e in pool] == list(BUILTIN_EXPERTS)
+    assert EXPERT_NAMES == ("glosa", "idm", "const_acc", "const_dec", "zero", "idm_av", "sumo")
+    assert set(EXPERT_NAMES) <= set(registered_experts())
+    pool = factory_make_experts(list(EXPERT_NAMES))
+    assert [e.name for e in pool] == list(EXPERT_NAMES)
     # only SUMO's own driver hands the step over (the env must then accept NaN)
     assert [e.name for e in pool if getattr(e, "hands_over", False)] == ["sumo"]
     with pytest.raises(ValueError, match="expert 'pid' is unknown"):
@@ -129,6 +144,12 @@ def test_registry_imports_no_eco_driving_module_until_asked() -> None:
         "import sys, mrmel_sb3.registry as r; r.make_experts(['zero', 'const_acc', 'const_dec']);"
         "print(sorted(m for m in sys.modules if m.startswith('mrmel_sb3.ecodriving')))"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120,
-                         cwd=Path(__file__).resolve().parents[1])  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=120,
+        cwd=Path(__file__).resolve().parents[1],
+    )
     assert out.stdout.strip() == "[]"

@@ -29,8 +29,18 @@ TINY = [
 
 def test_reproduce_writes_table_figures_and_resumes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys) -> None:
     monkeypatch.setenv("MRMEL_SB3_CACHE", str(tmp_path / "cache"))
-    args = ["reproduce", "--budget", "128", "--methods", "glosa", "mrmel", "--out", str(tmp_path / "results"),
-            "--runs", str(tmp_path / "runs")]  # fmt: skip
+    args = [
+        "reproduce",
+        "--budget",
+        "128",
+        "--methods",
+        "glosa",
+        "mrmel",
+        "--out",
+        str(tmp_path / "results"),
+        "--runs",
+        str(tmp_path / "runs"),
+    ]
     for item in TINY:
         args += ["--set", item]
     assert main(args) == 0
@@ -47,9 +57,12 @@ def test_reproduce_writes_table_figures_and_resumes(tmp_path: Path, monkeypatch:
         written = list(csv.DictReader(fh))
     assert [(r["method"], r["city"], float(r["penetration"])) for r in written] == list(expected)
     for row, benefit in zip(written, expected.values()):
-        for column, value in (("emission_benefit_pct", benefit.emission), ("emission_ci95", benefit.emission_ci),
-                              ("throughput_benefit_pct", benefit.throughput),
-                              ("throughput_ci95", benefit.throughput_ci)):  # fmt: skip
+        for column, value in (
+            ("emission_benefit_pct", benefit.emission),
+            ("emission_ci95", benefit.emission_ci),
+            ("throughput_benefit_pct", benefit.throughput),
+            ("throughput_ci95", benefit.throughput_ci),
+        ):
             assert row[column] == f"{value:.4f}", (row, column)
         assert (int(row["n_scenarios"]), int(row["n_seeds"])) == (benefit.n_scenarios, benefit.n_seeds) == (2, 1)
     header, body = table(expected)
@@ -57,8 +70,14 @@ def test_reproduce_writes_table_figures_and_resumes(tmp_path: Path, monkeypatch:
     assert table_md.splitlines()[2:] == ["| " + " | ".join(cells) + " |" for cells in body]
     from matplotlib import image
 
-    for name in ("expert_usage_mrmel.png", "benefits_mrmel_100.png", "time_space_mrmel.png", "time_space_idm.png",
-                 "expert_usage.png", "learning_curves.png"):  # fmt: skip
+    for name in (
+        "expert_usage_mrmel.png",
+        "benefits_mrmel_100.png",
+        "time_space_mrmel.png",
+        "time_space_idm.png",
+        "expert_usage.png",
+        "learning_curves.png",
+    ):
         pixels = image.imread(results / name)[..., :3]
         assert min(pixels.shape[:2]) >= 400  # a figure, at 120 dpi
         assert 0.02 < (pixels < 0.9).any(axis=-1).mean() < 0.9, name  # drawn on: not a blank canvas
@@ -90,8 +109,21 @@ def test_reproduce_writes_table_figures_and_resumes(tmp_path: Path, monkeypatch:
 def test_reproduce_train_seeds_pool_into_one_cell(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """``--train-seeds 2``: a second, independently trained MRMEL whose rows pool with the first's."""
     monkeypatch.setenv("MRMEL_SB3_CACHE", str(tmp_path / "cache"))
-    args = ["reproduce", "--budget", "64", "--methods", "mrmel", "--train-seeds", "2", "--seeded-methods", "mrmel",
-            "--out", str(tmp_path / "results"), "--runs", str(tmp_path / "runs")]  # fmt: skip
+    args = [
+        "reproduce",
+        "--budget",
+        "64",
+        "--methods",
+        "mrmel",
+        "--train-seeds",
+        "2",
+        "--seeded-methods",
+        "mrmel",
+        "--out",
+        str(tmp_path / "results"),
+        "--runs",
+        str(tmp_path / "runs"),
+    ]
     for item in [*TINY, "train.eval_freq=0"]:
         args += ["--set", item]
     assert main(args) == 0

@@ -22,10 +22,26 @@ def zoo(module: str, *args: str, cwd: Path) -> str:
     # PYTHONPATH first: the subprocess must import this checkout's mrmel_sb3.
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     result = subprocess.run(
-        [sys.executable, "-m", module, "--algo", "ppo", "--env", "Pendulum-v1", "--device", "cpu",
-         "--num-threads", "1", *args],
-        cwd=cwd, env=env, capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            module,
+            "--algo",
+            "ppo",
+            "--env",
+            "Pendulum-v1",
+            "--device",
+            "cpu",
+            "--num-threads",
+            "1",
+            *args,
+        ],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
     return result.stdout
 
@@ -37,8 +53,23 @@ def test_rl_zoo3_trains_and_enjoys_mrmel_from_the_yaml(tmp_path: Path) -> None:
     from mrmel_sb3 import MRMELPolicy
 
     # A few thousand steps: 2 rollouts of 4 envs × 256 steps (the file's n_steps is 1024).
-    out = zoo("rl_zoo3.train", "-conf", str(CONF), "-n", "2048", "--hyperparams", "n_steps:256", "n_epochs:1",
-              "--eval-freq", "-1", "--seed", "0", "-f", "logs", cwd=tmp_path)  # fmt: skip
+    out = zoo(
+        "rl_zoo3.train",
+        "-conf",
+        str(CONF),
+        "-n",
+        "2048",
+        "--hyperparams",
+        "n_steps:256",
+        "n_epochs:1",
+        "--eval-freq",
+        "-1",
+        "--seed",
+        "0",
+        "-f",
+        "logs",
+        cwd=tmp_path,
+    )
     assert "expert_share/pd_balance" in out  # ExpertUsageCallback, named in the file, logged
     assert "expert_entropy" in out and "residual_entropy" in out
 
@@ -48,8 +79,9 @@ def test_rl_zoo3_trains_and_enjoys_mrmel_from_the_yaml(tmp_path: Path) -> None:
     assert model.num_timesteps == 2048
 
     # rl-zoo3 rebuilds the same wrapper from the saved config to replay the agent.
-    out = zoo("rl_zoo3.enjoy", "-f", "logs", "--exp-id", "1", "-n", "200", "--no-render", "--deterministic",
-              cwd=tmp_path)  # fmt: skip
+    out = zoo(
+        "rl_zoo3.enjoy", "-f", "logs", "--exp-id", "1", "-n", "200", "--no-render", "--deterministic", cwd=tmp_path
+    )
     assert "Episode Reward" in out
 
 

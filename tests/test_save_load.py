@@ -72,9 +72,15 @@ POLICY_KWARGS = {
 def trained(kind: str) -> tuple[PPO, MRMELVecEnv]:
     env = make_env(kind)
     model = PPO(
-        MRMELPolicy, env, n_steps=8, batch_size=24, n_epochs=2, seed=0, device="cpu",
+        MRMELPolicy,
+        env,
+        n_steps=8,
+        batch_size=24,
+        n_epochs=2,
+        seed=0,
+        device="cpu",
         policy_kwargs=POLICY_KWARGS[kind],
-    )  # fmt: skip
+    )
     model.learn(48)
     return model, env
 

@@ -19,6 +19,9 @@ def test_package_type_checks(tmp_path: Path) -> None:
     # a fresh cache, as in test_expert_typing, so that the result never depends on an earlier run
     result = subprocess.run(
         [sys.executable, "-m", "mypy", "--cache-dir", str(tmp_path / ".mypy_cache"), "mrmel_sb3"],
-        cwd=ROOT, capture_output=True, text=True, timeout=900,
-    )  # fmt: skip
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert result.returncode == 0, f"mypy mrmel_sb3 failed:\n{result.stdout}{result.stderr}"

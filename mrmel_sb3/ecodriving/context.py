@@ -24,6 +24,10 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 #: Approach names. Generated networks use the first four, clockwise from north; imported IntersectionZoo
+#: Peak-hour factor turning AADT into veh/h (IntersectionZoo; 0.055 for off-peak).
+PEAK_FACTOR = 0.084
+#: Demand cap (veh/h/lane), as in IntersectionZoo.
+DEMAND_CAP = 900.0
 #: networks have up to six legs (``A``..``F``); ``G`` and ``H`` leave room for larger ones.
 APPROACH_NAMES: tuple[str, ...] = ("A", "B", "C", "D", "E", "F", "G", "H")
 #: Approaches of generated networks (:mod:`~mrmel_sb3.ecodriving.builder`), clockwise from north.
@@ -134,7 +138,8 @@ class SignalPhase:
         bad = set(self.state) - SIGNAL_STATES
         if not self.state or bad:
             raise ValueError(
-                f"SignalPhase: state={self.state!r} is invalid; must be a non-empty string of {''.join(sorted(SIGNAL_STATES))}"
+                f"SignalPhase: state={self.state!r} is invalid; must be a non-empty string of "
+                f"{''.join(sorted(SIGNAL_STATES))}"
             )
 
 
@@ -192,7 +197,8 @@ class SignalPlan:
         for i, phase in enumerate(self.phases):
             if len(phase.state) != len(self.links):
                 raise ValueError(
-                    f"SignalPlan: phases[{i}].state has {len(phase.state)} characters; must equal the number of links ({len(self.links)})"
+                    f"SignalPlan: phases[{i}].state has {len(phase.state)} characters; must equal the number of "
+                    f"links ({len(self.links)})"
                 )
         if self.cycle > CYCLE_MAX:
             raise ValueError(f"SignalPlan: cycle={self.cycle} s is out of range; allowed up to {CYCLE_MAX} s")
@@ -294,7 +300,8 @@ class VehicleMixEntry:
     def __post_init__(self) -> None:
         if self.vehicle_class not in VEHICLE_CLASSES:
             raise ValueError(
-                f"VehicleMixEntry: vehicle_class={self.vehicle_class!r} is invalid; allowed {', '.join(VEHICLE_CLASSES)}"
+                f"VehicleMixEntry: vehicle_class={self.vehicle_class!r} is invalid; allowed "
+                f"{', '.join(VEHICLE_CLASSES)}"
             )
         allowed = FUELS[self.vehicle_class]
         if self.fuel not in allowed:
@@ -445,11 +452,13 @@ class ScenarioContext:
             approach = self._index.get(link.approach)
             if approach is None:
                 raise ValueError(
-                    f"{owner}: signal.links[{i}].approach={link.approach!r} is not an approach; allowed {', '.join(self._index)}"
+                    f"{owner}: signal.links[{i}].approach={link.approach!r} is not an approach; allowed "
+                    f"{', '.join(self._index)}"
                 )
             if link.from_lane >= approach.lanes:
                 raise ValueError(
-                    f"{owner}: signal.links[{i}].from_lane={link.from_lane} is invalid; approach {link.approach} has {approach.lanes} lanes"
+                    f"{owner}: signal.links[{i}].from_lane={link.from_lane} is invalid; approach {link.approach} has "
+                    f"{approach.lanes} lanes"
                 )
         for name in self._index:
             if not self.signal.link_indices(name):
@@ -679,7 +688,8 @@ def standard_signal_plan(
     total_green = cycle - yellow * n_phases
     if total_green < min_green * n_phases:
         raise ValueError(
-            f"standard_signal_plan: cycle={cycle} s is too short for {n_phases} phases; need at least {n_phases * (min_green + yellow)} s"
+            f"standard_signal_plan: cycle={cycle} s is too short for {n_phases} phases; need at least "
+            f"{n_phases * (min_green + yellow)} s"
         )
     # clip the split so the minor group still gets a usable green
     share = min(max(critical[0] / sum(critical), 0.25), 0.75)

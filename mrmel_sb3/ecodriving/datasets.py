@@ -23,6 +23,8 @@ import tarfile
 import tempfile
 from pathlib import Path
 
+from mrmel_sb3.ecodriving.builder import default_cache_dir
+
 #: Built-in datasets: name -> archive in ``mrmel_sb3/ecodriving/data``.
 DATASETS: dict[str, str] = {"salt-lake-city": "intersectionzoo-salt-lake-city.tar.xz"}
 DATA_DIR = Path(__file__).resolve().parent / "data"
@@ -57,10 +59,8 @@ def dataset_path(name: str, cache_dir: str | os.PathLike[str] | None = None) -> 
     """
     if name not in DATASETS:
         raise ValueError(f"dataset={name!r} is unknown; built-in datasets: {', '.join(DATASETS)} (or give a folder)")
-    from mrmel_sb3.ecodriving.builder import _resolve_cache
-
     archive = DATA_DIR / DATASETS[name]
-    root = _resolve_cache(cache_dir) / "datasets"
+    root = (Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()) / "datasets"
     target = root / f"{name}-{_archive_digest(archive)}"
     if (target / "summary.csv").is_file():
         return target

@@ -137,24 +137,3 @@ class FunctionEmissionModel(EmissionModel):
 #: Emission models selectable by name: SUMO's (HBEFA4 by the vTypes' classes, the default) and
 #: IntersectionZoo's NeuralMOVES surrogates (the MRMEL paper's metric, :mod:`mrmel_sb3.ecodriving.neuralmoves`).
 EMISSION_MODEL_NAMES: tuple[str, ...] = ("sumo", "neuralmoves")
-
-
-def make_emission_model(model: EmissionModel | Callable[[EmissionInputs], np.ndarray] | str | None) -> EmissionModel:
-    """Resolve the ``emission_model`` argument of the env.
-
-    :param model: ``None`` or ``"sumo"`` for SUMO's model, ``"neuralmoves"`` for the MOVES surrogates, an
-        :class:`EmissionModel`, or a function
-    """
-    if model is None or (isinstance(model, str) and model == "sumo"):
-        return SumoEmissionModel()
-    if isinstance(model, str) and model == "neuralmoves":
-        from mrmel_sb3.ecodriving.neuralmoves import NeuralMOVESEmissionModel
-
-        return NeuralMOVESEmissionModel()
-    if isinstance(model, EmissionModel):
-        return model
-    if callable(model):
-        return FunctionEmissionModel(model)
-    raise ValueError(
-        f"emission_model={model!r} is invalid; allowed: {list(EMISSION_MODEL_NAMES)}, an EmissionModel or a function"
-    )

@@ -13,8 +13,10 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
+from mrmel_sb3.ecodriving.builder import AV_PARAMS
 from mrmel_sb3.ecodriving.observation import FAR_GAP, ObservationLayout
-from mrmel_sb3.experts import paper_generic_experts
+from mrmel_sb3.experts import Expert, paper_generic_experts
+from mrmel_sb3.registry import ExpertContext, call_checked, register_expert
 
 #: Action bounds of the eco-driving env (m/s²): see :mod:`mrmel_sb3.ecodriving.simulation`.
 MIN_ACCEL = -3.0
@@ -323,8 +325,6 @@ class GLOSAExpert(_LayoutExpert):
 def av_idm_params() -> dict[str, float]:
     """:class:`IDMExpert` keyword arguments of the AV vType (IntersectionZoo's AV: a 2.6 m/s², b 4.5 m/s²,
     T 1.0 s, s0 2.0 m), the IDM that SUMO's driver of an AV computes."""
-    from mrmel_sb3.ecodriving.builder import AV_PARAMS
-
     return {
         "max_accel": AV_PARAMS["accel"],
         "comfort_decel": AV_PARAMS["decel"],
@@ -364,3 +364,34 @@ def paper_expert_pool(layout: ObservationLayout | None = None) -> list[Any]:
     """
     layout = layout if layout is not None else ObservationLayout()
     return [GLOSAExpert(layout), IDMExpert(layout), *paper_generic_experts()]
+
+
+# The eco-driving experts by name (``MRMELVecEnv(venv, ["glosa", "idm"])``, the configs' ``experts:``),
+# registered into the core registry when this package is imported.
+def _layout(context: ExpertContext) -> ObservationLayout:
+    return context.layout if context.layout is not None else ObservationLayout()
+
+
+def _glosa(context: ExpertContext, kwargs: dict[str, Any]) -> Expert:
+    return call_checked("'glosa'", GLOSAExpert, {"layout": _layout(context), **kwargs})
+
+
+def _idm(context: ExpertContext, kwargs: dict[str, Any]) -> Expert:
+    return call_checked("'idm'", IDMExpert, {"layout": _layout(context), **kwargs})
+
+
+def _idm_av(context: ExpertContext, kwargs: dict[str, Any]) -> Expert:
+    # What SUMO does with an AV left to itself: its IDM with the AV vType's parameters (not in the paper's
+    # pool, whose IDM is the human driver).
+    defaults = {**av_idm_params(), "name": "idm_av"}
+    return call_checked("'idm_av'", IDMExpert, {"layout": _layout(context), **defaults, **kwargs})
+
+
+def _sumo(context: ExpertContext, kwargs: dict[str, Any]) -> Expert:
+    return call_checked("'sumo'", SUMODriverExpert, {"layout": _layout(context), **kwargs})
+
+
+#: The names this module registers, in the paper's order (``idm_av`` and ``sumo`` are ours).
+ECO_EXPERTS: tuple[str, ...] = ("glosa", "idm", "idm_av", "sumo")
+for _name, _builder in zip(ECO_EXPERTS, (_glosa, _idm, _idm_av, _sumo), strict=True):
+    register_expert(_name, _builder)

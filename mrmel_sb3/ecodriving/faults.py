@@ -45,7 +45,7 @@ def is_fault(sim: Any, error: BaseException) -> bool:
     """
     if not isinstance(error, Exception) or isinstance(error, PROGRAMMING_ERRORS):
         return False
-    return bool(getattr(sim, "_starting", False)) or isinstance(error, sumo_exceptions())
+    return bool(getattr(sim, "starting", False)) or isinstance(error, sumo_exceptions())
 
 
 def one_line(error: BaseException | str, limit: int = MAX_MESSAGE) -> str:

@@ -39,6 +39,8 @@ from mrmel_sb3.ecodriving.context import (
     APPROACH_NAMES,
     DEFAULT_TURN_SHARES,
     DEFAULT_VEHICLE_MIX,
+    DEMAND_CAP,
+    PEAK_FACTOR,
     ApproachContext,
     ScenarioContext,
     SignalLink,
@@ -46,7 +48,7 @@ from mrmel_sb3.ecodriving.context import (
     SignalPlan,
     VehicleMixEntry,
 )
-from mrmel_sb3.ecodriving.scenarios import DEMAND_CAP, PEAK_FACTOR
+from mrmel_sb3.ecodriving.datasets import dataset_path, is_dataset_name
 
 NET_FILE = "net.net.xml"
 INFLOWS_FILE = "inflows.txt"
@@ -331,8 +333,6 @@ def load_intersectionzoo(
     """
     if tasks not in TASKS:
         raise ValueError(f"load_intersectionzoo: tasks={tasks!r} is invalid; allowed {', '.join(map(repr, TASKS))}")
-    from mrmel_sb3.ecodriving.datasets import dataset_path, is_dataset_name
-
     label = str(path)
     if is_dataset_name(path):
         kwargs.setdefault("city", label)  # not the extraction folder's name

@@ -4,7 +4,7 @@ The MRMEL paper's Table 1 measures CO2 with the surrogates IntersectionZoo train
 MLP per (fuel, model year, MOVES source type), ``rate = w2 · tanh(W1 x + b1) + b2`` with
 ``x = (speed, acceleration, grade, temperature, humidity)``, giving a CO2 rate in g/s. This module
 evaluates them in numpy, vectorised over vehicles, as an :class:`~mrmel_sb3.ecodriving.emissions.EmissionModel`
-selected by name (``make_emission_model("neuralmoves")``, ``env.emission_model: neuralmoves``,
+selected by name (:func:`~mrmel_sb3.ecodriving.simulation.make_emission_model`, ``env.emission_model: neuralmoves``,
 ``mrmel-sb3 evaluate --emission-model neuralmoves``).
 
 SUMO's HBEFA4 model (``"sumo"``) stays the default: every other measurement of this package (rewards

@@ -24,6 +24,8 @@ import contextlib
 import os
 from typing import Any
 
+from mrmel_sb3.ecodriving.host import SimulationHost
+
 __all__ = ["BACKENDS", "RayProcess", "RayRemote", "init_ray", "spawn_actor"]
 
 #: where simulations and evaluation episodes run: worker processes on this machine, or Ray in a cluster
@@ -48,21 +50,23 @@ def init_ray(address: str | None, num_cpus: int | None = None) -> bool:
     if ray.is_initialized():
         return False
     if address is None:
-        ray.init(include_dashboard=False, num_cpus=num_cpus or os.cpu_count(), log_to_driver=False,
-                 _node_ip_address="127.0.0.1")  # fmt: skip
+        ray.init(
+            include_dashboard=False,
+            num_cpus=num_cpus or os.cpu_count(),
+            log_to_driver=False,
+            _node_ip_address="127.0.0.1",
+        )
     else:
         ray.init(address=address, log_to_driver=False)
     return True
 
 
 class _SimActor:
-    """The actor: a :class:`~mrmel_sb3.ecodriving.vec_env._Host` answering one command per call."""
+    """The actor: a :class:`~mrmel_sb3.ecodriving.host.SimulationHost` answering one command per call."""
 
     def __init__(self, kwargs: list[dict[str, Any]], k: int) -> None:
-        from mrmel_sb3.ecodriving.vec_env import _Host
-
         self.notices: list[tuple[str, Any]] = []
-        self.host = _Host(kwargs[k], self.notices.append)
+        self.host = SimulationHost(kwargs[k], self.notices.append)
 
     def handle(self, cmd: str, data: Any) -> list[tuple[str, Any]]:
         """The notices emitted while serving the command, then its reply."""

@@ -29,20 +29,19 @@ from typing import Any, overload
 import numpy as np
 
 from mrmel_sb3.ecodriving.context import (
+    DEMAND_CAP,
     GENERATED_APPROACH_NAMES,
     LENGTH_RANGE,
+    PEAK_FACTOR,
     ApproachContext,
     ScenarioContext,
     VehicleMixEntry,
     make_context,
 )
+from mrmel_sb3.ecodriving.intersectionzoo import load_intersectionzoo
 
 FILE_FORMAT = "mrmel-sb3-scenarios"
 FILE_VERSION = 1
-#: Peak-hour factor turning AADT into veh/h (IntersectionZoo; 0.055 for off-peak).
-PEAK_FACTOR = 0.084
-#: Demand cap (veh/h/lane), as in IntersectionZoo.
-DEMAND_CAP = 900.0
 #: Train / validation / test shares of :meth:`ScenarioSet.split_by_intersection` and its fixed seed.
 SPLIT_FRACTIONS = (0.7, 0.15, 0.15)
 SPLIT_SEED = 2026
@@ -320,8 +319,6 @@ class ScenarioSet(Sequence[ScenarioContext]):
         :param penetration: AV penetration rate of every imported scenario
         :param kwargs: further options of ``load_intersectionzoo``
         """
-        from mrmel_sb3.ecodriving.intersectionzoo import load_intersectionzoo
-
         contexts = load_intersectionzoo(path, penetration=penetration, **kwargs)
         return cls(contexts, name=f"intersectionzoo:{Path(str(path)).name}")
 

@@ -54,6 +54,7 @@ subscription, slower). Observations, rewards and emissions are computed in numpy
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 import operator
 import os
@@ -65,14 +66,23 @@ from typing import Any
 
 import numpy as np
 
-from mrmel_sb3.ecodriving.emissions import EmissionInputs, EmissionModel, SumoEmissionModel, make_emission_model
+from mrmel_sb3.ecodriving.builder import build_scenario
+from mrmel_sb3.ecodriving.emissions import (
+    EMISSION_MODEL_NAMES,
+    EmissionInputs,
+    EmissionModel,
+    FunctionEmissionModel,
+    SumoEmissionModel,
+)
 from mrmel_sb3.ecodriving.experts import MAX_ACCEL, MIN_ACCEL, IDMExpert, _clip
 from mrmel_sb3.ecodriving.metrics import EpisodeMetrics, MetricsRecorder
 from mrmel_sb3.ecodriving.neighbours import find_neighbours
 from mrmel_sb3.ecodriving.network import NetTables, build_tables
+from mrmel_sb3.ecodriving.neuralmoves import NeuralMOVESEmissionModel
 from mrmel_sb3.ecodriving.observation import DESTINATIONS, FAR_GAP, NEIGHBOURS, ObservationLayout
 from mrmel_sb3.ecodriving.reward import RewardConfig, individual_reward, share_rewards, share_rewards_by_lane
 from mrmel_sb3.ecodriving.slots import SlotAllocator
+from mrmel_sb3.ecodriving.sumo_home import ensure_sumo_home, sumo_binary
 from mrmel_sb3.ecodriving.vehicles import (
     MAX_SPEED,
     VAR_LEADER,
@@ -80,6 +90,7 @@ from mrmel_sb3.ecodriving.vehicles import (
     VehicleState,
     VehicleTable,
 )
+from mrmel_sb3.experts import is_hand_over
 
 #: Action bounds (m/s²).
 ACTION_LOW = MIN_ACCEL
@@ -105,7 +116,6 @@ _GET_SPEED_WO = operator.itemgetter(VAR_SPEED_WITHOUT_TRACI)
 
 
 def _sumo_module(gui: bool) -> Any:
-    from mrmel_sb3.ecodriving.sumo_home import ensure_sumo_home
 
     ensure_sumo_home()
     if gui:
@@ -121,10 +131,30 @@ def invalid_actions(values: np.ndarray, handover: bool) -> tuple[np.ndarray, str
     """Indices of the actions a simulation refuses, and what it allows, for its one-line error.
 
     :param values: one acceleration per slot
-    :param handover: NaN hands the AV over to SUMO for the step (inf is refused all the same)
+    :param handover: :data:`~mrmel_sb3.experts.HAND_OVER` (NaN) hands the AV over to SUMO for the step
+        (inf is refused all the same)
     """
-    bad = np.flatnonzero(np.isinf(values) if handover else ~np.isfinite(values))
-    return bad, ("finite, or NaN to hand the step over to SUMO" if handover else "finite")
+    refused = ~np.isfinite(values) & ~is_hand_over(values) if handover else ~np.isfinite(values)
+    return np.flatnonzero(refused), ("finite, or NaN to hand the step over to SUMO" if handover else "finite")
+
+
+def make_emission_model(model: EmissionModel | Callable[[EmissionInputs], np.ndarray] | str | None) -> EmissionModel:
+    """Resolve the ``emission_model`` argument of the env.
+
+    :param model: ``None`` or ``"sumo"`` for SUMO's model, ``"neuralmoves"`` for the MOVES surrogates, an
+        :class:`EmissionModel`, or a function
+    """
+    if model is None or (isinstance(model, str) and model == "sumo"):
+        return SumoEmissionModel()
+    if isinstance(model, str) and model == "neuralmoves":
+        return NeuralMOVESEmissionModel()
+    if isinstance(model, EmissionModel):
+        return model
+    if callable(model):
+        return FunctionEmissionModel(model)
+    raise ValueError(
+        f"emission_model={model!r} is invalid; allowed: {list(EMISSION_MODEL_NAMES)}, an EmissionModel or a function"
+    )
 
 
 class SlotSimulation:
@@ -154,7 +184,8 @@ class SlotSimulation:
         they are counted (with ``"none"`` SUMO skips the detection and every count reads 0, measured);
         ``"teleport"`` (SUMO's default: libsumo then returns sentinel values for the teleported vehicles,
         which are caught and counted) or ``"remove"``
-    :param handover: accept NaN actions: a NaN leaves that slot's AV to SUMO's own driver for the step
+    :param handover: accept :data:`~mrmel_sb3.experts.HAND_OVER` (NaN) actions: it leaves that slot's AV to
+        SUMO's own driver for the step
         (what an expert with ``hands_over = True`` asks for, see :func:`mrmel_sb3.experts.hands_over`);
         ``False``: NaN is refused like any non-finite action
     """
@@ -194,11 +225,13 @@ class SlotSimulation:
             raise ValueError(f"SlotSimulation: warmup={warmup!r} is invalid; must be >= 0 s")
         if not (isinstance(horizon, int | float) and horizon > warmup + step_length):
             raise ValueError(
-                f"SlotSimulation: horizon={horizon!r} is invalid; must exceed warmup + one step ({warmup + step_length} s)"
+                f"SlotSimulation: horizon={horizon!r} is invalid; must exceed warmup + one step "
+                f"({warmup + step_length} s)"
             )
         if collision_action not in COLLISION_ACTIONS:
             raise ValueError(
-                f"SlotSimulation: collision_action={collision_action!r} is invalid; allowed {', '.join(COLLISION_ACTIONS)}"
+                f"SlotSimulation: collision_action={collision_action!r} is invalid; allowed "
+                f"{', '.join(COLLISION_ACTIONS)}"
             )
         if penetration is not None and not 0.0 <= penetration <= 1.0:
             raise ValueError(f"SlotSimulation: penetration={penetration!r} is invalid; must be in [0, 1]")
@@ -296,7 +329,6 @@ class SlotSimulation:
             if self.penetration is not None:
                 raise ValueError("SlotSimulation: penetration override needs contexts, not prebuilt scenarios")
             return item
-        from mrmel_sb3.ecodriving.builder import build_scenario
 
         context = item
         if self.penetration is not None:
@@ -349,8 +381,6 @@ class SlotSimulation:
     def _sumo_cmd(self, seed: int) -> list[str]:
         binary = "sumo-gui" if self.gui else "sumo"
         if self.gui:
-            from mrmel_sb3.ecodriving.sumo_home import sumo_binary
-
             binary = sumo_binary("sumo-gui")
         cmd = [
             binary,
@@ -756,7 +786,7 @@ class SlotSimulation:
         lanes = self._slot_lane[occ]
         limit = np.where(lanes >= 0, self.tables.lane_speed[np.maximum(lanes, 0)], np.inf)
         target = _clip(v + a * self.step_length, 0.0, limit)
-        apply = ~np.isnan(raw)  # NaN: handed over, SUMO's own driver acts (check_actions refuses it otherwise)
+        apply = ~is_hand_over(raw)  # handed over: SUMO's own driver acts (refused unless handover=True)
         if self.lane_change_guard:
             sumo_v = self._sumo_speed[occ]
             pred = self._pred_idm[occ]
@@ -774,7 +804,8 @@ class SlotSimulation:
             pass
 
     def check_actions(self, actions: np.ndarray, offset: int = 0, who: str = "SlotSimulation") -> np.ndarray:
-        """Validate a ``(n_slots, 1)`` action batch; raise on inf (and on NaN without ``handover``) naming the first bad slot.
+        """Validate a ``(n_slots, 1)`` action batch; raise on inf (and on NaN without ``handover``), naming
+        the first bad slot.
 
         :param actions: actions
         :param offset: index of slot 0 in the caller's numbering
@@ -790,7 +821,8 @@ class SlotSimulation:
         if len(bad):
             k = int(bad[0])
             raise ValueError(
-                f"{who}: action for env {offset + k} (sim {self.sim_index}, slot {k}) is {arr[k, 0]}; actions must be {allowed}"
+                f"{who}: action for env {offset + k} (sim {self.sim_index}, slot {k}) is {arr[k, 0]}; actions must "
+                f"be {allowed}"
             )
         return arr
 
@@ -930,7 +962,10 @@ class SlotSimulation:
         return self._finish_metrics(gridlock=False, final=False)
 
     def __repr__(self) -> str:
-        return f"SlotSimulation(n_slots={self.n_slots}, horizon={self.horizon:g}, seed={self.seed}, sim_index={self.sim_index})"
+        return (
+            f"SlotSimulation(n_slots={self.n_slots}, horizon={self.horizon:g}, seed={self.seed}, "
+            f"sim_index={self.sim_index})"
+        )
 
     # -- sampler state (resume) and fault recovery ----------------------------------------------------------
     def get_state(self) -> dict[str, Any]:
@@ -974,6 +1009,53 @@ class SlotSimulation:
         self.close()
         self._start_episode()
         return self._obs.copy()
+
+    def start_next_episode(self) -> np.ndarray:
+        """Start the next episode after the last one :attr:`finished` (what ``auto_restart=True`` does by itself).
+
+        :return: slot observations of the new episode
+        """
+        self._start_episode()
+        return self._obs.copy()
+
+    def abandon_episode(self) -> None:
+        """After a fault: close SUMO and forget the episode being started or run, so the next command
+        (``restart_episode``, ``reset``) starts afresh."""
+        self.close()
+        self._starting = False
+        self.finished = False
+
+    def peek_next_scenario(self) -> tuple[Any, str | None]:
+        """The scenario the next episode start will draw, as ``(scenario_key, scenario_name)``.
+
+        Drawn on a copy of the sampler RNG: nothing is consumed, and ``scenario_key`` / ``scenario_name``
+        keep describing the current episode.
+        """
+        saved_rng, current = self._sampler_rng, (self.scenario_key, self.scenario_name)
+        self._sampler_rng = copy.deepcopy(saved_rng)
+        try:
+            self._draw_scenario()
+            return self.scenario_key, self.scenario_name
+        finally:
+            self._sampler_rng = saved_rng
+            self.scenario_key, self.scenario_name = current
+
+    @property
+    def starting(self) -> bool:
+        """Whether an episode start (scenario build, SUMO launch, warm-up) is under way: an error raised
+        then is a failure to load the scenario."""
+        return self._starting
+
+    @property
+    def episode_count(self) -> int:
+        """Episodes started so far (each start launches SUMO)."""
+        return self._episode
+
+    @property
+    def empty_observation(self) -> np.ndarray:
+        """The observation of an empty slot (zeros; one shared array, the ``terminal_observation`` of every
+        empty slot of a step)."""
+        return self._empty_obs
 
 
 DESTINATION_NAMES = DESTINATIONS

@@ -1,9 +1,9 @@
 """The many-vehicle eco-driving env: an SB3 ``VecEnv`` whose envs are AV slots of SUMO simulations.
 
 ``num_envs = n_sims × slots_per_sim``. Each simulation
-(:class:`~mrmel_sb3.ecodriving.simulation.SlotSimulation`) runs in its own worker process (libsumo holds one simulation per process), talking
-through pipes like SB3's ``SubprocVecEnv``; env ``i`` is slot ``i % slots_per_sim`` of simulation
-``i // slots_per_sim``. One shared policy drives every AV.
+(:class:`~mrmel_sb3.ecodriving.simulation.SlotSimulation`) runs in its own worker process (libsumo holds
+one simulation per process), talking through pipes like SB3's ``SubprocVecEnv``; env ``i`` is slot
+``i % slots_per_sim`` of simulation ``i // slots_per_sim``. One shared policy drives every AV.
 
 Slot semantics (what SB3 sees for env ``i``):
 
@@ -59,7 +59,6 @@ import multiprocessing as mp
 import os
 import signal
 import time
-import traceback
 import warnings
 import weakref
 from collections.abc import Callable, Sequence
@@ -68,13 +67,15 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
 from mrmel_sb3.ecodriving.emissions import EmissionInputs, EmissionModel
-from mrmel_sb3.ecodriving.faults import ScenarioFailure, is_fault, one_line
+from mrmel_sb3.ecodriving.faults import ScenarioFailure
+from mrmel_sb3.ecodriving.host import SimulationHost, serve, unpack
 from mrmel_sb3.ecodriving.metrics import EpisodeMetrics
 from mrmel_sb3.ecodriving.observation import ObservationLayout
-from mrmel_sb3.ecodriving.ray_backend import BACKENDS
+from mrmel_sb3.ecodriving.ray_backend import BACKENDS, init_ray, spawn_actor
 from mrmel_sb3.ecodriving.reward import RewardConfig
 from mrmel_sb3.ecodriving.simulation import ACTION_HIGH, ACTION_LOW, SlotSimulation, invalid_actions
 
@@ -82,215 +83,12 @@ logger = logging.getLogger(__name__)
 _IN_PROCESS: weakref.WeakSet[EcoDrivingVecEnv] = weakref.WeakSet()  # in-process envs (libsumo: one per process)
 
 
-def _peek_scenario(sim: SlotSimulation, after_episode: bool = False) -> dict[str, Any]:
-    """The scenario the next episode start will draw (on a copy of the sampler RNG: nothing is consumed)."""
-    saved = sim._sampler_rng
-    sim._sampler_rng = copy.deepcopy(saved)
-    try:
-        sim._draw_scenario()
-    finally:
-        sim._sampler_rng = saved
-    return {"scenario_key": sim.scenario_key, "scenario_name": sim.scenario_name, "after_episode": after_episode}
-
-
-class _PackedObs:
-    """Observations of one simulation on the wire: the occupied rows only (most slots are empty and all zeros).
-
-    A 512-slot step pickled 99 KB, 92 KB of it the observation array; packed, a step carries the
-    occupied slots' rows and their indices, so the bytes follow the AVs, not the slots.
-    """
-
-    __slots__ = ("n", "rows", "values")
-
-    def __init__(self, obs: np.ndarray) -> None:
-        self.n = len(obs)
-        self.rows = np.flatnonzero(obs.any(axis=1)).astype(np.int32)
-        self.values = obs[self.rows]
-
-    def unpack(self) -> np.ndarray:
-        out = np.zeros((self.n, self.values.shape[1]), dtype=self.values.dtype)
-        out[self.rows] = self.values
-        return out
-
-
-class _PackedInfos:
-    """Per-slot infos on the wire: an empty slot's ``{"terminal_observation": zeros}`` as one bit.
-
-    The other infos (a vehicle's last observation, ``episode``, the simulation's metrics) go as they are.
-    """
-
-    __slots__ = ("empty", "other", "width")
-
-    def __init__(self, infos: list[dict[str, Any]], empty_obs: np.ndarray) -> None:
-        self.width = len(empty_obs)
-        self.empty = np.fromiter(
-            (len(i) == 1 and i.get("terminal_observation") is empty_obs for i in infos), dtype=bool, count=len(infos)
-        )
-        self.other = {k: info for k, info in enumerate(infos) if info and not self.empty[k]}
-
-    def unpack(self) -> list[dict[str, Any]]:
-        zeros = np.zeros((len(self.empty), self.width), dtype=np.float32)  # one fresh row per empty slot
-        other = self.other
-        return [
-            {"terminal_observation": zeros[k]} if e else other.get(k, {}) for k, e in enumerate(self.empty.tolist())
-        ]
-
-
-def _unpack(payload: Any) -> Any:
-    """A reply's payload with its packed observations and infos restored (tuples and a fault's ``"step"``)."""
-    if isinstance(payload, _PackedObs | _PackedInfos):
-        return payload.unpack()
-    if isinstance(payload, tuple):
-        return tuple(_unpack(x) for x in payload)
-    if isinstance(payload, dict) and "step" in payload:
-        return {**payload, "step": _unpack(payload["step"])}
-    return payload
-
-
-class _Host:
-    """Runs the commands of the main process on one :class:`SlotSimulation` (in a worker or in-process).
-
-    ``step``, ``reset`` and ``restart`` catch faults (:func:`~mrmel_sb3.ecodriving.faults.is_fault`):
-    SUMO is closed and a ``("fault", info)`` reply is sent instead of an error. The simulation runs with
-    ``auto_restart=False``: the host starts the next episode itself after the horizon, so that every
-    episode start (reset, restart, horizon) is preceded by a ``("starting", scenario)`` notice and the
-    main process knows which scenario was loading if the process dies. A reply carries the sampler state
-    when a new episode began (the main process keeps it to restart a dead worker where the sequence was).
-    """
-
-    def __init__(self, kwargs: dict[str, Any], emit: Callable[[tuple[str, Any]], None]) -> None:
-        self.kwargs = kwargs
-        self.emit = emit
-        self.sim: SlotSimulation | None = None
-        self.reported = -1
-
-    def handle(self, cmd: str, data: Any) -> tuple[str, Any]:
-        try:
-            if self.sim is None:
-                self.sim = SlotSimulation(**self.kwargs)
-            sim = self.sim
-            if cmd == "step":
-                return self._step(data)
-            if cmd in ("reset", "restart"):
-                if cmd == "restart":
-                    sim.excluded_scenarios = set(data)
-                self.emit(("starting", _peek_scenario(sim)))
-                if cmd == "reset":
-                    return self._guarded(lambda: (_PackedObs(sim.reset(seed=data)),))
-                return self._guarded(lambda: (_PackedObs(sim.restart_episode()),))
-            if cmd == "inject":
-                from mrmel_sb3.ecodriving.faults import inject_fault
-
-                inject_fault(sim, data)
-                return ("ok", None)
-            return ("ok", _handle(sim, cmd, data))
-        except Exception as error:  # report to the main process, keep serving
-            return ("error", (type(error).__name__, str(error), traceback.format_exc()))
-
-    def _step(self, actions: np.ndarray) -> tuple[str, Any]:
-        sim = self.sim
-        assert sim is not None
-
-        def step() -> tuple[Any, ...]:
-            obs, rewards, dones, infos = sim.step(actions)
-            return _PackedObs(obs), rewards, dones, _PackedInfos(infos, sim._empty_obs)
-
-        reply = self._guarded(step)
-        if reply[0] != "ok" or not sim.finished:
-            return reply
-        # horizon or gridlock: start the next episode here (a step's results survive a failing start)
-        _, rewards, dones, infos, _ = reply[1]
-        self.emit(("starting", _peek_scenario(sim, after_episode=True)))
-
-        def start_next() -> tuple[_PackedObs]:
-            sim._start_episode()
-            return (_PackedObs(sim._obs),)
-
-        start = self._guarded(start_next)
-        if start[0] == "fault":
-            start[1]["step"] = (rewards, dones, infos)
-            return start
-        return ("ok", (start[1][0], rewards, dones, infos, start[1][1]))
-
-    def _guarded(self, fn: Callable[[], tuple]) -> tuple[str, Any]:
-        sim = self.sim
-        assert sim is not None
-        try:
-            out = fn()
-        except Exception as error:
-            if not is_fault(sim, error):
-                raise
-            with contextlib.suppress(Exception):
-                sim.close()
-            sim._starting = False
-            sim.finished = False
-            self.reported = sim._episode
-            return (
-                "fault",
-                {
-                    "scenario_key": sim.scenario_key,
-                    "scenario_name": sim.scenario_name,
-                    "error": one_line(error),
-                    "trace": traceback.format_exc(),
-                    "state": sim.get_state(),
-                },
-            )
-        extra = None
-        if sim._episode != self.reported:
-            extra = sim.get_state()
-            self.reported = sim._episode
-        return ("ok", (*out, extra))
-
-    def close(self) -> None:
-        if self.sim is not None:
-            self.sim.close()
-
-
-def _worker(remote: Any, parent_remote: Any, kwargs: dict[str, Any]) -> None:
-    """Host one :class:`SlotSimulation` and answer commands from the main process."""
-    parent_remote.close()
-    host = _Host(kwargs, remote.send)
-    try:
-        while True:
-            try:
-                cmd, data = remote.recv()
-            except EOFError:
-                break
-            if cmd == "close":
-                remote.send(("ok", None))
-                break
-            remote.send(host.handle(cmd, data))
-    except (BrokenPipeError, ConnectionResetError, KeyboardInterrupt):
-        pass
-    finally:
-        host.close()
-        remote.close()
-
-
-def _handle(sim: Any, cmd: str, data: Any) -> Any:
-    if cmd == "metrics":
-        return sim.metrics()
-    if cmd == "current_metrics":
-        return sim.current_metrics()
-    if cmd == "set_scenario":
-        return sim.set_scenario(data)
-    if cmd == "getattr":
-        return getattr(sim, data)
-    if cmd == "setattr":
-        name, value = data
-        return setattr(sim, name, value)
-    if cmd == "method":
-        name, args, kwargs = data
-        return getattr(sim, name)(*args, **kwargs)
-    raise ValueError(f"unknown worker command {cmd!r}")
-
-
 class _InProcess:
     """Same interface as a worker pipe, but runs the simulation in this process (``n_sims=1``)."""
 
     def __init__(self, kwargs: dict[str, Any]) -> None:
         self._replies: collections.deque[tuple[str, Any]] = collections.deque()
-        self.host = _Host(kwargs, self._replies.append)
+        self.host = SimulationHost(kwargs, self._replies.append)
 
     def send(self, message: tuple[str, Any]) -> None:
         cmd, data = message
@@ -406,7 +204,8 @@ class EcoDrivingVecEnv(VecEnv):
                 raise ValueError(f"EcoDrivingVecEnv: start_method='inprocess' needs n_sims=1, got n_sims={n_sims}")
             if start_method != "inprocess" and start_method not in methods:
                 raise ValueError(
-                    f"EcoDrivingVecEnv: start_method={start_method!r} is invalid; allowed 'inprocess', {', '.join(methods)}"
+                    f"EcoDrivingVecEnv: start_method={start_method!r} is invalid; allowed 'inprocess', "
+                    f"{', '.join(methods)}"
                 )
         self.n_sims = int(n_sims)
         self.slots_per_sim = int(slots_per_sim)
@@ -448,15 +247,13 @@ class EcoDrivingVecEnv(VecEnv):
         }
         # validate arguments here, where the error is readable (the workers would raise it later)
         SlotSimulation(**{**common, "sim_index": 0})
-        # the hosts start the next episode themselves (see _Host)
+        # the hosts start the next episode themselves (see SimulationHost)
         self._kwargs = [{**common, "sim_index": k, "auto_restart": False} for k in range(self.n_sims)]
         self.processes: list[Any] = []
         self.remotes: list[Any] = []
         self._ctx: Any = None
         self._ray_started = False
         if backend == "ray":
-            from mrmel_sb3.ecodriving.ray_backend import init_ray
-
             self._ray_started = init_ray(ray_address)
             import ray
 
@@ -499,12 +296,10 @@ class EcoDrivingVecEnv(VecEnv):
     # -- plumbing -----------------------------------------------------------------------------------
     def _spawn(self, k: int) -> None:
         if self.backend == "ray":
-            from mrmel_sb3.ecodriving.ray_backend import spawn_actor
-
             self.remotes[k], self.processes[k] = spawn_actor(self._ray_kwargs, k)
             return
         remote, work_remote = self._ctx.Pipe()
-        process = self._ctx.Process(target=_worker, args=(work_remote, remote, self._kwargs[k]), daemon=True)
+        process = self._ctx.Process(target=serve, args=(work_remote, remote, self._kwargs[k]), daemon=True)
         process.start()
         work_remote.close()
         self.processes[k] = process
@@ -618,7 +413,8 @@ class EcoDrivingVecEnv(VecEnv):
             raise ScenarioFailure(f"EcoDrivingVecEnv: {what}; no scenario is left to sample")
         logger.warning("EcoDrivingVecEnv: %s; excluded from sampling", what)
         warnings.warn(
-            f"EcoDrivingVecEnv: {what}; excluded from sampling ({left if left is not None else 'other'} scenarios left)",
+            f"EcoDrivingVecEnv: {what}; excluded from sampling ({left if left is not None else 'other'} scenarios "
+            "left)",
             RuntimeWarning,
             stacklevel=4,
         )
@@ -641,7 +437,7 @@ class EcoDrivingVecEnv(VecEnv):
         while True:
             status, payload = self._recv(k, self.step_timeout) if self._sent[k] else ("dead", "worker process is gone")
             if status != "starting":
-                return status, _unpack(payload)
+                return status, unpack(payload)
             if payload["after_episode"]:  # the running scenario ran to its end: not failing in a row
                 self._failures.pop(self._scenario[k][0], None)
             self._scenario[k] = (payload["scenario_key"], payload["scenario_name"])
@@ -848,7 +644,6 @@ class EcoDrivingVecEnv(VecEnv):
         return [values[i // self.slots_per_sim] for i in idx]
 
     def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
-        from stable_baselines3.common.monitor import Monitor
 
         if wrapper_class is Monitor and not getattr(self, "_warned_monitor", False):
             # SB3's evaluate_policy (and EvalCallback) ask this before counting episodes: it would count each
@@ -946,8 +741,9 @@ class EcoDrivingVecEnv(VecEnv):
         """Make simulation ``sim`` fail for real at its next step (tests, chaos drills).
 
         :param sim: simulation index
-        :param kind: ``"kill"`` (SIGKILL its worker process; with Ray, ``ray.kill`` of its actor), ``"traci"`` (libsumo raises ``TraCIException``
-            in the next step) or ``"fatal"`` (``FatalTraCIError``); see :func:`~mrmel_sb3.ecodriving.faults.inject_fault`
+        :param kind: ``"kill"`` (SIGKILL its worker process; with Ray, ``ray.kill`` of its actor),
+            ``"traci"`` (libsumo raises ``TraCIException`` in the next step) or ``"fatal"``
+            (``FatalTraCIError``); see :func:`~mrmel_sb3.ecodriving.faults.inject_fault`
         """
         if kind == "kill":
             if not self.processes:

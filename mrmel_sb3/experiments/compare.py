@@ -30,13 +30,43 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from mrmel_sb3.experiments.evaluation import SETTINGS_FIELDS, _setting
+
 REQUIRED_COLUMNS = ("method", "city", "penetration", "scenario", "seed", "co2_per_vehicle", "throughput")
 
 # Two-sided 95 % Student-t quantiles by degrees of freedom (df > 30 uses the normal 1.96).
-_T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
-        11: 2.201, 12: 2.179, 13: 2.160, 14: 2.145, 15: 2.131, 16: 2.120, 17: 2.110, 18: 2.101, 19: 2.093,
-        20: 2.086, 21: 2.080, 22: 2.074, 23: 2.069, 24: 2.064, 25: 2.060, 26: 2.056, 27: 2.052, 28: 2.048,
-        29: 2.045, 30: 2.042}  # fmt: skip
+_T95 = {
+    1: 12.706,
+    2: 4.303,
+    3: 3.182,
+    4: 2.776,
+    5: 2.571,
+    6: 2.447,
+    7: 2.365,
+    8: 2.306,
+    9: 2.262,
+    10: 2.228,
+    11: 2.201,
+    12: 2.179,
+    13: 2.160,
+    14: 2.145,
+    15: 2.131,
+    16: 2.120,
+    17: 2.110,
+    18: 2.101,
+    19: 2.093,
+    20: 2.086,
+    21: 2.080,
+    22: 2.074,
+    23: 2.069,
+    24: 2.064,
+    25: 2.060,
+    26: 2.056,
+    27: 2.052,
+    28: 2.048,
+    29: 2.045,
+    30: 2.042,
+}
 
 
 @dataclass(frozen=True)
@@ -205,7 +235,6 @@ def aggregate_benefit(method: dict[Key, tuple[float, float]], baseline: dict[Key
 
 def _check_settings(method: str, rows: Sequence[Row], base_rows: Sequence[Row]) -> None:
     """Refuse a comparison of rows evaluated with different settings (horizon, slots, scenario source...)."""
-    from mrmel_sb3.experiments.evaluation import SETTINGS_FIELDS, _setting
 
     def settings(rs: Sequence[Row]) -> set[tuple[str, ...]]:
         # rows of CSVs written before a setting was recorded read "" there; "sumo" was the only emission model
@@ -265,14 +294,7 @@ PAPER_ORDER = (
     "rrl_const_dec",
     "mrmel_paper",
     "mrmel",
-    "mrmel_hold",
     "mrmel_soft",
-    "mrmel_cf",
-    "mrmel_cfb",
-    "mrmel_avidm",
-    "mrmel_duo",
-    "mrmel_sumo",
-    "mrmel_taskgate",
 )
 
 
@@ -324,11 +346,35 @@ def write_table(
     csv_path = out_dir / f"{stem}.csv"
     with csv_path.open("w", newline="") as fh:
         writer = csv.writer(fh)
-        writer.writerow(["method", "city", "penetration", "emission_benefit_pct", "emission_ci95", "throughput_benefit_pct",
-                         "throughput_ci95", "n_scenarios", "n_seeds", "n_zeroed"])  # fmt: skip
+        writer.writerow(
+            [
+                "method",
+                "city",
+                "penetration",
+                "emission_benefit_pct",
+                "emission_ci95",
+                "throughput_benefit_pct",
+                "throughput_ci95",
+                "n_scenarios",
+                "n_seeds",
+                "n_zeroed",
+            ]
+        )
         for (method, city, pen), b in results.items():
-            writer.writerow([method, city, pen, f"{b.emission:.4f}", f"{b.emission_ci:.4f}", f"{b.throughput:.4f}",
-                             f"{b.throughput_ci:.4f}", b.n_scenarios, b.n_seeds, b.n_zeroed])  # fmt: skip
+            writer.writerow(
+                [
+                    method,
+                    city,
+                    pen,
+                    f"{b.emission:.4f}",
+                    f"{b.emission_ci:.4f}",
+                    f"{b.throughput:.4f}",
+                    f"{b.throughput_ci:.4f}",
+                    b.n_scenarios,
+                    b.n_seeds,
+                    b.n_zeroed,
+                ]
+            )
     md_path = out_dir / f"{stem}.md"
     md_path.write_text(markdown(results))
     return csv_path, md_path

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 import types
 import typing
 from collections.abc import Mapping, Sequence
@@ -20,15 +19,16 @@ from typing import Any
 import yaml
 
 from mrmel_sb3.ecodriving.emissions import EMISSION_MODEL_NAMES
+from mrmel_sb3.ecodriving.experts import ECO_EXPERTS
 from mrmel_sb3.ecodriving.ray_backend import BACKENDS
-from mrmel_sb3.registry import BUILTIN_EXPERTS
+from mrmel_sb3.ecodriving.reward import FLEET_MODES, SPEED_TERMS, STOP_PENALTIES
+from mrmel_sb3.registry import CORE_EXPERTS
 
-#: Expert names a config may list: the registry's built-ins (see :mod:`mrmel_sb3.registry`).
-EXPERT_NAMES = BUILTIN_EXPERTS
+#: Expert names a config may list, in the paper's order: the eco-driving experts, then the core's.
+#: (GLOSA and IDM, the three generic ones, then ``idm_av`` and ``sumo``, which are not in the paper's pool).
+EXPERT_NAMES: tuple[str, ...] = (*ECO_EXPERTS[:2], *CORE_EXPERTS, *ECO_EXPERTS[2:])
 CONTROLLERS = ("idm", "glosa", "sumo")
 ACTIVATIONS = ("tanh", "relu", "elu", "leaky_relu")
-GATE_CREDITS = ("joint", "counterfactual", "baseline")
-TRAIN_ON = ("all", "own")  # task_gate.train_on
 
 
 class ConfigError(ValueError):
@@ -53,7 +53,6 @@ class RewardSection:
     stop_penalty: str = "event"
 
     def validate(self, path: str) -> None:
-        from mrmel_sb3.ecodriving.reward import FLEET_MODES, SPEED_TERMS, STOP_PENALTIES
 
         _check(
             self.stop_penalty in STOP_PENALTIES,
@@ -168,16 +167,8 @@ class PPOSection:
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     normalize_reward: bool = True
-    #: credit of the expert choice: ``joint`` (PPO, the paper: one advantage for the whole action),
-    #: ``counterfactual`` or ``baseline`` (:class:`~mrmel_sb3.CounterfactualGatePPO`: the chosen expert's
-    #: action value, or the step's return, against the gate's expectation of the experts' action values;
-    #: hard gating only)
-    gate_credit: str = "joint"
 
     def validate(self, path: str) -> None:
-        _check(
-            self.gate_credit in GATE_CREDITS, f"{path}.gate_credit", self.gate_credit, f"allowed: {list(GATE_CREDITS)}"
-        )
         _check(self.learning_rate > 0, f"{path}.learning_rate", self.learning_rate, "must be > 0")
         for name in ("n_steps", "batch_size", "n_epochs"):
             _check(getattr(self, name) >= 1, f"{path}.{name}", getattr(self, name), "must be >= 1")
@@ -232,74 +223,23 @@ class EvaluateSection:
 
 
 @dataclass(frozen=True)
-class TaskGateSection:
-    """A task-level gate (:class:`~mrmel_sb3.context_gate.ContextGate`): one expert per task and penetration.
-
-    Before PPO trains, each of ``experts`` drives the first ``fit_tasks`` tasks of the train split alone
-    (every penetration of ``env.penetration``, traffic ``seeds``), beside the all-human baseline; the gate is
-    fit on those fleet outcomes (CO2 per vehicle with the throughput rule, as the table scores it). At
-    evaluation, a task the gate gives to the trained pool's expert is driven by the trained policy (its
-    residual on that expert); any other expert drives its task alone. Empty ``experts``: no task gate.
-    ``train_on``: ``all`` trains PPO on every train task and penetration; ``own`` only on the (task,
-    penetration) pairs the fitted gate gives to the trained pool's expert, the ones its policy will drive.
-    """
-
-    experts: list[str] = field(default_factory=list)
-    fit_tasks: int = 256
-    seeds: list[int] = field(default_factory=lambda: [0])
-    l2: float = 0.1
-    hidden: int = 0
-    train_on: str = "all"
-
-    @property
-    def enabled(self) -> bool:
-        """Whether the config has a task gate."""
-        return bool(self.experts)
-
-    def validate(self, path: str) -> None:
-        _check(self.train_on in TRAIN_ON, f"{path}.train_on", self.train_on, f"allowed: {list(TRAIN_ON)}")
-        if not self.experts:
-            return
-        _check(
-            len(self.experts) >= 2, f"{path}.experts", self.experts, "list two or more experts (or none: no task gate)"
-        )
-        for i, name in enumerate(self.experts):
-            _check(name in EXPERT_NAMES, f"{path}.experts[{i}]", name, f"allowed: {list(EXPERT_NAMES)}")
-        _check(len(set(self.experts)) == len(self.experts), f"{path}.experts", self.experts, "names must be unique")
-        _check(self.fit_tasks >= 2, f"{path}.fit_tasks", self.fit_tasks, "must be >= 2")
-        _check(
-            len(self.seeds) >= 1 and len(set(self.seeds)) == len(self.seeds),
-            f"{path}.seeds",
-            self.seeds,
-            "list at least one seed, each once",
-        )
-        _check(math.isfinite(self.l2) and self.l2 >= 0, f"{path}.l2", self.l2, "must be finite and >= 0")
-        _check(self.hidden >= 0, f"{path}.hidden", self.hidden, "must be >= 0 (0: a linear gate)")
-
-
-@dataclass(frozen=True)
 class ExperimentConfig:
     """One method of the paper as a configuration of the same machinery.
 
     - ``controller`` set (``idm`` / ``glosa``): a fixed controller, no training;
     - otherwise PPO trains ``MRMELPolicy`` over ``experts``: multi-task RL = ``[zero]``, RRL(X) = ``[X]``,
       MRTL = ``[glosa]``, MRMEL = the pool of five.
-
-    ``hold_steps`` keeps each chosen expert for that many steps (:class:`~mrmel_sb3.hold.ExpertHold`);
-    ``1`` is the paper's choice at every step.
     """
 
     method: str
     experts: list[str] = field(default_factory=list)
     gating: str = "hard"
-    hold_steps: int = 1
     controller: str | None = None
     env: EnvSection = field(default_factory=EnvSection)
     policy: PolicySection = field(default_factory=PolicySection)
     ppo: PPOSection = field(default_factory=PPOSection)
     train: TrainSection = field(default_factory=TrainSection)
     evaluate: EvaluateSection = field(default_factory=EvaluateSection)
-    task_gate: TaskGateSection = field(default_factory=TaskGateSection)
 
     def validate(self, path: str = "") -> None:
         p = f"{path}." if path else ""
@@ -310,25 +250,6 @@ class ExperimentConfig:
             "use letters, digits, '_' or '-'",
         )
         _check(self.gating in ("hard", "soft"), f"{p}gating", self.gating, "allowed: ['hard', 'soft']")
-        _check(
-            isinstance(self.hold_steps, int) and not isinstance(self.hold_steps, bool) and self.hold_steps >= 1,
-            f"{p}hold_steps",
-            self.hold_steps,
-            "must be an integer >= 1 (1: choose an expert every step)",
-        )
-        _check(
-            self.hold_steps == 1 or self.gating == "hard",
-            f"{p}hold_steps",
-            self.hold_steps,
-            "needs gating: hard (soft gating has no choice to hold)",
-        )
-        if self.ppo.gate_credit != "joint":
-            _check(
-                self.gating == "hard" and self.hold_steps == 1,
-                f"{p}ppo.gate_credit",
-                self.ppo.gate_credit,
-                "needs gating: hard, hold_steps: 1",
-            )
         if self.controller is not None:
             _check(self.controller in CONTROLLERS, f"{p}controller", self.controller, f"allowed: {list(CONTROLLERS)}")
             _check(not self.experts, f"{p}experts", self.experts, "must be empty for a fixed controller")
@@ -356,15 +277,6 @@ class ExperimentConfig:
         self.ppo.validate(f"{p}ppo")
         self.train.validate(f"{p}train")
         self.evaluate.validate(f"{p}evaluate")
-        self.task_gate.validate(f"{p}task_gate")
-        if self.task_gate.enabled:
-            _check(
-                self.controller is None and len(self.experts) == 1 and self.experts[0] in self.task_gate.experts,
-                f"{p}experts",
-                self.experts,
-                f"a task gate needs a learned method with one expert, one of task_gate.experts {self.task_gate.experts}: "
-                "the trained policy drives the tasks the gate gives to it",
-            )
 
     @property
     def trains(self) -> bool:

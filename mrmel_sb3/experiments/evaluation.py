@@ -14,7 +14,9 @@ simulation, penetration, scenario source and a hash of them (``settings_hash``) 
 
 from __future__ import annotations
 
+import csv
 import functools
+import hashlib
 import math
 import multiprocessing as mp
 from collections.abc import Callable, Iterable, Sequence
@@ -23,10 +25,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from stable_baselines3 import PPO
 from tqdm.auto import tqdm
 
+from mrmel_sb3.ecodriving.context import ScenarioContext
 from mrmel_sb3.ecodriving.emissions import EMISSION_MODEL_NAMES
+from mrmel_sb3.ecodriving.observation import ObservationLayout
 from mrmel_sb3.ecodriving.ray_backend import BACKENDS, init_ray
+from mrmel_sb3.ecodriving.rollout import run_controller
+from mrmel_sb3.experiments.config import ExperimentConfig
+from mrmel_sb3.experiments.factory import make_experts, make_mixer
+from mrmel_sb3.mixer import MRMELController
 
 CONTROLLERS = ("baseline", "sumo", "idm", "glosa", "expert", "model")
 #: Slots per simulation in evaluation when a config does not say (training and evaluation use the same).
@@ -34,11 +44,32 @@ DEFAULT_EVAL_SLOTS = 256
 #: Row columns that must be equal for rows to be compared (see :func:`settings_hash`).
 SETTINGS_FIELDS = ("horizon", "warmup", "step_length", "n_slots", "scenario_source", "emission_model")
 ROW_FIELDS = (
-    "method", "city", "penetration", "scenario", "scenario_index", "seed", "model_seed", "co2_per_vehicle",
-    "throughput", "travel_time", "stops_per_vehicle", "vehicles", "teleports", "collisions", "colliding_vehicles",
-    "sentinel_readings", "uncontrolled_av_share", "latitude", "longitude", "speed_limit", "cycle", "demand",
-    "expert_shares", *SETTINGS_FIELDS, "settings_hash",
-)  # fmt: skip
+    "method",
+    "city",
+    "penetration",
+    "scenario",
+    "scenario_index",
+    "seed",
+    "model_seed",
+    "co2_per_vehicle",
+    "throughput",
+    "travel_time",
+    "stops_per_vehicle",
+    "vehicles",
+    "teleports",
+    "collisions",
+    "colliding_vehicles",
+    "sentinel_readings",
+    "uncontrolled_av_share",
+    "latitude",
+    "longitude",
+    "speed_limit",
+    "cycle",
+    "demand",
+    "expert_shares",
+    *SETTINGS_FIELDS,
+    "settings_hash",
+)
 
 
 def _setting(value: Any) -> str:
@@ -54,7 +85,6 @@ def settings_hash(row: dict[str, Any]) -> str:
 
     :param row: an evaluation row (or any mapping with those keys)
     """
-    import hashlib
 
     text = "|".join(f"{k}={_setting(row.get(k, ''))}" for k in SETTINGS_FIELDS)
     return hashlib.sha256(text.encode()).hexdigest()[:10]
@@ -82,10 +112,7 @@ class EvalTask:
     :param scenario_source: where the scenarios come from (dataset or profile name), written in the row
     :param model_seed: training seed of the model (rows of independently trained models differ here)
     :param emission_model: emission model name (``sumo`` or ``neuralmoves``)
-    :param hold_steps: expert hold the model was trained with (``1``: none)
     :param residual_scale: factor on the model's residual (``0``: its chosen experts alone, an ablation)
-    :param min_confidence: fall back to the pool's first expert where the gate's most likely expert has a
-        lower probability (``0``: never)
     """
 
     method: str
@@ -105,9 +132,7 @@ class EvalTask:
     scenario_source: str = ""
     model_seed: int = 0
     emission_model: str = "sumo"
-    hold_steps: int = 1
     residual_scale: float = 1.0
-    min_confidence: float = 0.0
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -124,22 +149,16 @@ class EvalTask:
             )
         if not (math.isfinite(self.residual_scale) and self.residual_scale >= 0):
             raise ValueError(f"EvalTask: residual_scale={self.residual_scale!r} is invalid; must be finite and >= 0")
-        if not 0.0 <= self.min_confidence <= 1.0:
-            raise ValueError(f"EvalTask: min_confidence={self.min_confidence!r} is invalid; must be in [0, 1]")
-        if self.min_confidence > 0 and self.controller != "model":
-            raise ValueError(
-                f"EvalTask: min_confidence={self.min_confidence!r} needs a trained model; controller={self.controller!r} has no gate"
-            )
         if self.residual_scale != 1.0 and self.controller != "model":
             raise ValueError(
-                f"EvalTask: residual_scale={self.residual_scale!r} needs a trained model; controller={self.controller!r} has no residual"
+                f"EvalTask: residual_scale={self.residual_scale!r} needs a trained model; "
+                f"controller={self.controller!r} has no residual"
             )
 
 
 @functools.lru_cache(maxsize=4)
 def _load_model(path: str) -> Any:
     # One load per worker process and model, not one per episode.
-    from stable_baselines3 import PPO
 
     return PPO.load(path, device="cpu")
 
@@ -153,29 +172,14 @@ def make_controller(task: EvalTask) -> Callable[[Any], Any] | str | None:
         return None
     if task.controller in ("idm", "glosa"):
         return task.controller
-    from mrmel_sb3.ecodriving.observation import ObservationLayout
 
     if task.controller == "expert":
-        from mrmel_sb3.experiments.factory import make_experts
-
         return make_experts(task.experts, ObservationLayout())[0]  # an expert that hands over drives as "sumo"
-    from mrmel_sb3.experiments.factory import make_mixer
-    from mrmel_sb3.mixer import MRMELController
-    from mrmel_sb3.policies import NOMINAL_KEY
 
     model = _load_model(str(task.model_path))
     layout = ObservationLayout()
-    # what the model observes: a model of the counterfactual gate credit also sees the nominal actions
-    nominal = NOMINAL_KEY in getattr(model.observation_space, "spaces", {})
-    mixer = make_mixer(task.experts, task.gating, layout, hold_steps=task.hold_steps, nominal_actions=nominal)
-    return MRMELController(
-        model,
-        mixer,
-        hold_steps=task.hold_steps,
-        active_index=layout.index("active"),
-        residual_scale=task.residual_scale,
-        min_confidence=task.min_confidence,
-    )
+    mixer = make_mixer(task.experts, task.gating, layout)
+    return MRMELController(model, mixer, active_index=layout.index("active"), residual_scale=task.residual_scale)
 
 
 def run_task(task: EvalTask) -> dict[str, Any]:
@@ -183,8 +187,6 @@ def run_task(task: EvalTask) -> dict[str, Any]:
 
     :param task: the evaluation task
     """
-    from mrmel_sb3.ecodriving.context import ScenarioContext
-    from mrmel_sb3.ecodriving.metrics import run_controller
 
     context = ScenarioContext.from_dict(task.context)
     penetration = 0.0 if task.controller == "baseline" else task.penetration
@@ -258,7 +260,6 @@ def parse_shares(text: str) -> dict[str, float]:
 
 def _init_worker() -> None:
     # Episodes are single-threaded numpy/torch work: one thread per worker avoids oversubscription.
-    import torch
 
     torch.set_num_threads(1)
 
@@ -346,9 +347,7 @@ def make_tasks(
     scenario_source: str = "",
     model_seed: int = 0,
     emission_model: str = "sumo",
-    hold_steps: int = 1,
     residual_scale: float = 1.0,
-    min_confidence: float = 0.0,
 ) -> list[EvalTask]:
     """The scenario × penetration × seed product (the baseline runs once per scenario and seed).
 
@@ -368,9 +367,7 @@ def make_tasks(
     :param scenario_source: dataset or profile name written in the rows (default: ``city``)
     :param model_seed: training seed of the model
     :param emission_model: emission model name (``sumo`` or ``neuralmoves``)
-    :param hold_steps: the model's expert hold
     :param residual_scale: factor on the model's residual (``0``: its chosen experts alone)
-    :param min_confidence: the gate's fallback threshold (:class:`EvalTask`)
     """
     pens = [0.0] if controller == "baseline" else list(penetrations)
     return [
@@ -392,14 +389,41 @@ def make_tasks(
             scenario_source=scenario_source or city,
             model_seed=model_seed,
             emission_model=emission_model,
-            hold_steps=hold_steps,
             residual_scale=residual_scale,
-            min_confidence=min_confidence,
         )
         for i, ctx in enumerate(scenarios)
         for p in pens
         for s in seeds
     ]
+
+
+def model_tasks(
+    cfg: ExperimentConfig,
+    scenarios: Iterable[Any],
+    model_path: str,
+    penetrations: Sequence[float],
+    method: str | None = None,
+    **common: Any,
+) -> list[EvalTask]:
+    """A trained model's evaluation episodes: :func:`make_tasks` with ``controller="model"``.
+
+    :param cfg: the run's config (experts, gating, method)
+    :param scenarios: scenario contexts
+    :param model_path: the model file
+    :param penetrations: AV penetrations
+    :param method: method name of the rows (default: the config's)
+    :param common: the other :func:`make_tasks` arguments
+    """
+    return make_tasks(
+        scenarios,
+        method=method or cfg.method,
+        controller="model",
+        model_path=model_path,
+        experts=cfg.experts,
+        gating=cfg.gating,
+        penetrations=penetrations,
+        **common,
+    )
 
 
 def write_rows(rows: Sequence[dict[str, Any]], path: str | Path) -> Path:
@@ -408,7 +432,6 @@ def write_rows(rows: Sequence[dict[str, Any]], path: str | Path) -> Path:
     :param rows: rows from :func:`run_tasks`
     :param path: destination CSV
     """
-    import csv
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -12,11 +12,21 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3 import PPO
 
-from mrmel_sb3.experiments.config import EnvSection, ExperimentConfig
+from mrmel_sb3.buffers import ActiveAgentDictRolloutBuffer, ActiveAgentRolloutBuffer
+from mrmel_sb3.ecodriving.observation import ObservationLayout
+from mrmel_sb3.ecodriving.reward import RewardConfig
+from mrmel_sb3.ecodriving.scenarios import ScenarioSet
+from mrmel_sb3.ecodriving.simulation import ACTION_HIGH, ACTION_LOW
+from mrmel_sb3.ecodriving.vec_env import EcoDrivingVecEnv
+from mrmel_sb3.experiments.config import EXPERT_NAMES, EnvSection, ExperimentConfig
+from mrmel_sb3.experts import hands_over
 from mrmel_sb3.mixer import OBS_KEY, ExpertMixer
-from mrmel_sb3.registry import BUILTIN_EXPERTS
+from mrmel_sb3.normalize import ActiveVecNormalize
+from mrmel_sb3.policies import MRMELPolicy
 from mrmel_sb3.registry import make_experts as registry_make_experts
+from mrmel_sb3.vec_env import MRMELVecEnv
 
 ACTIVATIONS: dict[str, type[th.nn.Module]] = {
     "tanh": th.nn.Tanh,
@@ -29,43 +39,31 @@ ACTIVATIONS: dict[str, type[th.nn.Module]] = {
 def make_experts(names: list[str] | tuple[str, ...], layout: Any = None) -> list[Any]:
     """Experts by config name, in the given order (built by :mod:`mrmel_sb3.registry`).
 
-    :param names: among :data:`~mrmel_sb3.registry.BUILTIN_EXPERTS`
+    :param names: among :data:`~mrmel_sb3.experiments.config.EXPERT_NAMES`
     :param layout: the eco-driving observation layout (default layout when ``None``)
     """
     for name in names:
-        if name not in BUILTIN_EXPERTS:
-            raise ValueError(f"expert {name!r} is unknown; allowed: {sorted(BUILTIN_EXPERTS)}")
+        if name not in EXPERT_NAMES:
+            raise ValueError(f"expert {name!r} is unknown; allowed: {sorted(EXPERT_NAMES)}")
     return registry_make_experts(list(names), action_dim=1, layout=layout)
 
 
 def action_space() -> spaces.Box:
     """The eco-driving env's action space (longitudinal acceleration, m/s²)."""
-    from mrmel_sb3.ecodriving.simulation import ACTION_HIGH, ACTION_LOW
 
     return spaces.Box(np.float32(ACTION_LOW), np.float32(ACTION_HIGH), shape=(1,), dtype=np.float32)
 
 
-def make_mixer(
-    names: list[str] | tuple[str, ...],
-    gating: str = "hard",
-    layout: Any = None,
-    hold_steps: int = 1,
-    nominal_actions: bool = False,
-) -> ExpertMixer:
+def make_mixer(names: list[str] | tuple[str, ...], gating: str = "hard", layout: Any = None) -> ExpertMixer:
     """The mixer a model of these experts was trained with (for evaluation outside the VecEnv).
 
     :param names: expert names, in training order
     :param gating: ``hard`` or ``soft``
     :param layout: observation layout (default when ``None``)
-    :param hold_steps: the model's expert hold (a hold appends the expert mask, as in training)
-    :param nominal_actions: append the nominal actions to the observation (a model trained with the
-        counterfactual gate credit observes them)
     """
-    from mrmel_sb3.ecodriving.observation import ObservationLayout
 
     layout = layout if layout is not None else ObservationLayout()
-    return ExpertMixer(make_experts(names, layout), action_space(), layout.observation_space(), gating=gating,  # type: ignore[arg-type]
-                       append_expert_mask=hold_steps != 1, append_nominal_actions=nominal_actions)  # fmt: skip
+    return ExpertMixer(make_experts(names, layout), action_space(), layout.observation_space(), gating=gating)  # type: ignore[arg-type]
 
 
 def scenario_sets(env: EnvSection) -> tuple[Any, Any, str]:
@@ -79,7 +77,6 @@ def scenario_sets(env: EnvSection) -> tuple[Any, Any, str]:
 
     :param env: the config's env section
     """
-    from mrmel_sb3.ecodriving.scenarios import ScenarioSet
 
     if env.dataset is not None:
         full = ScenarioSet.from_intersectionzoo(env.dataset, tasks=env.tasks)
@@ -101,7 +98,6 @@ def with_penetrations(scenarios: Any, penetrations: list[float]) -> Any:
     :param scenarios: a ScenarioSet
     :param penetrations: AV penetration rates
     """
-    from mrmel_sb3.ecodriving.scenarios import ScenarioSet
 
     return ScenarioSet([ctx.replace(penetration=p) for ctx in scenarios for p in penetrations], name=scenarios.name)
 
@@ -114,9 +110,6 @@ def make_env(cfg: ExperimentConfig, scenarios: Any, seed: int, n_sims: int | Non
     :param seed: env seed
     :param n_sims: override ``env.n_sims``
     """
-    from mrmel_sb3.ecodriving.reward import RewardConfig
-    from mrmel_sb3.ecodriving.vec_env import EcoDrivingVecEnv
-    from mrmel_sb3.experts import hands_over
 
     r = cfg.env.reward
     return EcoDrivingVecEnv(
@@ -152,31 +145,24 @@ def wrap_env(cfg: ExperimentConfig, raw: Any) -> Any:
     :param cfg: experiment config
     :param raw: the raw env from :func:`make_env`
     """
-    from mrmel_sb3.normalize import ActiveVecNormalize
-    from mrmel_sb3.vec_env import MRMELVecEnv
 
     layout = raw.layout
-    mixed = MRMELVecEnv(raw, make_experts(cfg.experts, layout), gating=cfg.gating,  # type: ignore[arg-type]
-                        active_key=layout.index("active"), experts_on_active_only=True,
-                        hold_steps=cfg.hold_steps,
-                        append_nominal_actions=cfg.ppo.gate_credit != "joint")  # fmt: skip
-    # a hold appends the expert mask (the counterfactual credit, the nominal actions): the observation is then a Dict with the state under "observation"
-    return ActiveVecNormalize(mixed, active_index=layout.index("active"), active_key=OBS_KEY, norm_obs=False,
-                              norm_reward=cfg.ppo.normalize_reward, gamma=cfg.ppo.gamma)  # fmt: skip
-
-
-def algorithm_class(cfg: ExperimentConfig) -> Any:
-    """The SB3 algorithm a config trains with: ``PPO``, or :class:`~mrmel_sb3.CounterfactualGatePPO`.
-
-    :param cfg: experiment config
-    """
-    if cfg.ppo.gate_credit != "joint":
-        from mrmel_sb3.counterfactual import CounterfactualGatePPO
-
-        return CounterfactualGatePPO
-    from stable_baselines3 import PPO
-
-    return PPO
+    mixed = MRMELVecEnv(
+        raw,
+        make_experts(cfg.experts, layout),
+        gating=cfg.gating,  # type: ignore[arg-type]
+        active_key=layout.index("active"),
+        experts_on_active_only=True,
+    )
+    # soft gating appends the nominal actions: the observation is then a Dict with the state under "observation"
+    return ActiveVecNormalize(
+        mixed,
+        active_index=layout.index("active"),
+        active_key=OBS_KEY,
+        norm_obs=False,
+        norm_reward=cfg.ppo.normalize_reward,
+        gamma=cfg.ppo.gamma,
+    )
 
 
 def make_model(
@@ -191,13 +177,11 @@ def make_model(
     :param active_slots_only: rollout-time inference on the occupied slots only (``False``: on every slot,
         as plain PPO does; for benchmarks)
     """
-    from mrmel_sb3.buffers import ActiveAgentDictRolloutBuffer, ActiveAgentRolloutBuffer
-    from mrmel_sb3.policies import MRMELPolicy
 
     p, o = cfg.policy, cfg.ppo
     active_index = env.unwrapped.layout.index("active") if hasattr(env, "unwrapped") else -1
-    dict_obs = isinstance(env.observation_space, spaces.Dict)  # the expert mask of a hold, the nominal actions
-    return algorithm_class(cfg)(
+    dict_obs = isinstance(env.observation_space, spaces.Dict)  # soft gating: the nominal actions
+    return PPO(
         MRMELPolicy,
         env,
         learning_rate=o.learning_rate,
@@ -223,7 +207,6 @@ def make_model(
             "active_index": active_index if active_index >= 0 and active_slots_only else None,
         },
         tensorboard_log=tensorboard_log,
-        **({"credit": o.gate_credit} if o.gate_credit != "joint" else {}),
         seed=seed,
         device="cpu",
         verbose=0,

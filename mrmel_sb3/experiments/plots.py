@@ -20,8 +20,12 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")  # headless: no display on servers and CI
+import csv
+
 import matplotlib.pyplot as plt
 import numpy as np
+
+from mrmel_sb3.experiments.compare import aggregate_benefit, mean_by_key
 
 SHARE_PREFIX = "mrmel/expert_share/"
 REWARD_TAGS = ("rollout/ep_rew_mean", "eval/mean_reward")
@@ -99,8 +103,15 @@ def plot_expert_usage(log_dir: str | Path, out_file: str | Path, title: str | No
         handles.append(line)
         labels.append(line.get_label())
     # below the axes: beside them it covered the return axis's label when its ticks were wide (-1200)
-    ax.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=min(len(labels), 4),
-              fontsize=8, frameon=False)  # fmt: skip
+    ax.legend(
+        handles,
+        labels,
+        loc="upper center",
+        bbox_to_anchor=(0.5, -0.16),
+        ncol=min(len(labels), 4),
+        fontsize=8,
+        frameon=False,
+    )
     ax.set_title(title or "Expert usage during training")
     fig.tight_layout()
     return _save(fig, out_file)
@@ -194,7 +205,6 @@ def per_scenario_benefits(
     :param method: method name in the rows
     :param baseline: baseline name in the rows
     """
-    from mrmel_sb3.experiments.compare import aggregate_benefit, mean_by_key
 
     method_rows = [r for r in rows if r["method"] == method]
     base = mean_by_key([r for r in rows if r["method"] == baseline])
@@ -202,8 +212,15 @@ def per_scenario_benefits(
     for scenario in sorted({r["scenario"] for r in method_rows}):
         sub = [r for r in method_rows if r["scenario"] == scenario]
         b = aggregate_benefit(mean_by_key(sub), base)
-        out.append({"scenario": scenario, "emission_benefit_pct": b.emission, "throughput_benefit_pct": b.throughput,
-                    "latitude": sub[0].get("latitude", ""), "longitude": sub[0].get("longitude", "")})  # fmt: skip
+        out.append(
+            {
+                "scenario": scenario,
+                "emission_benefit_pct": b.emission,
+                "throughput_benefit_pct": b.throughput,
+                "latitude": sub[0].get("latitude", ""),
+                "longitude": sub[0].get("longitude", ""),
+            }
+        )
     return out
 
 
@@ -221,7 +238,6 @@ def read_curves(run_dirs: Sequence[str | Path]) -> list[dict[str, Any]]:
     :param run_dirs: training run folders (those without the file are skipped)
     :raises ValueError: when no run has one
     """
-    import csv
 
     rows: list[dict[str, Any]] = []
     for run in run_dirs:

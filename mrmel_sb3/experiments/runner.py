@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 from mrmel_sb3.callbacks import ActiveDecisionBudget, ExpertUsageCallback
@@ -20,8 +21,7 @@ from mrmel_sb3.experiments import factory
 from mrmel_sb3.experiments.checkpoints import CheckpointEveryCallback, latest_checkpoint, load_env_state
 from mrmel_sb3.experiments.compare import PAPER_ORDER, Benefit, aggregate_benefit, mean_by_key
 from mrmel_sb3.experiments.config import EXPERT_NAMES, ExperimentConfig, from_dict, load_config
-from mrmel_sb3.experiments.evaluation import make_tasks, run_tasks, write_rows
-from mrmel_sb3.experiments.task_gate import fit_task_gate, model_tasks, training_contexts
+from mrmel_sb3.experiments.evaluation import make_tasks, model_tasks, run_tasks, write_rows
 
 CONFIG_FILE = "config.yaml"
 #: Held-out evaluation during training, one row per evaluation and penetration (``plot curves``).
@@ -118,8 +118,7 @@ class HeldOutEvalCallback(BaseCallback):
             self._baseline = mean_by_key(rows)
         path = self.run.root / "eval_policy.zip"
         self.model.save(path)
-        # with a task gate, the curve is the method's: the gate's other experts drive their tasks
-        rows = run_tasks(model_tasks(cfg, self.scenarios, str(path), self.run.root, cfg.env.penetration, **common),
+        rows = run_tasks(model_tasks(cfg, self.scenarios, str(path), cfg.env.penetration, **common),
                          workers=workers, progress=False)  # fmt: skip
         benefits = {pen: aggregate_benefit(mean_by_key([r for r in rows if r["penetration"] == pen]), self._baseline)
                     for pen in cfg.env.penetration}  # fmt: skip
@@ -231,11 +230,7 @@ def train(cfg: ExperimentConfig, run_dir: str | Path, resume: bool = False, prog
     th.set_num_threads(cfg.train.torch_threads)  # the learner's share of the cores (the SUMO workers need theirs)
 
     train_set, test_set, city = factory.scenario_sets(cfg.env)
-    gate = None
-    if cfg.task_gate.enabled:  # measured and fit before PPO; a resumed run loads the fitted gate
-        gate = fit_task_gate(cfg, run.root, train_set, city, _source(cfg.env), workers=cfg.env.n_sims,
-                             progress=progress_bar)  # fmt: skip
-    raw = factory.make_env(cfg, training_contexts(cfg, gate, train_set), seed=cfg.train.seed)
+    raw = factory.make_env(cfg, factory.with_penetrations(train_set, cfg.env.penetration), seed=cfg.train.seed)
     try:
         if checkpoint is not None:
             state = load_env_state(checkpoint)
@@ -243,9 +238,7 @@ def train(cfg: ExperimentConfig, run_dir: str | Path, resume: bool = False, prog
                 raw.set_state(state)
             mixed = factory.wrap_env(cfg, raw).venv
             env = VecNormalize.load(str(checkpoint / "vecnormalize.pkl"), mixed) if (checkpoint / "vecnormalize.pkl").is_file() else factory.wrap_env(cfg, raw)  # fmt: skip
-            model = factory.algorithm_class(cfg).load(
-                checkpoint / "model.zip", env=env, device="cpu", tensorboard_log=str(run.tensorboard)
-            )
+            model = PPO.load(checkpoint / "model.zip", env=env, device="cpu", tensorboard_log=str(run.tensorboard))
             print(f"resuming {cfg.method} from {checkpoint.name} at {getattr(model, 'av_decisions', 0)} AV decisions")
         else:
             env = factory.wrap_env(cfg, raw)
@@ -392,13 +385,6 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
         raise ValueError(
             f"--residual-scale={residual_scale} is invalid for {args.what!r}: it has no residual; use it with a trained model"
         )
-    min_confidence = getattr(args, "min_confidence", 0.0)
-    if not 0.0 <= min_confidence <= 1.0:
-        raise ValueError(f"--min-confidence={min_confidence} is invalid; must be in [0, 1]")
-    if fixed and min_confidence > 0:
-        raise ValueError(
-            f"--min-confidence={min_confidence} is invalid for {args.what!r}: it has no gate; use it with a trained model"
-        )
     if str(args.what).startswith(EXPERT_PREFIX):
         name, cfg = _fixed_expert("evaluate", args.what, args.config)
         experts = (name,)
@@ -441,10 +427,10 @@ def evaluate_cli(args: argparse.Namespace) -> Path:
     emission_model = getattr(args, "emission_model", None) or env_cfg.emission_model
     common: dict[str, Any] = dict(city=city, seeds=seeds, horizon=horizon, warmup=env_cfg.warmup, n_slots=env_cfg.slots_per_sim,
                   scenario_source=_source(env_cfg), emission_model=emission_model, model_seed=model_seed,
-                  residual_scale=residual_scale, min_confidence=min_confidence)  # fmt: skip
+                  residual_scale=residual_scale)  # fmt: skip
     if controller == "model":
         assert model_path is not None
-        tasks = model_tasks(cfg, scenarios, model_path, Path(model_path).parent, pens, method=method, **common)
+        tasks = model_tasks(cfg, scenarios, model_path, pens, method=method, **common)
     else:
         tasks = make_tasks(scenarios, method=method, controller=controller, penetrations=pens, experts=experts,
                            **common)  # fmt: skip
@@ -476,7 +462,6 @@ def time_space_cli(args: argparse.Namespace) -> Path:
             "model_path": str(model),
             "experts": tuple(cfg.experts),
             "gating": cfg.gating,
-            "hold_steps": cfg.hold_steps,
         }
         label = cfg.method
     env_cfg = _env_with_source(cfg.env, args.profile, args.dataset)
@@ -518,10 +503,8 @@ REPRODUCE_SETTINGS: tuple[str, ...] = (
 REPRODUCE_BUDGET = 400_000
 #: Methods trained ``--train-seeds`` times (MRMEL and the strongest learned baseline).
 DEFAULT_SEEDED_METHODS: tuple[str, ...] = ("mrmel", "mrtl")
-#: MRMEL variants of ours, in the table with ``reproduce --variants``: three that lost to the recipe on
-#: validation, and the task-level gate (its gate measures 2 experts on the train tasks first, which the
-#: default reproduction's hour has no room for).
-VARIANTS: tuple[str, ...] = ("mrmel_hold", "mrmel_soft", "mrmel_taskgate")
+#: MRMEL variants, in the table with ``reproduce --variants``: soft gating (behind the recipe on validation).
+VARIANTS: tuple[str, ...] = ("mrmel_soft",)
 #: Training / evaluation order of a default reproduction: the table's (the paper's), after the baseline.
 METHOD_ORDER = tuple(m for m in PAPER_ORDER if m != "idm" and m not in VARIANTS)
 
@@ -544,7 +527,7 @@ def _evaluate_method(cfg: ExperimentConfig, run_dir: Path | None, out_csv: Path,
     pens = common.pop("penetrations")
     if cfg.trains:
         assert run_dir is not None
-        tasks = model_tasks(cfg, test_set, str(RunPaths(run_dir).model), run_dir, pens, **common)
+        tasks = model_tasks(cfg, test_set, str(RunPaths(run_dir).model), pens, **common)
     else:
         controller = "baseline" if cfg.controller == "idm" else str(cfg.controller)
         tasks = make_tasks(test_set, method=cfg.method, controller=controller, penetrations=pens, **common)

@@ -1,6 +1,6 @@
 """Record the trajectories of one approach for a time–space diagram (the paper's Figure 3).
 
-:class:`TimeSpaceRecorder` is an ``on_step`` hook of :func:`~mrmel_sb3.ecodriving.metrics.run_controller`:
+:class:`TimeSpaceRecorder` is an ``on_step`` hook of :func:`~mrmel_sb3.ecodriving.rollout.run_controller`:
 after every step it reads, for the vehicles on the chosen approach, the signed position relative to the
 stop line (negative before it), whether the vehicle is an AV, and the approach's signal state.
 """
@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from collections import defaultdict
 from typing import Any
+
+from mrmel_sb3.ecodriving.rollout import run_controller
 
 
 class TimeSpaceRecorder:
@@ -71,8 +73,9 @@ class TimeSpaceRecorder:
             traj["x"].append(x)
 
 
-def record_time_space(context: Any, controller: Any, seed: int, horizon: float, warmup: float = 25.0,
-                      approach: str | None = None) -> tuple[TimeSpaceRecorder, Any]:  # fmt: skip
+def record_time_space(
+    context: Any, controller: Any, seed: int, horizon: float, warmup: float = 25.0, approach: str | None = None
+) -> tuple[TimeSpaceRecorder, Any]:
     """Run one episode in this process and record one approach's trajectories.
 
     :param context: scenario context (with its penetration)
@@ -83,7 +86,6 @@ def record_time_space(context: Any, controller: Any, seed: int, horizon: float, 
     :param approach: approach to record (default: the busiest)
     :return: the recorder and the episode's metrics
     """
-    from mrmel_sb3.ecodriving.metrics import run_controller
 
     recorder = TimeSpaceRecorder(approach)
     metrics = run_controller(context, controller, seed=seed, horizon=horizon, warmup=warmup, on_step=recorder)

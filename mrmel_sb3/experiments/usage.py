@@ -19,10 +19,15 @@ from typing import Any
 import numpy as np
 
 from mrmel_sb3.experiments.evaluation import parse_shares
+from mrmel_sb3.experiments.plots import _save, plt
 
 #: Scenario features the shares are split by, with their axis labels.
-FEATURES: dict[str, str] = {"all": "all tasks", "demand": "demand (veh/h/lane)", "speed_limit": "speed limit (m/s)",
-                            "cycle": "signal cycle (s)"}  # fmt: skip
+FEATURES: dict[str, str] = {
+    "all": "all tasks",
+    "demand": "demand (veh/h/lane)",
+    "speed_limit": "speed limit (m/s)",
+    "cycle": "signal cycle (s)",
+}
 #: Bins per feature: terciles over the tasks evaluated.
 N_BINS = 3
 
@@ -87,8 +92,17 @@ def expert_usage_table(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]
                     continue
                 mean = np.average(matrix[sel], axis=0, weights=weight[sel])
                 for e, share in zip(experts, mean):
-                    out.append({"method": method, "penetration": pen, "feature": feature, "bin": label,
-                                "expert": e, "share": round(float(share), 4), "episodes": int(sel.sum())})  # fmt: skip
+                    out.append(
+                        {
+                            "method": method,
+                            "penetration": pen,
+                            "feature": feature,
+                            "bin": label,
+                            "expert": e,
+                            "share": round(float(share), 4),
+                            "episodes": int(sel.sum()),
+                        }
+                    )
     return out
 
 
@@ -106,8 +120,10 @@ def write_usage_table(table: Sequence[Mapping[str, Any]], out_dir: str | Path) -
         writer.writeheader()
         writer.writerows(table)
     experts = list(dict.fromkeys(str(r["expert"]) for r in table))
-    lines = ["| method | AVs | feature | bin | " + " | ".join(experts) + " | episodes |",
-             "|---|---|---|---|" + "---|" * len(experts) + "---|"]  # fmt: skip
+    lines = [
+        "| method | AVs | feature | bin | " + " | ".join(experts) + " | episodes |",
+        "|---|---|---|---|" + "---|" * len(experts) + "---|",
+    ]
     cells: dict[tuple[str, float, str, str], dict[str, Any]] = {}
     for r in table:
         key = (str(r["method"]), float(r["penetration"]), str(r["feature"]), str(r["bin"]))
@@ -126,13 +142,13 @@ def plot_usage_by_feature(table: Sequence[Mapping[str, Any]], out_file: str | Pa
     :param out_file: PNG path
     :param method: method to draw (default: the first in the table)
     """
-    from mrmel_sb3.experiments.plots import _save, plt
 
     method = method or str(table[0]["method"])
     rows = [r for r in table if r["method"] == method]
     if not rows:
-        raise ValueError(f"expert usage: method {method!r} is not in the table; allowed: "
-                         f"{sorted({str(r['method']) for r in table})}")  # fmt: skip
+        raise ValueError(
+            f"expert usage: method {method!r} is not in the table; allowed: {sorted({str(r['method']) for r in table})}"
+        )
     experts = list(dict.fromkeys(str(r["expert"]) for r in rows))
     pens = sorted({float(r["penetration"]) for r in rows})
     features = [f for f in FEATURES if any(r["feature"] == f for r in rows)]
@@ -146,10 +162,22 @@ def plot_usage_by_feature(table: Sequence[Mapping[str, Any]], out_file: str | Pa
             for label in labels:
                 bottom = 0.0
                 for k, e in enumerate(experts):
-                    share = next((float(r["share"]) for r in sub if float(r["penetration"]) == pen
-                                  and r["bin"] == label and r["expert"] == e), 0.0)  # fmt: skip
-                    ax.bar(x, share, bottom=bottom, color=colors(k), width=0.8,
-                           label=e if (ax is axes[0][0] and pen == pens[0] and label == labels[0]) else None)  # fmt: skip
+                    share = next(
+                        (
+                            float(r["share"])
+                            for r in sub
+                            if float(r["penetration"]) == pen and r["bin"] == label and r["expert"] == e
+                        ),
+                        0.0,
+                    )
+                    ax.bar(
+                        x,
+                        share,
+                        bottom=bottom,
+                        color=colors(k),
+                        width=0.8,
+                        label=e if (ax is axes[0][0] and pen == pens[0] and label == labels[0]) else None,
+                    )
                     bottom += share
                 ticks.append((x, f"{label}\n{pen:.0%} AVs"))
                 x += 1.0

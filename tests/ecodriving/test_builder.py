@@ -44,14 +44,20 @@ def run_sumo(built: BuiltScenario, tmp_path: Path, end: float = 200.0, extra: li
     cmd = [
         sumo_binary("sumo"),
         *built.sumo_args(),
-        "--step-length", "0.5",
-        "--time-to-teleport", "-1",
-        "--end", str(end),
-        "--no-step-log", "true",
-        "--no-warnings", "true",
-        "--tripinfo-output", str(tripinfo),
+        "--step-length",
+        "0.5",
+        "--time-to-teleport",
+        "-1",
+        "--end",
+        str(end),
+        "--no-step-log",
+        "true",
+        "--no-warnings",
+        "true",
+        "--tripinfo-output",
+        str(tripinfo),
         *(extra or []),
-    ]  # fmt: skip
+    ]
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT)
     assert result.returncode == 0, result.stderr
     assert "Error" not in result.stderr, result.stderr

@@ -8,7 +8,7 @@ import pytest
 pytest.importorskip("libsumo")
 
 from mrmel_sb3.ecodriving.experts import GLOSAExpert
-from mrmel_sb3.ecodriving.metrics import run_controller
+from mrmel_sb3.ecodriving.rollout import run_controller
 from mrmel_sb3.ecodriving.simulation import SlotSimulation
 
 

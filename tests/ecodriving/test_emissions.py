@@ -5,12 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mrmel_sb3.ecodriving.emissions import (
-    EmissionInputs,
-    FunctionEmissionModel,
-    SumoEmissionModel,
-    make_emission_model,
-)
+from mrmel_sb3.ecodriving.emissions import EmissionInputs, FunctionEmissionModel, SumoEmissionModel
+from mrmel_sb3.ecodriving.simulation import make_emission_model
 
 
 def _inputs(n: int, electric: list[bool], sumo_co2: np.ndarray | None = None) -> EmissionInputs:
@@ -80,7 +76,7 @@ def test_electric_vehicles_emit_nothing_in_simulation(tiny_context, scenario_cac
 
 
 def test_user_model_drives_the_metrics(tiny_built_scenario):
-    from mrmel_sb3.ecodriving.metrics import run_controller
+    from mrmel_sb3.ecodriving.rollout import run_controller
 
     calls = []
 

@@ -72,8 +72,9 @@ def test_a_gridlock_ends_the_episode_early(tasks, monkeypatch):
 @pytest.mark.parametrize("guard", [True, False])
 def test_lane_change_guard_fires_only_when_on(tasks, guard):
     task = tasks["salt-lake-city/0/A"].replace(penetration=1.0)  # 2 lanes: vehicles change lanes
-    sim = simulation.SlotSimulation([task], n_slots=128, horizon=200.0, seed=0, auto_restart=False,
-                                    lane_change_guard=guard)  # fmt: skip
+    sim = simulation.SlotSimulation(
+        [task], n_slots=128, horizon=200.0, seed=0, auto_restart=False, lane_change_guard=guard
+    )
     try:
         obs = sim.reset(episode_seed=0)
         glosa = GLOSAExpert(sim.layout)

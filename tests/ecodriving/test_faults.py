@@ -206,8 +206,9 @@ def test_ppo_learns_across_a_killed_worker(good, scenario_cache):
 
 def test_a_worker_that_stops_answering_is_killed_and_restarted(good, scenario_cache):
     """``step_timeout``: a frozen worker (SIGSTOP) is handled like a dead one, the fault names the timeout."""
-    env = EcoDrivingVecEnv([good], n_sims=1, slots_per_sim=4, seed=0, cache_dir=scenario_cache, step_timeout=30.0,
-                           **FAST)  # fmt: skip
+    env = EcoDrivingVecEnv(
+        [good], n_sims=1, slots_per_sim=4, seed=0, cache_dir=scenario_cache, step_timeout=30.0, **FAST
+    )
     try:
         env.reset()
         _steps(env, 3)

@@ -10,10 +10,11 @@ import pytest
 
 from mrmel_sb3 import MRMELVecEnv
 from mrmel_sb3.ecodriving.experts import SUMODriverExpert
-from mrmel_sb3.ecodriving.metrics import run_controller
+from mrmel_sb3.ecodriving.rollout import run_controller
 from mrmel_sb3.ecodriving.scenarios import ScenarioSet
 from mrmel_sb3.ecodriving.simulation import SlotSimulation
 from mrmel_sb3.ecodriving.vec_env import EcoDrivingVecEnv
+from mrmel_sb3.experts import HAND_OVER, is_hand_over
 from mrmel_sb3.registry import make_expert
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -27,17 +28,22 @@ def task():
 
 
 class HandEveryAVOver:
-    """A controller of a pool that hands over: NaN for every slot."""
+    """A controller of a pool that hands over: :data:`~mrmel_sb3.experts.HAND_OVER` for every slot."""
 
     hands_over = True
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        return np.full((len(obs), 1), np.nan)
+        return np.full((len(obs), 1), HAND_OVER)
 
 
 def _outcome(metrics) -> tuple:
-    return (metrics.vehicles, metrics.throughput, metrics.co2_per_vehicle, metrics.mean_travel_time,
-            metrics.stops_per_vehicle)  # fmt: skip
+    return (
+        metrics.vehicles,
+        metrics.throughput,
+        metrics.co2_per_vehicle,
+        metrics.mean_travel_time,
+        metrics.stops_per_vehicle,
+    )
 
 
 def test_handing_every_av_over_drives_exactly_like_avs_left_to_sumo(task, tmp_path):
@@ -53,9 +59,10 @@ def test_handing_every_av_over_drives_exactly_like_avs_left_to_sumo(task, tmp_pa
 
 def test_nan_actions_need_the_handover_and_inf_is_always_refused(task, tmp_path):
     plain = SlotSimulation([task], n_slots=8, horizon=60.0, warmup=5.0, cache_dir=tmp_path, auto_restart=False)
-    handing = SlotSimulation([task], n_slots=8, horizon=60.0, warmup=5.0, cache_dir=tmp_path, auto_restart=False,
-                             handover=True)  # fmt: skip
-    nan = np.full((8, 1), np.nan)
+    handing = SlotSimulation(
+        [task], n_slots=8, horizon=60.0, warmup=5.0, cache_dir=tmp_path, auto_restart=False, handover=True
+    )
+    nan = np.full((8, 1), HAND_OVER)
     with pytest.raises(ValueError, match=r"slot 0\) is nan; actions must be finite$"):
         plain.check_actions(nan)
     np.testing.assert_array_equal(handing.check_actions(nan), nan)
@@ -66,39 +73,66 @@ def test_nan_actions_need_the_handover_and_inf_is_always_refused(task, tmp_path)
 
 
 def test_the_mixer_refuses_sumo_on_an_env_without_handover(task, tmp_path):
-    env = EcoDrivingVecEnv([task], slots_per_sim=4, horizon=60.0, warmup=5.0, cache_dir=tmp_path,
-                           start_method="inprocess")  # fmt: skip
+    env = EcoDrivingVecEnv(
+        [task], slots_per_sim=4, horizon=60.0, warmup=5.0, cache_dir=tmp_path, start_method="inprocess"
+    )
     try:
         assert not env.accepts_handover
         with pytest.raises(ValueError, match=r"experts \['sumo'\] hand the step over.*EcoDrivingVecEnv does not"):
             MRMELVecEnv(env, ["glosa", "sumo"])
     finally:
         env.close()
-    env = EcoDrivingVecEnv([task], slots_per_sim=4, horizon=60.0, warmup=5.0, cache_dir=tmp_path,
-                           start_method="inprocess", handover=True)  # fmt: skip
+    env = EcoDrivingVecEnv(
+        [task], slots_per_sim=4, horizon=60.0, warmup=5.0, cache_dir=tmp_path, start_method="inprocess", handover=True
+    )
     try:
         mixed = MRMELVecEnv(env, ["glosa", "sumo"])
         obs = mixed.reset()
         for _ in range(60):  # every AV handed over: NaN reaches SUMO as "no command"
             obs, _, _, _ = mixed.step(np.tile(np.array([[0.5, 0.0, 1.0]], dtype=np.float32), (4, 1)))
-        assert np.all(np.isfinite(obs)) and np.isnan(mixed.last_applied_action).all()
+        assert np.all(np.isfinite(obs)) and is_hand_over(mixed.last_applied_action).all()
     finally:
         mixed.close()
 
 
 def test_the_config_trains_and_evaluates(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """``mrmel-sb3 train mrmel_sumo``: the factory builds an env that accepts the handover, and ``evaluate``
-    drives the model, handing steps to SUMO where it chooses ``sumo``."""
+    """``mrmel-sb3 train mrmel --set experts=[glosa,sumo]``: the factory builds an env that accepts the
+    handover, and ``evaluate`` drives the model, handing steps to SUMO where it chooses ``sumo``."""
     from test_cli import TINY, cli, sets
 
     monkeypatch.setenv("MRMEL_SB3_CACHE", str(tmp_path / "cache"))
     run = tmp_path / "run"
-    assert cli("train", ROOT / "configs" / "mrmel_sumo.yaml", "--out", run, *sets([*TINY, "train.eval_freq=0", "policy.expert_prior=[0.2,0.8]"]),
-               "--no-progress") == 0  # a gate leaning to "sumo": the evaluation hands steps over  # fmt: skip
+    pool = ["experts=[glosa,sumo]", "policy.expert_prior=[0.2,0.8]"]
+    assert (
+        cli(
+            "train",
+            ROOT / "configs" / "mrmel.yaml",
+            "--out",
+            run,
+            *sets([*TINY, "train.eval_freq=0", *pool]),
+            "--no-progress",
+        )
+        == 0
+    )  # a gate leaning to "sumo": the evaluation hands steps over
     out = tmp_path / "eval.csv"
-    assert cli("evaluate", run, "--n-scenarios", "1", "--seeds", "0", "--penetration", "1.0", "--horizon", "100",
-               "--out", out) == 0  # fmt: skip
+    assert (
+        cli(
+            "evaluate",
+            run,
+            "--n-scenarios",
+            "1",
+            "--seeds",
+            "0",
+            "--penetration",
+            "1.0",
+            "--horizon",
+            "100",
+            "--out",
+            out,
+        )
+        == 0
+    )
     rows = list(csv.DictReader(out.open()))
-    assert len(rows) == 1 and rows[0]["method"] == "mrmel_sumo"
+    assert len(rows) == 1 and rows[0]["method"] == "mrmel"
     shares = dict(item.split("=") for item in rows[0]["expert_shares"].split())
     assert set(shares) == {"glosa", "sumo"} and float(shares["sumo"]) > 0

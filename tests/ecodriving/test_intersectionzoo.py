@@ -119,10 +119,26 @@ def test_built_routes_drive_on_the_dataset_net(testville, tmp_path):
         assert not (tmp_path / "net").exists() or not list((tmp_path / "net").iterdir())
         tripinfo = tmp_path / f"trips-{c.intersection_id}.xml"
         result = subprocess.run(
-            [sumo_binary("sumo"), *built.sumo_args(), "--end", "200", "--step-length", "0.5", "--no-step-log", "true",
-             "--no-warnings", "true", "--time-to-teleport", "-1", "--tripinfo-output", str(tripinfo)],
-            capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT,
-        )  # fmt: skip
+            [
+                sumo_binary("sumo"),
+                *built.sumo_args(),
+                "--end",
+                "200",
+                "--step-length",
+                "0.5",
+                "--no-step-log",
+                "true",
+                "--no-warnings",
+                "true",
+                "--time-to-teleport",
+                "-1",
+                "--tripinfo-output",
+                str(tripinfo),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=SUBPROCESS_TIMEOUT,
+        )
         assert result.returncode == 0, result.stderr
         trips = list(ET.parse(tripinfo).getroot().iter("tripinfo"))
         assert len(trips) > 5

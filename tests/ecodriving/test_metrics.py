@@ -9,8 +9,9 @@ import pytest
 
 pytest.importorskip("libsumo")
 
-from mrmel_sb3.ecodriving.metrics import EpisodeMetrics, MetricsRecorder, run_controller
+from mrmel_sb3.ecodriving.metrics import EpisodeMetrics, MetricsRecorder
 from mrmel_sb3.ecodriving.observation import ObservationLayout
+from mrmel_sb3.ecodriving.rollout import run_controller
 
 
 @pytest.mark.parametrize("controller", ["idm", "glosa", None])

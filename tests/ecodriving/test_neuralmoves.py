@@ -8,8 +8,9 @@ import pickle
 import numpy as np
 import pytest
 
-from mrmel_sb3.ecodriving.emissions import EmissionInputs, make_emission_model
+from mrmel_sb3.ecodriving.emissions import EmissionInputs
 from mrmel_sb3.ecodriving.neuralmoves import WEIGHTS_FILE, NeuralMOVESEmissionModel, model_year
+from mrmel_sb3.ecodriving.simulation import make_emission_model
 
 
 def _raw_network(fuel: str, year: int, source_type: int) -> tuple[np.ndarray, ...]:
@@ -168,7 +169,7 @@ def test_bad_names_give_one_line_errors():
 
 
 def test_runs_in_a_real_simulation(tiny_built_scenario):
-    from mrmel_sb3.ecodriving.metrics import run_controller
+    from mrmel_sb3.ecodriving.rollout import run_controller
 
     moves = run_controller(tiny_built_scenario, "glosa", seed=0, horizon=90.0, emission_model="neuralmoves")
     sumo = run_controller(tiny_built_scenario, "glosa", seed=0, horizon=90.0)

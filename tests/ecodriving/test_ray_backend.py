@@ -51,8 +51,9 @@ def test_ray_actors_are_bit_identical_to_local_workers(ray_instance, tiny_contex
     scenarios = _scenarios(tiny_context_factory)
     runs = {}
     for backend in ("local", "ray"):
-        env = EcoDrivingVecEnv(scenarios, n_sims=2, slots_per_sim=6, seed=5, cache_dir=scenario_cache,
-                               backend=backend, **FAST)  # fmt: skip
+        env = EcoDrivingVecEnv(
+            scenarios, n_sims=2, slots_per_sim=6, seed=5, cache_dir=scenario_cache, backend=backend, **FAST
+        )
         try:
             runs[backend] = (_rollout(env, 200), list(env.episode_metrics))  # 2 sim episodes and a half
             assert env.backend == backend
@@ -74,8 +75,15 @@ def test_ray_actors_are_bit_identical_to_local_workers(ray_instance, tiny_contex
 
 
 def test_killed_actor_is_a_fault_and_restarts(ray_instance, tiny_context_factory, scenario_cache):
-    env = EcoDrivingVecEnv(_scenarios(tiny_context_factory), n_sims=2, slots_per_sim=6, seed=5,
-                           cache_dir=scenario_cache, backend="ray", **FAST)  # fmt: skip
+    env = EcoDrivingVecEnv(
+        _scenarios(tiny_context_factory),
+        n_sims=2,
+        slots_per_sim=6,
+        seed=5,
+        cache_dir=scenario_cache,
+        backend="ray",
+        **FAST,
+    )
     try:
         assert env.start_method is None  # Ray actors have no multiprocessing start method
         env.reset()
@@ -98,8 +106,16 @@ def test_killed_actor_is_a_fault_and_restarts(ray_instance, tiny_context_factory
 
 
 def test_a_scenario_whose_actor_keeps_dying_is_excluded(ray_instance, tiny_context_factory, scenario_cache):
-    env = EcoDrivingVecEnv(_scenarios(tiny_context_factory), n_sims=1, slots_per_sim=4, seed=5,
-                           cache_dir=scenario_cache, backend="ray", max_scenario_failures=2, **FAST)  # fmt: skip
+    env = EcoDrivingVecEnv(
+        _scenarios(tiny_context_factory),
+        n_sims=1,
+        slots_per_sim=4,
+        seed=5,
+        cache_dir=scenario_cache,
+        backend="ray",
+        max_scenario_failures=2,
+        **FAST,
+    )
     try:
         env.reset()
         with pytest.warns(RuntimeWarning, match="excluded from sampling"):
@@ -131,9 +147,21 @@ def test_train_cli_with_the_ray_backend(tmp_path: Path) -> None:
     if ray.is_initialized():  # pragma: no cover - the CLI starts (and stops) its own local instance
         ray.shutdown()
     out = tmp_path / "run"
-    tiny = ["env.horizon=100", "env.n_train_scenarios=2", "env.n_test_scenarios=2", "env.penetration=[1.0]",
-            "env.n_sims=2", "env.slots_per_sim=4", "ppo.n_steps=32", "ppo.batch_size=64", "ppo.n_epochs=1",
-            "policy.net_arch=[16,16]", "train.av_decisions=200", "train.checkpoint_freq=200", "train.eval_freq=0"]  # fmt: skip
+    tiny = [
+        "env.horizon=100",
+        "env.n_train_scenarios=2",
+        "env.n_test_scenarios=2",
+        "env.penetration=[1.0]",
+        "env.n_sims=2",
+        "env.slots_per_sim=4",
+        "ppo.n_steps=32",
+        "ppo.batch_size=64",
+        "ppo.n_epochs=1",
+        "policy.net_arch=[16,16]",
+        "train.av_decisions=200",
+        "train.checkpoint_freq=200",
+        "train.eval_freq=0",
+    ]
     args = ["train", "mrmel", "--out", str(out), "--backend", "ray", "--no-progress"]
     assert main([*args, *[x for item in tiny for x in ("--set", item)]]) == 0
     done = json.loads((out / "done.json").read_text())

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from mrmel_sb3.ecodriving import simulation
-from mrmel_sb3.ecodriving.metrics import run_controller
+from mrmel_sb3.ecodriving.rollout import run_controller
 from mrmel_sb3.ecodriving.scenarios import ScenarioSet
 
 

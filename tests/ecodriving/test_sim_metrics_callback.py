@@ -19,14 +19,24 @@ from mrmel_sb3.ecodriving.vec_env import EcoDrivingVecEnv
 
 
 def test_logs_the_mean_of_the_episodes_finished_in_each_rollout(tiny_context, scenario_cache, tmp_path) -> None:
-    raw = EcoDrivingVecEnv([tiny_context], n_sims=1, slots_per_sim=8, horizon=60.0, warmup=5.0, seed=1,
-                           cache_dir=scenario_cache)  # fmt: skip
+    raw = EcoDrivingVecEnv(
+        [tiny_context], n_sims=1, slots_per_sim=8, horizon=60.0, warmup=5.0, seed=1, cache_dir=scenario_cache
+    )
     try:
         env = MRMELVecEnv(raw, [GLOSAExpert(raw.layout)], active_key=raw.layout.index("active"))
         active = raw.layout.index("active")
-        model = PPO(MRMELPolicy, env, n_steps=40, batch_size=64, n_epochs=1, seed=0, device="cpu",
-                    rollout_buffer_class=ActiveAgentRolloutBuffer, rollout_buffer_kwargs={"active_index": active},
-                    policy_kwargs={"net_arch": [16], "active_index": active})  # fmt: skip
+        model = PPO(
+            MRMELPolicy,
+            env,
+            n_steps=40,
+            batch_size=64,
+            n_epochs=1,
+            seed=0,
+            device="cpu",
+            rollout_buffer_class=ActiveAgentRolloutBuffer,
+            rollout_buffer_kwargs={"active_index": active},
+            policy_kwargs={"net_arch": [16], "active_index": active},
+        )
         model.set_logger(configure(str(tmp_path), ["csv"]))
         seen: list[int] = []
 

@@ -226,14 +226,19 @@ def test_idm_av_expert_matches_sumo_idm_with_the_av_vtype(tmp_path):
     from mrmel_sb3.registry import make_expert
 
     out = tmp_path / "trace.npz"
-    subprocess.run([sys.executable, str(HERE / "idm_trace.py"), str(out), "av"], check=True, capture_output=True, timeout=600)  # fmt: skip
+    subprocess.run(
+        [sys.executable, str(HERE / "idm_trace.py"), str(out), "av"], check=True, capture_output=True, timeout=600
+    )
     _t, v, v_lead, gap = np.load(out)["trace"].T
     a_sumo = np.diff(v) / 0.5
     expert = make_expert("idm_av")
     assert expert.name == "idm_av" and expert.params == {
-        "max_accel": AV_PARAMS["accel"], "comfort_decel": AV_PARAMS["decel"], "min_gap": AV_PARAMS["min_gap"],
-        "time_headway": AV_PARAMS["tau"], "delta": 4.0,
-    }  # fmt: skip
+        "max_accel": AV_PARAMS["accel"],
+        "comfort_decel": AV_PARAMS["decel"],
+        "min_gap": AV_PARAMS["min_gap"],
+        "time_headway": AV_PARAMS["tau"],
+        "delta": 4.0,
+    }
     ours = idm_step_acceleration(v[:-1], gap[:-1], v_lead[:-1], np.full(len(a_sumo), 15.0), 0.5, 0.25, **expert.params)
     err = np.abs(ours - a_sumo)
     # measured: mean 0.013, 95 % 0.058 m/s² (the AV brakes harder, where SUMO's safe speed bounds it)

@@ -124,8 +124,9 @@ def test_sb3_evaluate_policy_warns_and_points_to_the_eco_driving_evaluation(tiny
 
     from mrmel_sb3.ecodriving.vec_env import EcoDrivingVecEnv
 
-    env = EcoDrivingVecEnv([tiny_context], slots_per_sim=4, start_method="inprocess", horizon=40.0,
-                           cache_dir=scenario_cache)  # fmt: skip
+    env = EcoDrivingVecEnv(
+        [tiny_context], slots_per_sim=4, start_method="inprocess", horizon=40.0, cache_dir=scenario_cache
+    )
 
     class Zero:
         def predict(self, obs, state=None, episode_start=None, deterministic=True):

@@ -1,14 +1,14 @@
-"""How much could choosing among fixed controllers per task gain? (a diagnostic for issue 9)
+"""How much could choosing among fixed controllers per task gain? (a one-off diagnostic)
 
 Given evaluation CSVs of fixed controllers on the same held-out tasks and seeds (``mrmel-sb3 evaluate``),
 this scores each controller and, for every pair (and, given three or more, for all of them), an *oracle*
-that takes, per task, penetration and seed, the controller of lower CO2 per vehicle. The oracle uses the evaluation's own outcome, so it is not a
-method: it bounds what a selector conditioned on the task could gain from that pair, with each
-controller kept for the whole episode.
+that takes, per task, penetration and seed, the controller of lower CO2 per vehicle. The oracle uses the
+evaluation's own outcome, so it is not a method: it bounds what a selector conditioned on the task could
+gain from that pair, with each controller kept for the whole episode.
 
-    python benchmarks/pool_headroom.py --baseline results/sweep-validation-32/ref_idm.csv \\
+    python research/benchmarks/pool_headroom.py --baseline results/sweep-validation-32/ref_idm.csv \\
         results/sweep-validation-32/ref_glosa.csv results/sweep-validation-32/ref_sumo.csv \\
-        --out benchmarks/results/pool_headroom/validation32.md
+        --out research/benchmarks/results/pool_headroom/validation32.md
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from mrmel_sb3.experiments.compare import compare, read_rows
 
@@ -106,7 +106,9 @@ def main(argv: list[str] | None = None) -> None:
             "",
             *lines,
             "",
-            "Command: `python benchmarks/pool_headroom.py " + " ".join(sys.argv[1:] if argv is None else argv) + "`",
+            "Command: `python research/benchmarks/pool_headroom.py "
+            + " ".join(sys.argv[1:] if argv is None else argv)
+            + "`",
             "",
         ]
     )

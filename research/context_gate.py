@@ -176,9 +176,20 @@ class ContextGate:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(path.suffix + ".tmp")
-        th.save({"format": FILE_FORMAT, "version": FILE_VERSION, "expert_names": self.expert_names,
-                 "feature_names": self.feature_names, "l2": self.l2, "hidden": self.hidden,
-                 "mean": self._mean.tolist(), "std": self._std.tolist(), "state": self._net.state_dict()}, tmp)  # fmt: skip
+        th.save(
+            {
+                "format": FILE_FORMAT,
+                "version": FILE_VERSION,
+                "expert_names": self.expert_names,
+                "feature_names": self.feature_names,
+                "l2": self.l2,
+                "hidden": self.hidden,
+                "mean": self._mean.tolist(),
+                "std": self._std.tolist(),
+                "state": self._net.state_dict(),
+            },
+            tmp,
+        )
         tmp.replace(path)  # a crash never leaves half a gate
         return path
 

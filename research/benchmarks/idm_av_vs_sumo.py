@@ -6,7 +6,7 @@ matches SUMO's IDM on a one-lane follower trace. This drives every sixth of the 
 the lane-change guard, with a yellow light read as green, with no gap to keep at the stop line (s0 = 0),
 and GLOSA; and prints CO2 per vehicle, throughput, travel time and stops per vehicle of each episode.
 
-    python benchmarks/idm_av_vs_sumo.py > benchmarks/results/idm_av_vs_sumo/validation.txt
+    python research/benchmarks/idm_av_vs_sumo.py > research/benchmarks/results/idm_av_vs_sumo/validation.txt
 """
 
 from __future__ import annotations
@@ -14,12 +14,12 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import numpy as np
 
 from mrmel_sb3.ecodriving.experts import IDMExpert
-from mrmel_sb3.ecodriving.metrics import run_controller
+from mrmel_sb3.ecodriving.rollout import run_controller
 from mrmel_sb3.ecodriving.scenarios import ScenarioSet
 from mrmel_sb3.registry import make_expert
 
@@ -42,9 +42,14 @@ def main() -> None:
     expert = make_expert("idm_av")
     yellow = YellowAsGreen(name="idm_av_yellow_as_green", **expert.params)
     no_gap = IDMExpert(name="idm_av_s0_0", **{**expert.params, "min_gap": 0.0})
-    ways = (("sumo", None, True), ("idm_av", expert, True), ("idm_av, no lane-change guard", expert, False),
-            ("idm_av, yellow as green", yellow, True), ("idm_av, s0 = 0", no_gap, True),
-            ("glosa", "glosa", True))  # fmt: skip
+    ways = (
+        ("sumo", None, True),
+        ("idm_av", expert, True),
+        ("idm_av, no lane-change guard", expert, False),
+        ("idm_av, yellow as green", yellow, True),
+        ("idm_av, s0 = 0", no_gap, True),
+        ("glosa", "glosa", True),
+    )
     print("| task | driver | CO2 per vehicle (g) | throughput | travel time (s) | stops per vehicle |")
     print("| --- | --- | ---: | ---: | ---: | ---: |")
     for i in range(0, len(tasks), 6):
@@ -52,8 +57,11 @@ def main() -> None:
             m = run_controller(
                 tasks[i], controller, seed=0, penetration=1.0, in_subprocess=True, lane_change_guard=guard
             )
-            print(f"| {i} {tasks[i].name} | {name} | {m.co2_per_vehicle:.1f} | {m.throughput} | {m.travel_time:.1f} | "
-                  f"{m.stops_per_vehicle:.2f} |", flush=True)  # fmt: skip
+            print(
+                f"| {i} {tasks[i].name} | {name} | {m.co2_per_vehicle:.1f} | {m.throughput} | {m.travel_time:.1f} | "
+                f"{m.stops_per_vehicle:.2f} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -8,10 +8,10 @@ logic. If every commanded controller paid for the control path, this would show 
 
 It drives the 32 validation tasks of the configs at 30 % and 100 % AVs, traffic seed 0, and writes the
 episodes as an evaluation CSV (the rows of ``--like``, with this driver's outcome), which
-``benchmarks/pool_headroom.py`` scores against the references::
+``research/benchmarks/pool_headroom.py`` scores against the references::
 
-    python benchmarks/glosa_as_cap.py --like results/sweep-validation-32/ref_glosa.csv \\
-        --out benchmarks/results/control_path/glosa_as_cap.csv
+    python research/benchmarks/glosa_as_cap.py --like results/sweep-validation-32/ref_glosa.csv \\
+        --out research/benchmarks/results/control_path/glosa_as_cap.csv
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import numpy as np
 
@@ -51,8 +51,9 @@ def run(item: tuple[str, float]) -> tuple[str, float, EpisodeMetrics]:
     """One 1000 s episode of a validation task at a penetration, traffic seed 0."""
     name, penetration = item
     task = next(t for t in _tasks() if t.name == name)
-    sim = CappedGLOSASimulation([task.replace(penetration=penetration)], n_slots=512, horizon=1000.0, seed=0,
-                                auto_restart=False)  # fmt: skip
+    sim = CappedGLOSASimulation(
+        [task.replace(penetration=penetration)], n_slots=512, horizon=1000.0, seed=0, auto_restart=False
+    )
     sim.glosa = GLOSAExpert(sim.layout)
     try:
         sim.reset(episode_seed=0)
@@ -82,9 +83,16 @@ def main() -> None:
     with ProcessPoolExecutor(args.workers) as pool:
         for name, penetration, m in pool.map(run, items):
             row = dict(template[(name, penetration)])
-            row.update(method="glosa_as_cap", co2_per_vehicle=m.co2_per_vehicle, throughput=m.throughput,
-                       travel_time=m.mean_travel_time, stops_per_vehicle=m.stops_per_vehicle, vehicles=m.vehicles,
-                       collisions=m.collisions, teleports=m.teleports)  # fmt: skip
+            row.update(
+                method="glosa_as_cap",
+                co2_per_vehicle=m.co2_per_vehicle,
+                throughput=m.throughput,
+                travel_time=m.mean_travel_time,
+                stops_per_vehicle=m.stops_per_vehicle,
+                vehicles=m.vehicles,
+                collisions=m.collisions,
+                teleports=m.teleports,
+            )
             rows.append(row)
             print(f"{name} {penetration}: {m.co2_per_vehicle:.1f} g, throughput {m.throughput}", flush=True)
     with open(args.out, "w", newline="") as fh:

@@ -6,7 +6,7 @@ vehicle id, for their whole trip) to SUMO's own driver and drives the others wit
 approach CO2 per completed vehicle of each group: if a SUMO-driven AV among GLOSA-driven ones does no
 better than they do, a per-vehicle choice cannot find what the per-task choice gains (issue 9)::
 
-    python benchmarks/collective_choice.py > benchmarks/results/collective/validation.md
+    python research/benchmarks/collective_choice.py > research/benchmarks/results/collective/validation.md
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import zlib
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import numpy as np
 
@@ -57,8 +57,14 @@ class SplitSimulation(SlotSimulation):
 def run(name: str, q: float) -> tuple[str, float, dict[str, tuple[float, int]]]:
     tasks = ScenarioSet.from_intersectionzoo("salt-lake-city", tasks="approach")
     task = next(t for t in tasks if t.name == name)
-    sim = SplitSimulation([task.replace(penetration=1.0)], n_slots=512, horizon=1000.0, seed=0, auto_restart=False,
-                          lane_change_guard=False)  # fmt: skip
+    sim = SplitSimulation(
+        [task.replace(penetration=1.0)],
+        n_slots=512,
+        horizon=1000.0,
+        seed=0,
+        auto_restart=False,
+        lane_change_guard=False,
+    )
     sim.q, sim.glosa, sim.group = q, GLOSAExpert(sim.layout), {}
     try:
         sim.reset(episode_seed=0)
@@ -81,8 +87,10 @@ def run(name: str, q: float) -> tuple[str, float, dict[str, tuple[float, int]]]:
 
 def main() -> None:
     items = [(name, q) for name in TASKS for q in SHARES]
-    print("| task (100 % AVs, seed 0) | share q left to SUMO | CO2 per vehicle, all (g) | GLOSA-driven AVs (g, n) "
-          "| SUMO-driven AVs (g, n) |")  # fmt: skip
+    print(
+        "| task (100 % AVs, seed 0) | share q left to SUMO | CO2 per vehicle, all (g) | GLOSA-driven AVs (g, n) "
+        "| SUMO-driven AVs (g, n) |"
+    )
     print("| --- | ---: | ---: | ---: | ---: |")
     with ProcessPoolExecutor(2) as pool:
         for name, q, out in pool.map(run, *zip(*items)):

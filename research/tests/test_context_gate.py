@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mrmel_sb3.context_gate import ContextGate
+from research.context_gate import ContextGate
 
 
 def problem(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:

@@ -11,7 +11,7 @@ This algorithm splits the PPO surrogate into its two factors, ``π(k | s) · N(r
 - the **residual** keeps PPO's GAE advantage;
 - the **expert choice** is credited against ``b(s, r) = Σ_j π(j | s) Q(s, a_j)``, with
   ``a_j = nominal_j(s) + r`` the action that expert j would have applied with the same residual r. ``Q``
-  is an action-value head of the policy (:class:`~mrmel_sb3.MRMELPolicy` with ``gate_critic=True``),
+  is an action-value head of the policy (:class:`GateCriticPolicy`, an :class:`~mrmel_sb3.MRMELPolicy`),
   regressed on the rollout's λ-returns of the applied action. Two credits (``credit``):
 
   - ``"counterfactual"``: ``A_k = Q(s, a_k) − b(s, r)``, as COMA credits one agent's action (Foerster et
@@ -35,29 +35,139 @@ with every sample active unless ``rollout_buffer_kwargs`` names the active flag)
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Sequence
+from functools import partial
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from stable_baselines3 import PPO
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.common.utils import explained_variance
+from torch import nn
 from torch.nn import functional as F
 
 from mrmel_sb3.buffers import ActiveAgentRolloutBuffer
-from mrmel_sb3.policies import GateCreditEvaluation, MRMELPolicy
+from mrmel_sb3.policies import MRMELPolicy
 
 #: the expert choice's advantage (see the module docstring)
 CREDITS = ("counterfactual", "baseline")
+
+
+class GateCreditEvaluation(NamedTuple):
+    """One minibatch as :meth:`GateCriticPolicy.evaluate_gate_credit` evaluates it (rows = samples)."""
+
+    values: th.Tensor  #: V(s), shape (n, 1)
+    gate_log_prob: th.Tensor  #: log π(k | s) of the chosen expert, (n,)
+    residual_log_prob: th.Tensor  #: log N(residual | s), (n,)
+    entropy: th.Tensor  #: weighted entropy of both parts, (n,)
+    expert: th.Tensor  #: chosen expert index, (n,)
+    probs: th.Tensor  #: gate probabilities, (n, K)
+    action_values: th.Tensor  #: Q(s, nominal_j + residual) for every expert j, (n, K)
+
+
+class GateCriticPolicy(MRMELPolicy):
+    """:class:`~mrmel_sb3.MRMELPolicy` with an action-value head ``Q(s, a)`` over the critic's features and
+    the applied action, for :class:`CounterfactualGatePPO`'s credit of the expert choice (hard gating; needs
+    the nominal actions in the observation: ``MRMELVecEnv(..., append_nominal_actions=True)``). Rollouts
+    and predictions do not use the head.
+
+    :param args: :class:`~mrmel_sb3.MRMELPolicy`'s arguments
+    :param gate_critic_arch: hidden layers of the action-value head
+    :param kwargs: :class:`~mrmel_sb3.MRMELPolicy`'s keyword arguments
+    """
+
+    def __init__(self, *args: Any, gate_critic_arch: Sequence[int] = (256, 256), **kwargs: Any) -> None:
+        self.gate_critic_arch = [int(n) for n in gate_critic_arch]
+        super().__init__(*args, **kwargs)
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        super()._build(lr_schedule)
+        who = type(self).__name__
+        if self.gating != "hard":
+            raise ValueError(f"{who}: the action-value head needs hard gating; got gating={self.gating!r}")
+        if not self.gate_critic_arch or min(self.gate_critic_arch) < 1:
+            raise ValueError(
+                f"{who}: gate_critic_arch={self.gate_critic_arch!r} is invalid; need positive layer widths"
+            )
+        space = self.observation_space
+        if not isinstance(space, spaces.Dict) or self.nominal_key not in space.spaces:
+            raise ValueError(
+                f"{who}: the action-value head needs the nominal actions in observation[{self.nominal_key!r}]; "
+                "use MRMELVecEnv(..., append_nominal_actions=True)"
+            )
+        layers: list[nn.Module] = []
+        width = self.features_dim + self.residual_dim
+        for hidden in self.gate_critic_arch:
+            layers += [nn.Linear(width, hidden), self.activation_fn()]
+            width = hidden
+        layers.append(nn.Linear(width, 1))
+        self.action_value_net = nn.Sequential(*layers)
+        if self.ortho_init:
+            for module, gain in zip(layers[::2], [np.sqrt(2)] * len(self.gate_critic_arch) + [1.0], strict=True):
+                module.apply(partial(self.init_weights, gain=gain))
+        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(gate_critic_arch=self.gate_critic_arch)
+        return data
+
+    def _features_and_latents(self, obs: PyTorchObs) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """The critic's features (the action-value head reads them) and both latents."""
+        features = self.extract_features(obs)
+        if self.share_features_extractor:
+            latent_pi, latent_vf = self.mlp_extractor(features)
+            return features, latent_pi, latent_vf  # type: ignore[return-value]
+        pi_features, vf_features = features
+        return (
+            vf_features,
+            self.mlp_extractor.forward_actor(pi_features),
+            self.mlp_extractor.forward_critic(vf_features),
+        )
+
+    def evaluate_gate_credit(self, obs: PyTorchObs, actions: th.Tensor) -> GateCreditEvaluation:
+        """Everything :class:`CounterfactualGatePPO` needs of a minibatch, in one forward pass.
+
+        :param obs: observation batch (a Dict with the nominal actions)
+        :param actions: flat actions ``(n, d + K)`` as stored in the rollout
+        :return: values, both parts' log-probabilities, the weighted entropy, the chosen experts, the gate's
+            probabilities and ``Q(s, nominal_j + residual)`` of every expert j, shape ``(n, K)``
+        """
+        vf_features, latent_pi, latent_vf = self._features_and_latents(obs)
+        dist = self._get_mrmel_distribution(latent_pi, obs)
+        self._record_entropies(dist)
+        assert dist.gaussian is not None and dist.categorical is not None
+        d, k = self.residual_dim, self.n_experts
+        residual = actions[:, :d]
+        expert = actions[:, d:].argmax(dim=-1)
+        # the residual the env applies (clipped to its bounds), on top of each expert's nominal action
+        space: Any = self.action_space
+        low = th.as_tensor(space.low[:d], dtype=residual.dtype)
+        high = th.as_tensor(space.high[:d], dtype=residual.dtype)
+        nominal = obs[self.nominal_key].float().reshape(-1, k, d)  # type: ignore[index]
+        applied = nominal + th.clamp(residual, low, high).unsqueeze(1)
+        q_input = th.cat([vf_features.unsqueeze(1).expand(-1, k, -1), applied], dim=-1)
+        return GateCreditEvaluation(
+            values=self.value_net(latent_vf),
+            gate_log_prob=dist.categorical.log_prob(expert),
+            residual_log_prob=dist.gaussian.log_prob(residual).sum(dim=-1),
+            entropy=dist.entropy(),
+            expert=expert,
+            probs=dist.categorical.probs,
+            action_values=self.action_value_net(q_input).squeeze(-1),
+        )
 
 
 class CounterfactualGatePPO(PPO):
     """PPO with a counterfactual advantage for MRMEL's expert choice (see the module docstring).
 
     Takes every argument of :class:`stable_baselines3.PPO`. The policy must be an
-    :class:`~mrmel_sb3.MRMELPolicy` (or its name ``"MRMELPolicy"``); ``gate_critic=True`` is added to its
-    ``policy_kwargs``.
+    :class:`~mrmel_sb3.MRMELPolicy` (or its name ``"MRMELPolicy"``); it is trained as a
+    :class:`GateCriticPolicy` (the same policy with an action-value head).
 
-    :param policy: ``MRMELPolicy`` (class or registered name)
+    :param policy: ``MRMELPolicy`` (class or registered name) or :class:`GateCriticPolicy`
     :param env: an :class:`~mrmel_sb3.MRMELVecEnv` with hard gating and ``append_nominal_actions=True``
     :param args: the rest of PPO's arguments
     :param credit: the expert choice's advantage: ``"counterfactual"`` (``Q(s, a_k) − b(s, r)``) or
@@ -65,7 +175,7 @@ class CounterfactualGatePPO(PPO):
     :param kwargs: the rest of PPO's keyword arguments
     """
 
-    policy: MRMELPolicy
+    policy: GateCriticPolicy
 
     def __init__(
         self, policy: type[MRMELPolicy] | str, env: Any, *args: Any, credit: str = "counterfactual", **kwargs: Any
@@ -73,16 +183,15 @@ class CounterfactualGatePPO(PPO):
         if credit not in CREDITS:
             raise ValueError(f"CounterfactualGatePPO: credit={credit!r} is invalid; allowed: {list(CREDITS)}")
         self.credit = credit
-        if policy not in (MRMELPolicy, "MRMELPolicy"):
+        if policy not in (MRMELPolicy, "MRMELPolicy", GateCriticPolicy):
             raise ValueError(
                 f"CounterfactualGatePPO: policy={policy!r} is not supported; use MRMELPolicy "
                 "(the counterfactual credit needs its action-value head)"
             )
-        kwargs["policy_kwargs"] = {**(kwargs.get("policy_kwargs") or {}), "gate_critic": True}
         if kwargs.get("rollout_buffer_class") is None:
             kwargs["rollout_buffer_class"] = ActiveAgentRolloutBuffer
             kwargs["rollout_buffer_kwargs"] = {"active_index": None, **(kwargs.get("rollout_buffer_kwargs") or {})}
-        super().__init__(MRMELPolicy, env, *args, **kwargs)
+        super().__init__(GateCriticPolicy, env, *args, **kwargs)
 
     def _setup_model(self) -> None:
         super()._setup_model()
@@ -112,7 +221,7 @@ class CounterfactualGatePPO(PPO):
         """The expert choice's advantages (unscaled, no gradient): the chosen expert's action value
         (``counterfactual``) or the step's λ-return (``baseline``), minus ``Σ_j π(j|s) Q(s, a_j)``.
 
-        :param evaluation: the minibatch as :meth:`MRMELPolicy.evaluate_gate_credit` evaluated it
+        :param evaluation: the minibatch as :meth:`GateCriticPolicy.evaluate_gate_credit` evaluated it
         :param returns: the λ-returns of the minibatch, shape ``(n,)``
         """
         with th.no_grad():
@@ -162,8 +271,12 @@ class CounterfactualGatePPO(PPO):
                 old_g = old_gate[th.as_tensor(indices)]
                 ratio_g = th.exp(ev.gate_log_prob - old_g)
                 ratio_r = th.exp(ev.residual_log_prob - (data.old_log_prob - old_g))
-                residual_loss = -th.min(advantages * ratio_r, advantages * th.clamp(ratio_r, 1 - clip_range, 1 + clip_range)).mean()  # fmt: skip
-                gate_loss = -th.min(gate_adv * ratio_g, gate_adv * th.clamp(ratio_g, 1 - clip_range, 1 + clip_range)).mean()  # fmt: skip
+                residual_loss = -th.min(
+                    advantages * ratio_r, advantages * th.clamp(ratio_r, 1 - clip_range, 1 + clip_range)
+                ).mean()
+                gate_loss = -th.min(
+                    gate_adv * ratio_g, gate_adv * th.clamp(ratio_g, 1 - clip_range, 1 + clip_range)
+                ).mean()
                 policy_loss = residual_loss + gate_loss
                 pg_losses.append(policy_loss.item())
                 gate_stds.append(float(gate_adv.std()) if len(gate_adv) > 1 else 0.0)

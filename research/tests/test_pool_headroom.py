@@ -1,4 +1,4 @@
-"""benchmarks/pool_headroom.py: the per-task oracle of two fixed controllers, on committed evaluation CSVs."""
+"""research/benchmarks/pool_headroom.py: the per-task oracle of two fixed controllers, on committed evaluation CSVs."""
 
 from __future__ import annotations
 
@@ -8,12 +8,12 @@ from pathlib import Path
 import pytest
 from helpers_envs import load_script
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 RESULTS = ROOT / "results" / "sweep-validation-32"
 
 
 def _module():
-    return load_script(ROOT / "benchmarks" / "pool_headroom.py")
+    return load_script(ROOT / "research" / "benchmarks" / "pool_headroom.py")
 
 
 def _row(scenario: str, co2: float, method: str) -> dict:
@@ -34,8 +34,16 @@ def test_the_oracle_takes_the_lower_co2_per_task_and_counts_its_picks() -> None:
 def test_report_on_the_committed_validation_csvs(tmp_path: Path) -> None:
     ph = _module()
     out = tmp_path / "report.md"
-    ph.main(["--baseline", str(RESULTS / "ref_idm.csv"), str(RESULTS / "ref_glosa.csv"), str(RESULTS / "ref_sumo.csv"),
-             "--out", str(out)])  # fmt: skip
+    ph.main(
+        [
+            "--baseline",
+            str(RESULTS / "ref_idm.csv"),
+            str(RESULTS / "ref_glosa.csv"),
+            str(RESULTS / "ref_sumo.csv"),
+            "--out",
+            str(out),
+        ]
+    )
     table = {line.split("|")[1].strip(): line for line in out.read_text().splitlines() if line.startswith("| ")}
     glosa = float(table["glosa"].split("|")[4])
     oracle = float(table["oracle(glosa, sumo)"].split("|")[4])
@@ -46,9 +54,18 @@ def test_report_on_the_committed_validation_csvs(tmp_path: Path) -> None:
 def test_the_pool_oracle_of_three_is_at_least_every_pair(tmp_path: Path) -> None:
     ph = _module()
     out = tmp_path / "report.md"
-    cap = ROOT / "benchmarks" / "results" / "control_path" / "glosa_as_cap.csv"
-    ph.main(["--baseline", str(RESULTS / "ref_idm.csv"), str(RESULTS / "ref_glosa.csv"), str(RESULTS / "ref_sumo.csv"),
-             str(cap), "--out", str(out)])  # fmt: skip
+    cap = ROOT / "research" / "benchmarks" / "results" / "control_path" / "glosa_as_cap.csv"
+    ph.main(
+        [
+            "--baseline",
+            str(RESULTS / "ref_idm.csv"),
+            str(RESULTS / "ref_glosa.csv"),
+            str(RESULTS / "ref_sumo.csv"),
+            str(cap),
+            "--out",
+            str(out),
+        ]
+    )
     table = {line.split("|")[1].strip(): line for line in out.read_text().splitlines() if line.startswith("| ")}
     pool = table.pop("oracle(glosa, sumo, glosa_as_cap)")
     for col in (2, 4):  # emission benefit at 30 % and 100 % AVs

@@ -1,4 +1,4 @@
-"""Features of one eco-driving task at one penetration, for a task-level gate (:class:`~mrmel_sb3.context_gate.ContextGate`).
+"""Features of one eco-driving task at one penetration, for a task-level gate (:mod:`research.context_gate`).
 
 A task is a signalised intersection with inflow on one approach (IntersectionZoo's ``approach`` tasks) or on
 all of them. The features describe the inflow approach(es) and the signal: what decides whether gliding
@@ -36,8 +36,18 @@ __all__ = ["TASK_FEATURES", "task_features"]
 SATURATION_FLOW = 1800.0
 SATURATION_CAP = 5.0
 
-_STATIC: tuple[str, ...] = ("lanes", "log_length", "speed_limit", "grade", "demand", "cycle", "green_share",
-                            "red_time", "saturation", "approaches")  # fmt: skip
+_STATIC: tuple[str, ...] = (
+    "lanes",
+    "log_length",
+    "speed_limit",
+    "grade",
+    "demand",
+    "cycle",
+    "green_share",
+    "red_time",
+    "saturation",
+    "approaches",
+)
 #: Names of the columns :func:`task_features` returns, in order.
 TASK_FEATURES: tuple[str, ...] = ("penetration", *_STATIC, *(f"penetration*{n}" for n in _STATIC))
 
@@ -49,8 +59,19 @@ def _static(context: ScenarioContext) -> list[float]:
         through = context.green_time(a.name, "s") or context.green_time(a.name)
         share = through / cycle if cycle > 0 else 1.0
         saturation = a.demand / (SATURATION_FLOW * max(share, 1e-3))
-        rows.append([float(a.lanes), math.log(a.length), a.speed_limit, 10.0 * a.grade, a.demand / 900.0,
-                     cycle / 100.0, share, (cycle - through) / 100.0, min(saturation, SATURATION_CAP)])  # fmt: skip
+        rows.append(
+            [
+                float(a.lanes),
+                math.log(a.length),
+                a.speed_limit,
+                10.0 * a.grade,
+                a.demand / 900.0,
+                cycle / 100.0,
+                share,
+                (cycle - through) / 100.0,
+                min(saturation, SATURATION_CAP),
+            ]
+        )
     mean = np.mean(np.asarray(rows, dtype=np.float64), axis=0).tolist()
     return [*mean, float(len(context.approaches))]
 

@@ -1,4 +1,4 @@
-"""Does the training reward rank controllers as the evaluation does? (a diagnostic for issue 9)
+"""Does the training reward rank controllers as the evaluation does? (a one-off diagnostic)
 
 For GLOSA and trained models, drive every AV of the same held-out tasks (same seeds) and report side by
 side, per controller: the mean per-AV return under the training config's reward (undiscounted, completed
@@ -6,8 +6,8 @@ AVs only), the CO2 per vehicle, the throughput and the travel time of the episod
 with a higher return than GLOSA but worse metrics means the reward is misaligned with the evaluation; a
 lower return means the optimiser did not find what GLOSA does.
 
-    python benchmarks/reward_alignment.py runs/mrmel --config runs/mrmel/config.yaml --n-tasks 8 \\
-        --penetration 1.0 --out benchmarks/results/reward_alignment/table.md
+    python research/benchmarks/reward_alignment.py runs/mrmel --config runs/mrmel/config.yaml --n-tasks 8 \\
+        --penetration 1.0 --out research/benchmarks/results/reward_alignment/table.md
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from mrmel_sb3.ecodriving.reward import RewardConfig
 from mrmel_sb3.ecodriving.simulation import SlotSimulation
@@ -39,9 +39,17 @@ def episode(context: Any, controller: Any, cfg: Any, penetration: float, seed: i
     :param seed: episode seed
     """
     reward = RewardConfig(**cfg.env.reward.__dict__)  # the config section has the same fields
-    sim = SlotSimulation([context], n_slots=cfg.env.slots_per_sim, horizon=cfg.env.horizon, warmup=cfg.env.warmup,
-                         seed=seed, reward_config=reward, penetration=penetration, auto_restart=False)  # fmt: skip
-    from mrmel_sb3.ecodriving.metrics import _make_controller
+    sim = SlotSimulation(
+        [context],
+        n_slots=cfg.env.slots_per_sim,
+        horizon=cfg.env.horizon,
+        warmup=cfg.env.warmup,
+        seed=seed,
+        reward_config=reward,
+        penetration=penetration,
+        auto_restart=False,
+    )
+    from mrmel_sb3.ecodriving.rollout import _make_controller
 
     act = _make_controller(controller, sim.layout)
     end_episodes = getattr(controller, "end_episodes", None)
@@ -58,9 +66,13 @@ def episode(context: Any, controller: Any, cfg: Any, penetration: float, seed: i
                 end_episodes(np.flatnonzero(dones))
             if "sim_episode" in infos[0]:
                 m = infos[0]["sim_episode"]
-                return {"return": float(np.mean(returns)) if returns else float("nan"), "completed_avs": len(returns),
-                        "co2_per_vehicle": m.co2_per_vehicle, "throughput": m.throughput,
-                        "travel_time": m.travel_time}  # fmt: skip
+                return {
+                    "return": float(np.mean(returns)) if returns else float("nan"),
+                    "completed_avs": len(returns),
+                    "co2_per_vehicle": m.co2_per_vehicle,
+                    "throughput": m.throughput,
+                    "travel_time": m.travel_time,
+                }
     finally:
         sim.close()
 
@@ -80,9 +92,20 @@ def main(argv: list[str] | None = None) -> int:
     controllers: dict[str, Any] = {"glosa": lambda: "glosa"}
     for run in args.runs:
         run_cfg = load_config(Path(run) / "config.yaml")
-        task = EvalTask(Path(run).name, "", 0, {}, args.penetration, args.seed, cfg.env.horizon, cfg.env.warmup,
-                        "model", str(Path(run) / "model.zip"), tuple(run_cfg.experts), run_cfg.gating,
-                        hold_steps=run_cfg.hold_steps)  # fmt: skip
+        task = EvalTask(
+            Path(run).name,
+            "",
+            0,
+            {},
+            args.penetration,
+            args.seed,
+            cfg.env.horizon,
+            cfg.env.warmup,
+            "model",
+            str(Path(run) / "model.zip"),
+            tuple(run_cfg.experts),
+            run_cfg.gating,
+        )
         controllers[Path(run).name] = lambda task=task: make_controller(task)
     rows = []
     for name, make in controllers.items():
@@ -97,13 +120,18 @@ def main(argv: list[str] | None = None) -> int:
         w = csv.DictWriter(fh, keys)
         w.writeheader()
         w.writerows(rows)
-    lines = [f"Reward vs. metrics, {len(tasks)} tasks of `{cfg.env.eval_split}`, {args.penetration:.0%} AVs, seed "
-             f"{args.seed}; reward of `{args.config}` (w_emission {cfg.env.reward.w_emission:g}); means over tasks",
-             "", "| controller | mean AV return | completed AVs | CO2 per vehicle (g) | throughput | travel time (s) |",
-             "| --- | ---: | ---: | ---: | ---: | ---: |"]  # fmt: skip
+    lines = [
+        f"Reward vs. metrics, {len(tasks)} tasks of `{cfg.env.eval_split}`, {args.penetration:.0%} AVs, seed "
+        f"{args.seed}; reward of `{args.config}` (w_emission {cfg.env.reward.w_emission:g}); means over tasks",
+        "",
+        "| controller | mean AV return | completed AVs | CO2 per vehicle (g) | throughput | travel time (s) |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
     for r in rows:
-        lines.append(f"| {r['controller']} | {r['return']:.1f} | {r['completed_avs']:.1f} | {r['co2_per_vehicle']:.1f} "
-                     f"| {r['throughput']:.1f} | {r['travel_time']:.1f} |")  # fmt: skip
+        lines.append(
+            f"| {r['controller']} | {r['return']:.1f} | {r['completed_avs']:.1f} | {r['co2_per_vehicle']:.1f} "
+            f"| {r['throughput']:.1f} | {r['travel_time']:.1f} |"
+        )
     out.write_text("\n".join(lines) + "\n")
     print(out.read_text())
     return 0

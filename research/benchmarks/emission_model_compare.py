@@ -7,8 +7,8 @@ emission model only scores it). Benefits follow the evaluation protocol of ``mrm
 (:func:`mrmel_sb3.experiments.compare.aggregate_benefit`): aggregate ratio of sums over scenarios,
 no emission credit where GLOSA loses throughput.
 
-    nice python benchmarks/emission_model_compare.py --dataset /tmp/salt-lake-city --n-scenarios 8 \
-        --seeds 0 1 --workers 2 --write benchmarks/results/emission_model_compare/compare.md
+    nice python research/benchmarks/emission_model_compare.py --dataset /tmp/salt-lake-city --n-scenarios 8 \
+        --seeds 0 1 --workers 2 --write research/benchmarks/results/emission_model_compare/compare.md
 """
 
 from __future__ import annotations
@@ -93,11 +93,17 @@ def report(scenarios: ScenarioSet, rows: list[dict], penetrations: list[float], 
         co2 = statistics.median(float(r["co2_per_vehicle"]) for r in base_rows)
         for pen in penetrations:
             b = aggregate_benefit(mean_by_key(of(f"glosa@{model}", pen)), base)
-            lines.append(f"| {model} | {co2:.1f} | {pen:.0%} | {b.emission:.2f} ± {b.emission_ci:.2f} | "
-                         f"{b.throughput:.2f} ± {b.throughput_ci:.2f} |")  # fmt: skip
-    lines += ["", "Per scenario (seed mean): all-human CO2 g/veh and GLOSA's emission change % (before the throughput rule)",
-              "", "| scenario | model | human g/veh | " + " | ".join(f"GLOSA {p:.0%}" for p in penetrations) + " |",
-              "| --- | --- | ---: | " + " | ".join("---:" for _ in penetrations) + " |"]  # fmt: skip
+            lines.append(
+                f"| {model} | {co2:.1f} | {pen:.0%} | {b.emission:.2f} ± {b.emission_ci:.2f} | "
+                f"{b.throughput:.2f} ± {b.throughput_ci:.2f} |"
+            )
+    lines += [
+        "",
+        "Per scenario (seed mean): all-human CO2 g/veh and GLOSA's emission change % (before the throughput rule)",
+        "",
+        "| scenario | model | human g/veh | " + " | ".join(f"GLOSA {p:.0%}" for p in penetrations) + " |",
+        "| --- | --- | ---: | " + " | ".join("---:" for _ in penetrations) + " |",
+    ]
     for ctx in scenarios:
         for model in EMISSION_MODEL_NAMES:
             human = statistics.mean(
@@ -105,8 +111,9 @@ def report(scenarios: ScenarioSet, rows: list[dict], penetrations: list[float], 
             )
             cells = []
             for pen in penetrations:
-                g = statistics.mean(float(r["co2_per_vehicle"]) for r in of(f"glosa@{model}", pen)
-                                    if r["scenario"] == ctx.name)  # fmt: skip
+                g = statistics.mean(
+                    float(r["co2_per_vehicle"]) for r in of(f"glosa@{model}", pen) if r["scenario"] == ctx.name
+                )
                 cells.append(f"{100.0 * (human - g) / human:+.2f}")
             lines.append(f"| {ctx.name} | {model} | {human:.1f} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -123,9 +130,10 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--write", type=Path, default=None, help="also write the report to this file")
     args = parser.parse_args()
-    scenarios, rows = run(args.dataset, args.n_scenarios, args.seeds, args.penetration, args.horizon, args.warmup,
-                          args.workers)  # fmt: skip
-    command = "python benchmarks/emission_model_compare.py " + " ".join(sys.argv[1:])
+    scenarios, rows = run(
+        args.dataset, args.n_scenarios, args.seeds, args.penetration, args.horizon, args.warmup, args.workers
+    )
+    command = "python research/benchmarks/emission_model_compare.py " + " ".join(sys.argv[1:])
     text = report(scenarios, rows, args.penetration, command.strip())
     print(text, end="")
     if args.write is not None:

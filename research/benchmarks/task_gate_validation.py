@@ -9,11 +9,11 @@ The train rows are what ``train`` measures (``mrmel-sb3 evaluate <what> --split 
 
     for w in idm glosa sumo; do mrmel-sb3 evaluate $w --config configs/mrmel_taskgate.yaml --split train \\
         --n-scenarios 733 --seeds 0 --workers 2 --out train/$w.csv; done
-    python benchmarks/task_gate_validation.py --train train/idm.csv train/glosa.csv train/sumo.csv \\
+    python research/benchmarks/task_gate_validation.py --train train/idm.csv train/glosa.csv train/sumo.csv \\
         --baseline results/sweep-validation-32/ref_idm.csv \\
         --experts results/sweep-validation-32/ref_glosa.csv results/sweep-validation-32/ref_sumo.csv \\
         --residual results/sweep-validation-32/mrtl_we300_eval.csv results/sweep-validation-32/mrtl_we300_s1_eval.csv \\
-        --out benchmarks/results/task_gate
+        --out research/benchmarks/results/task_gate
 
 Each ``--experts`` CSV holds one expert's rows (its ``method`` column names it: ``glosa``, ``sumo``); the
 first is the policy's expert, which a ``--residual`` CSV replaces where the gate picks it.
@@ -29,13 +29,14 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from mrmel_sb3.context_gate import ContextGate
-from mrmel_sb3.ecodriving.scenarios import ScenarioSet
-from mrmel_sb3.ecodriving.task_features import TASK_FEATURES, task_features
-from mrmel_sb3.experiments.compare import aggregate_benefit, mean_by_key
 from mrmel_sb3.experiments.task_gate import cost_matrix
+
+from mrmel_sb3.ecodriving.scenarios import ScenarioSet
+from mrmel_sb3.experiments.compare import aggregate_benefit, mean_by_key
+from research.context_gate import ContextGate
+from research.task_features import TASK_FEATURES, task_features
 
 Key = tuple[str, float]
 
@@ -86,8 +87,9 @@ def main(argv: list[str] | None = None) -> int:
     def cells(rows: list[dict[str, str]]) -> list[float]:
         return [v for pen in (0.3, 1.0) for v in _benefit(rows, baseline, pen)]
 
-    lines = [["setting", "fit pairs", *(f"{n} tasks" for n in names[1:]),
-              "30% emis.", "30% thr.", "100% emis.", "100% thr."]]  # fmt: skip
+    lines = [
+        ["setting", "fit pairs", *(f"{n} tasks" for n in names[1:]), "30% emis.", "30% thr.", "100% emis.", "100% thr."]
+    ]
     records = []
     for i, n in enumerate(names):
         lines.append([f"{n} everywhere", "", "", *(f"{v:.2f}" for v in cells(compose({k: i for k in keys}, val[0])))])
@@ -96,8 +98,14 @@ def main(argv: list[str] | None = None) -> int:
     for k in keys:
         co2 = [np.nanmean([float(r["co2_per_vehicle"]) for r in v[k]]) for v in val]
         oracle[k] = int(np.nanargmin(co2)) if not all(math.isnan(c) for c in co2) else 0
-    lines.append(["oracle (per task, not a method)", "", str(sum(v > 0 for v in oracle.values())),
-                  *(f"{v:.2f}" for v in cells(compose(oracle, val[0])))])  # fmt: skip
+    lines.append(
+        [
+            "oracle (per task, not a method)",
+            "",
+            str(sum(v > 0 for v in oracle.values())),
+            *(f"{v:.2f}" for v in cells(compose(oracle, val[0]))),
+        ]
+    )
     val_x = np.stack([task_features(contexts[s], pen) for s, pen in keys])
     best: tuple[float, dict[Key, int], ContextGate] | None = None
     for n_fit in args.fit_tasks:
@@ -129,7 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     md = ["| " + " | ".join(lines[0]) + " |", "|" + "---|" * len(lines[0])]
     md += ["| " + " | ".join(r) + " |" for r in lines[1:]]
-    command = "python benchmarks/task_gate_validation.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python research/benchmarks/task_gate_validation.py " + " ".join(
+        argv if argv is not None else sys.argv[1:]
+    )
     (out / "validation.md").write_text(
         "# The task gate's settings on the validation split\n\nBenefits (%) over the all-human baseline on the "
         "validation tasks, scored as `mrmel-sb3 compare` does.\n\n" + "\n".join(md) + f"\n\nCommand: `{command}`\n"
@@ -144,8 +154,9 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _plot(pick: dict[Key, int], val: list[dict[Key, list[dict[str, str]]]], names: list[str], contexts: dict,
-          path: Path) -> None:  # fmt: skip
+def _plot(
+    pick: dict[Key, int], val: list[dict[Key, list[dict[str, str]]]], names: list[str], contexts: dict, path: Path
+) -> None:
     """Each validation (task, penetration): saturation against red time, the gate's choice as the marker,
     colour = how much the second expert beats the first there (g CO2 per vehicle)."""
     import matplotlib
@@ -159,15 +170,21 @@ def _plot(pick: dict[Key, int], val: list[dict[Key, list[dict[str, str]]]], name
         ks = [k for k in pick if k[1] == pen]
         f = np.stack([task_features(contexts[s], p) for s, p in ks])
         x, y = f[:, sat], 100 * f[:, red]
-        gain = np.array([np.nanmean([float(r["co2_per_vehicle"]) for r in val[0][k]])
-                         - np.nanmean([float(r["co2_per_vehicle"]) for r in val[1][k]]) for k in ks])  # fmt: skip
+        gain = np.array(
+            [
+                np.nanmean([float(r["co2_per_vehicle"]) for r in val[0][k]])
+                - np.nanmean([float(r["co2_per_vehicle"]) for r in val[1][k]])
+                for k in ks
+            ]
+        )
         gain = np.nan_to_num(gain)
         lim = max(float(np.abs(gain).max()), 1.0)
         for choice, marker in ((0, "o"), (1, "^")):
             m = np.array([pick[k] == choice for k in ks])
             if m.any():
-                sc = ax.scatter(x[m], y[m], c=gain[m], cmap="coolwarm", vmin=-lim, vmax=lim, marker=marker, s=70,
-                                edgecolors="k")  # fmt: skip
+                sc = ax.scatter(
+                    x[m], y[m], c=gain[m], cmap="coolwarm", vmin=-lim, vmax=lim, marker=marker, s=70, edgecolors="k"
+                )
         # legend by marker only (the colour is the measured difference, not the choice)
         for choice, marker in ((0, "o"), (1, "^")):
             ax.scatter([], [], marker=marker, facecolors="none", edgecolors="k", label=f"gate picks {names[choice]}")

@@ -1,8 +1,7 @@
-"""CounterfactualGatePPO: the expert choice credited by Q(s, a_k) − E_π Q(s, a_j); trains, resumes, evaluates."""
+"""CounterfactualGatePPO: the expert choice credited by Q(s, a_k) − E_π Q(s, a_j); trains, saves, loads."""
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import numpy as np
@@ -14,8 +13,8 @@ from stable_baselines3.common.buffers import DictRolloutBuffer
 from stable_baselines3.common.vec_env import DummyVecEnv
 from test_bad_input import one_line_error
 
-from mrmel_sb3 import ConstantExpert, CounterfactualGatePPO, MRMELPolicy, MRMELVecEnv, ZeroExpert
-from mrmel_sb3.policies import NOMINAL_KEY, GateCreditEvaluation
+from mrmel_sb3 import ConstantExpert, MRMELPolicy, MRMELVecEnv, ZeroExpert
+from research.counterfactual import CounterfactualGatePPO, GateCreditEvaluation
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -30,8 +29,14 @@ def env(nominal: bool = True, gating: str = "hard", n: int = 4) -> MRMELVecEnv:
 
 
 def model(venv: MRMELVecEnv, **kwargs: object) -> CounterfactualGatePPO:
-    settings: dict = {"n_steps": 32, "batch_size": 64, "n_epochs": 4, "seed": 0, "device": "cpu",
-                      "policy_kwargs": {"net_arch": [16], "gate_critic_arch": [16]}}  # fmt: skip
+    settings: dict = {
+        "n_steps": 32,
+        "batch_size": 64,
+        "n_epochs": 4,
+        "seed": 0,
+        "device": "cpu",
+        "policy_kwargs": {"net_arch": [16], "gate_critic_arch": [16]},
+    }
     settings.update(kwargs)
     return CounterfactualGatePPO(MRMELPolicy, venv, **settings)  # type: ignore[arg-type]
 
@@ -86,8 +91,9 @@ def test_the_two_parts_log_probabilities_add_up_to_the_rollouts_joint_one() -> N
     for indices, data in buffer.get_indexed(50):  # type: ignore[attr-defined]
         with th.no_grad():
             ev = m.policy.evaluate_gate_credit(data.observations, data.actions)
-        np.testing.assert_allclose((ev.gate_log_prob + ev.residual_log_prob).numpy(), data.old_log_prob.numpy(),
-                                   rtol=1e-5, atol=1e-5)  # fmt: skip
+        np.testing.assert_allclose(
+            (ev.gate_log_prob + ev.residual_log_prob).numpy(), data.old_log_prob.numpy(), rtol=1e-5, atol=1e-5
+        )
         assert ev.action_values.shape == (len(indices), 3)
         seen.append(indices)
     assert sorted(np.concatenate(seen).tolist()) == list(range(32 * 4))
@@ -116,10 +122,16 @@ def test_save_load_round_trip_and_plain_ppo_load_predict_the_same(tmp_path: Path
     m.credit = "baseline"
     m.save(tmp_path / "cf.zip")
     again = CounterfactualGatePPO.load(tmp_path / "cf.zip", env=venv, device="cpu")
-    assert isinstance(again, CounterfactualGatePPO) and again.policy.gate_critic and again.credit == "baseline"
+    assert (
+        isinstance(again, CounterfactualGatePPO)
+        and hasattr(again.policy, "action_value_net")
+        and again.credit == "baseline"
+    )
     np.testing.assert_array_equal(again.predict(obs, deterministic=True)[0], expected)
     # evaluation loads with PPO: the policy (with its head) is all it needs to drive
-    np.testing.assert_array_equal(PPO.load(tmp_path / "cf.zip", device="cpu").predict(obs, deterministic=True)[0], expected)  # fmt: skip
+    np.testing.assert_array_equal(
+        PPO.load(tmp_path / "cf.zip", device="cpu").predict(obs, deterministic=True)[0], expected
+    )
     again.learn(32 * 4)  # and it trains on after loading
 
 
@@ -128,34 +140,10 @@ def test_bad_setups_are_refused_in_one_line() -> None:
     one_line_error(
         lambda: model(env(), credit="oracle"), r"credit='oracle' is invalid; allowed: \['counterfactual', 'baseline'\]"
     )
-    one_line_error(lambda: model(env(nominal=False)), r"gate_critic=True needs the nominal actions")
-    one_line_error(lambda: model(env(gating="soft")), r"gate_critic=True needs hard gating")
+    one_line_error(lambda: model(env(nominal=False)), r"the action-value head needs the nominal actions")
+    one_line_error(lambda: model(env(gating="soft")), r"the action-value head needs hard gating")
     one_line_error(lambda: model(env(), rollout_buffer_class=DictRolloutBuffer), r"has no get_indexed\(\)")
     one_line_error(
         lambda: model(env(), policy_kwargs={"net_arch": [16], "gate_critic_arch": [0]}),
         r"gate_critic_arch=\[0\] is invalid",
     )
-
-
-def test_the_eco_driving_config_trains_resumes_and_evaluates(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """``mrmel-sb3 train mrmel_cf`` on the real task: CounterfactualGatePPO trains (its losses in
-    TensorBoard), resumes as itself, and ``evaluate`` drives the model with the nominal actions it observes."""
-    pytest.importorskip("libsumo")
-    from test_cli import TINY, cli, scalars, sets
-
-    monkeypatch.setenv("MRMEL_SB3_CACHE", str(tmp_path / "cache"))
-    config = ROOT / "configs" / "mrmel_cf.yaml"
-    run = tmp_path / "run"
-    budget = next(int(s.split("=")[1]) for s in TINY if s.startswith("train.av_decisions="))
-    assert cli("train", config, "--out", run, *sets([*TINY, "train.eval_freq=0"]), "--no-progress") == 0
-    first = CounterfactualGatePPO.load(run / "model.zip", device="cpu")
-    assert NOMINAL_KEY in first.observation_space.spaces  # type: ignore[attr-defined]
-    assert cli("train", config, "--out", run, *sets([*TINY, "train.eval_freq=0", f"train.av_decisions={2 * budget}"]),
-               "--resume", "--no-progress") == 0  # fmt: skip
-    steps = [step for step, _ in scalars(run / "tb")["train/action_value_loss"]]
-    assert steps and max(steps) > first.num_timesteps  # the resumed run trained with the counterfactual credit
-    out = tmp_path / "eval.csv"
-    assert cli("evaluate", run, "--n-scenarios", "1", "--seeds", "0", "--penetration", "1.0", "--horizon", "100",
-               "--out", out) == 0  # fmt: skip
-    rows = list(csv.DictReader(out.open()))
-    assert len(rows) == 1 and rows[0]["method"] == "mrmel_cf" and rows[0]["expert_shares"]
