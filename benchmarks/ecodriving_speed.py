@@ -266,7 +266,7 @@ def _write(args, context, n_steps: int, guard: str, summary: dict, raw_rate: flo
             f"| {s['ratio_min']:.3f} | {s['ratio_max']:.3f} |"
         )
     args.write.parent.mkdir(parents=True, exist_ok=True)
-    text = args.write.read_text() if args.write.exists() else "# Eco-driving env speed (issue 3 item 13)\n"
+    text = args.write.read_text() if args.write.exists() else "# Eco-driving env speed\n"
     args.write.write_text(text.rstrip("\n") + "\n\n" + "\n".join(lines) + "\n")
     print(f"wrote {args.write}")
 

@@ -223,7 +223,7 @@ def main() -> None:
     print(text, end="")
     if args.write is not None:
         args.write.parent.mkdir(parents=True, exist_ok=True)
-        args.write.write_text("# Emission model speed: NeuralMOVES beside SUMO's HBEFA4 (issue 13)\n\n" + text)
+        args.write.write_text("# Emission model speed: NeuralMOVES beside SUMO's HBEFA4\n\n" + text)
         print(f"wrote {args.write}")
 
 

@@ -239,6 +239,7 @@ class MRMELPolicy(MRMELActorCriticBase):
 
     All arguments of :class:`stable_baselines3.common.policies.ActorCriticPolicy` are accepted, except
     that ``use_sde=True`` and ``squash_output=True`` are refused (they would corrupt the expert part).
+    Every argument documented below is supported; the policy has no experimental options.
 
     :param observation_space: observation space (Box, or Dict when the wrapper appends nominal actions or
         an expert mask)

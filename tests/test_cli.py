@@ -32,7 +32,7 @@ pytest.importorskip("libsumo")
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "mrmel.yaml"
 
-# Scenario builds go to a temporary cache for the session, never ~/.cache. Set at import (collection), so
+# Scenario builds go to a temporary cache for the test run, never ~/.cache. Set at import (collection), so
 # that the forkserver the simulations' worker processes fork from, started later, inherits it.
 if "MRMEL_SB3_CACHE" not in os.environ:
     _CACHE = tempfile.mkdtemp(prefix="mrmel-sb3-test-cache-")
@@ -465,7 +465,7 @@ def test_console_script_exit_status(tmp_path: Path) -> None:
 
 
 def test_every_flag_has_help() -> None:
-    """``--help`` documents every flag and argument of every subcommand (issue 10)."""
+    """``--help`` documents every flag and argument of every subcommand."""
     import argparse
 
     from mrmel_sb3.cli import _parser
@@ -486,7 +486,7 @@ def test_every_flag_has_help() -> None:
 
 def test_baseline_without_config_follows_the_packaged_configs(tmp_path: Path) -> None:
     """``evaluate idm`` without ``--config`` uses the packaged ``idm`` config: the same tasks, slots and
-    settings as the packaged learned configs, so its rows compare with theirs (issue 10)."""
+    settings as the packaged learned configs, so its rows compare with theirs."""
     from mrmel_sb3.experiments.config import load_config
     from mrmel_sb3.experiments.evaluation import settings_hash
 

@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT / "examples") not in sys.path:  # a script folder, not a package
     sys.path.insert(0, str(ROOT / "examples"))
 
-# Scenario builds go to a temporary cache for the session, never ~/.cache. Set at import (collection), so
+# Scenario builds go to a temporary cache for the test run, never ~/.cache. Set at import (collection), so
 # that the forkserver the simulations' worker processes fork from, started later, inherits it.
 if "MRMEL_SB3_CACHE" not in os.environ:
     _CACHE = tempfile.mkdtemp(prefix="mrmel-sb3-test-cache-")

@@ -185,7 +185,7 @@ def interrupted(tmp_path_factory: pytest.TempPathFactory) -> dict:
             env=_env(cache),
             start_new_session=True,
         )
-        pgid = proc.pid  # a new session's leader: its group id is its pid
+        pgid = proc.pid  # the leader of its own process group: the group id is its pid
         deadline = time.monotonic() + START_TIMEOUT
         try:
             while True:

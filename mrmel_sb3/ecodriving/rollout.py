@@ -66,8 +66,10 @@ def run_controller(
     :param built_or_context: a ``ScenarioContext`` (built with ``seed``) or a ``BuiltScenario``
     :param controller: ``"idm"``, ``"glosa"``, an expert (``.act``), a function ``obs -> actions`` of shape
         ``(n_slots, 1)`` (e.g. a trained policy's ``predict`` wrapper), or ``None`` to leave the AVs to
-        SUMO's own driver. A controller with ``hands_over = True`` may return NaN for an AV to leave it to
-        SUMO for that step (an MRMEL model whose pool holds ``"sumo"``); an expert with it drives as ``None``
+        SUMO's own driver. A controller with ``hands_over = True`` may return
+        :data:`~mrmel_sb3.experts.HAND_OVER` for an AV to leave it to SUMO for that step (an MRMEL model whose
+        pool holds ``"sumo"``); an expert with it drives as ``None``. A controller with an
+        ``end_episodes(rows)`` method is told the slots whose vehicle left after each step
     :param seed: episode seed (demand and SUMO)
     :param horizon: episode length including the warm-up (s)
     :param penetration: override the context's AV penetration (``0.0`` gives the all-human baseline;
@@ -132,11 +134,11 @@ def _run_controller(
         lane_change_guard=lane_change_guard,
         penetration=penetration,
         auto_restart=False,
-        # a controller whose pool hands steps over to SUMO returns NaN for those AVs
+        # a controller whose pool hands steps over to SUMO returns HAND_OVER for those AVs
         handover=bool(getattr(controller, "hands_over", False)),
     )
     act = _make_controller(controller, sim.layout)
-    # a stateful controller (an MRMEL model holding its experts) learns which slots' vehicles left
+    # a controller with per-slot state learns which slots' vehicles left
     end_episodes = getattr(controller, "end_episodes", None)
     try:
         obs = sim.reset(episode_seed=int(seed))

@@ -4,7 +4,7 @@ The per-task oracle "GLOSA or AVs left to SUMO" is a choice for all AVs of a tas
 chooses per vehicle. On a task where SUMO beats GLOSA, this hands a random share ``q`` of the AVs (by
 vehicle id, for their whole trip) to SUMO's own driver and drives the others with GLOSA, and prints the
 approach CO2 per completed vehicle of each group: if a SUMO-driven AV among GLOSA-driven ones does no
-better than they do, a per-vehicle choice cannot find what the per-task choice gains (issue 9)::
+better than they do, a per-vehicle choice cannot find what the per-task choice gains::
 
     python research/benchmarks/collective_choice.py > research/benchmarks/results/collective/validation.md
 """

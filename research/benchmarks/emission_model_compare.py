@@ -138,7 +138,7 @@ def main() -> None:
     print(text, end="")
     if args.write is not None:
         args.write.parent.mkdir(parents=True, exist_ok=True)
-        args.write.write_text("# GLOSA's benefit under SUMO's HBEFA4 and under NeuralMOVES (issue 13)\n\n" + text)
+        args.write.write_text("# GLOSA's benefit under SUMO's HBEFA4 and under NeuralMOVES\n\n" + text)
         print(f"wrote {args.write}")
 
 

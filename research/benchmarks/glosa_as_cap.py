@@ -1,4 +1,4 @@
-"""GLOSA through SUMO's own driver: its advised speed as the AV's maximum speed (a diagnostic for issue 9).
+"""GLOSA through SUMO's own driver: its advised speed as the AV's maximum speed (a one-off diagnostic).
 
 Our control path commands each AV's speed for the next step (``slowDown`` to ``v + a·dt``, bounded by
 SUMO's safe speed). Here GLOSA's advised speed is instead set as the AV's maximum speed

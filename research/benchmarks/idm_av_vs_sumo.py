@@ -1,4 +1,4 @@
-"""AVs left to SUMO against the same AVs driven by our ``idm_av`` expert (a diagnostic for issue 9).
+"""AVs left to SUMO against the same AVs driven by our ``idm_av`` expert (a one-off diagnostic).
 
 ``idm_av`` is IDM with the AV vType's parameters, what SUMO's own driver of that vType computes; it
 matches SUMO's IDM on a one-lane follower trace. This drives every sixth of the 32 validation tasks at

@@ -52,7 +52,7 @@ def tiny_context() -> ScenarioContext:
 
 @pytest.fixture(scope="session")
 def scenario_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A cache directory shared by the session's builds (keeps ``~/.cache`` clean)."""
+    """A cache directory shared by the test run's builds (keeps ``~/.cache`` clean)."""
     return tmp_path_factory.mktemp("mrmel-sb3-cache")
 
 

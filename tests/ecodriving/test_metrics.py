@@ -56,7 +56,7 @@ def test_callable_controller_and_errors(tiny_built_scenario):
 
 
 def test_a_stateful_controller_learns_which_slots_vehicles_left(tiny_built_scenario):
-    """``end_episodes`` (an MRMEL model's expert hold) receives every slot whose vehicle left."""
+    """``end_episodes`` (a controller with per-slot state) receives every slot whose vehicle left."""
     active = ObservationLayout().index("active")
 
     class Recorder:
