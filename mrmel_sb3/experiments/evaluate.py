@@ -1,7 +1,7 @@
 """Evaluate a trained run or a built-in controller on a config's scenarios into a per-scenario CSV.
 
-What is evaluated (``what``) is a run folder or model ``.zip`` (the model drives the AVs, with its run's
-task gate if it has one), a fixed controller (``idm``: the all-human baseline; ``glosa``; ``sumo``: AVs
+What is evaluated (``what``) is a run folder or model ``.zip`` (the model drives the AVs), a fixed
+controller (``idm``: the all-human baseline; ``glosa``; ``sumo``: AVs
 left to SUMO) or ``expert:<name>``, one built-in expert driving every AV. The episodes are the
 :class:`~mrmel_sb3.experiments.evaluation.EvalTask` of :mod:`~mrmel_sb3.experiments.evaluation`; this
 module resolves ``what`` and the config into them.
@@ -16,9 +16,8 @@ from typing import Any
 
 from mrmel_sb3.experiments import factory
 from mrmel_sb3.experiments.config import EXPERT_NAMES, EnvSection, ExperimentConfig, load_config
-from mrmel_sb3.experiments.evaluation import make_tasks, run_tasks, write_rows
+from mrmel_sb3.experiments.evaluation import make_tasks, model_tasks, run_tasks, write_rows
 from mrmel_sb3.experiments.runs import RunPaths, default_configs_dir, model_and_config
-from mrmel_sb3.experiments.task_gate import model_tasks
 
 #: ``expert:<name>``: one built-in expert drives every AV
 EXPERT_PREFIX = "expert:"
@@ -84,7 +83,6 @@ def evaluate(
     method: str | None = None,
     emission_model: str | None = None,
     residual_scale: float = 1.0,
-    min_confidence: float = 0.0,
     workers: int = 1,
     backend: str = "local",
     ray_address: str | None = None,
@@ -108,7 +106,6 @@ def evaluate(
     :param method: method name of the rows (default: the config's, or the controller's)
     :param emission_model: CO2 model (default: the config's)
     :param residual_scale: factor on a trained model's residual (0: its chosen experts alone, an ablation)
-    :param min_confidence: hard gating: the pool's first expert where the gate's choice is less likely
     :param workers: local worker processes
     :param backend: ``local`` or ``ray``
     :param ray_address: Ray cluster address (``None``: a local instance)
@@ -121,12 +118,6 @@ def evaluate(
     if fixed and residual_scale != 1.0:
         raise ValueError(
             f"--residual-scale={residual_scale} is invalid for {what!r}: it has no residual; use it with a trained model"
-        )
-    if not 0.0 <= min_confidence <= 1.0:
-        raise ValueError(f"--min-confidence={min_confidence} is invalid; must be in [0, 1]")
-    if fixed and min_confidence > 0:
-        raise ValueError(
-            f"--min-confidence={min_confidence} is invalid for {what!r}: it has no gate; use it with a trained model"
         )
     if split not in SPLITS:
         raise ValueError(f"split={split!r} is invalid; allowed: {list(SPLITS)}")
@@ -163,9 +154,9 @@ def evaluate(
     common: dict[str, Any] = dict(city=city, seeds=seeds, horizon=horizon if horizon is not None else env_cfg.horizon,
                   warmup=env_cfg.warmup, n_slots=env_cfg.slots_per_sim, scenario_source=factory.scenario_source(env_cfg),
                   emission_model=emission_model or env_cfg.emission_model, model_seed=model_seed,
-                  residual_scale=residual_scale, min_confidence=min_confidence)  # fmt: skip
+                  residual_scale=residual_scale)  # fmt: skip
     if model_path is not None:
-        tasks = model_tasks(cfg, scenarios, model_path, Path(model_path).parent, pens, method=method, **common)
+        tasks = model_tasks(cfg, scenarios, model_path, pens, method=method, **common)
     else:
         tasks = make_tasks(scenarios, method=method, controller=controller, penetrations=pens, experts=experts,
                            **common)  # fmt: skip
@@ -193,7 +184,7 @@ def evaluate_method(cfg: ExperimentConfig, run_dir: Path | None, out_csv: Path, 
     if cfg.trains:
         if run_dir is None:
             raise ValueError(f"{cfg.method!r} is a learned method: evaluating it needs its run folder")
-        tasks = model_tasks(cfg, test_set, str(RunPaths(run_dir).model), run_dir, pens, **common)
+        tasks = model_tasks(cfg, test_set, str(RunPaths(run_dir).model), pens, **common)
     else:
         controller = "baseline" if cfg.controller == "idm" else str(cfg.controller)
         tasks = make_tasks(test_set, method=cfg.method, controller=controller, penetrations=pens, **common)

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 from mrmel_sb3.callbacks import ActiveDecisionBudget, ExpertUsageCallback
@@ -26,9 +27,8 @@ from mrmel_sb3.experiments import factory
 from mrmel_sb3.experiments.checkpoints import CheckpointEveryCallback, latest_checkpoint, load_env_state
 from mrmel_sb3.experiments.compare import Benefit, aggregate_benefit, mean_by_key
 from mrmel_sb3.experiments.config import ExperimentConfig, from_dict, load_config
-from mrmel_sb3.experiments.evaluation import make_tasks, run_tasks
+from mrmel_sb3.experiments.evaluation import make_tasks, model_tasks, run_tasks
 from mrmel_sb3.experiments.runs import CONFIG_FILE, RunPaths, write_config
-from mrmel_sb3.experiments.task_gate import fit_task_gate, model_tasks, training_contexts
 
 
 class HeldOutEvalCallback(BaseCallback):
@@ -96,8 +96,7 @@ class HeldOutEvalCallback(BaseCallback):
             self._baseline = mean_by_key(rows)
         path = self.run.root / "eval_policy.zip"
         self.model.save(path)
-        # with a task gate, the curve is the method's: the gate's other experts drive their tasks
-        rows = run_tasks(model_tasks(cfg, self.scenarios, str(path), self.run.root, cfg.env.penetration, **common),
+        rows = run_tasks(model_tasks(cfg, self.scenarios, str(path), cfg.env.penetration, **common),
                          workers=workers, progress=False)  # fmt: skip
         benefits = {pen: aggregate_benefit(mean_by_key([r for r in rows if r["penetration"] == pen]), self._baseline)
                     for pen in cfg.env.penetration}  # fmt: skip
@@ -208,11 +207,7 @@ def train(cfg: ExperimentConfig, run_dir: str | Path, resume: bool = False, prog
     th.set_num_threads(cfg.train.torch_threads)  # the learner's share of the cores (the SUMO workers need theirs)
 
     train_set, test_set, city = factory.scenario_sets(cfg.env)
-    gate = None
-    if cfg.task_gate.enabled:  # measured and fit before PPO; a resumed run loads the fitted gate
-        gate = fit_task_gate(cfg, run.root, train_set, city, factory.scenario_source(cfg.env), workers=cfg.env.n_sims,
-                             progress=progress_bar)  # fmt: skip
-    raw = factory.make_env(cfg, training_contexts(cfg, gate, train_set), seed=cfg.train.seed)
+    raw = factory.make_env(cfg, factory.with_penetrations(train_set, cfg.env.penetration), seed=cfg.train.seed)
     try:
         if checkpoint is not None:
             state = load_env_state(checkpoint)
@@ -222,9 +217,7 @@ def train(cfg: ExperimentConfig, run_dir: str | Path, resume: bool = False, prog
             stats = checkpoint / "vecnormalize.pkl"
             if stats.is_file():  # the reward scale continues where the checkpoint left it
                 env = VecNormalize.load(str(stats), env.venv)
-            model = factory.algorithm_class(cfg).load(
-                checkpoint / "model.zip", env=env, device="cpu", tensorboard_log=str(run.tensorboard)
-            )
+            model = PPO.load(checkpoint / "model.zip", env=env, device="cpu", tensorboard_log=str(run.tensorboard))
             print(f"resuming {cfg.method} from {checkpoint.name} at {getattr(model, 'av_decisions', 0)} AV decisions")
         else:
             env = factory.wrap_env(cfg, raw)
