@@ -11,10 +11,10 @@ Defaults are the real training setup of the sweep: ``configs/mrmel.yaml`` (the p
 10 epochs, 2 simulations × 128 slots, horizon 1000 s) with the sweep's overrides
 (``env.n_train_scenarios=2000``, ``ppo.n_steps=256``, ``ppo.batch_size=4096``, ``ppo.learning_rate=3e-4``,
 ``ppo.gamma=0.995``, ``policy.log_std_init=-1.0``, ``policy.expert_prior=[0.6,0.1,0.1,0.1,0.1]``) and the
-runner's learner threads (``train.torch_threads``, 1). Three sides, each with its own env built from the
+training's learner threads (``train.torch_threads``, 1). Three sides, each with its own env built from the
 same scenarios and seed:
 
-* ``mrmel``: ``factory.wrap_env`` + ``factory.make_model``, exactly what the runner trains: MRMEL mixing
+* ``mrmel``: ``factory.wrap_env`` + ``factory.make_model``, exactly what ``mrmel-sb3 train`` trains: MRMEL mixing
   in the VecEnv stack, ``MRMELPolicy`` with ``active_index`` (rollout inference on the occupied slots only);
 * ``mrmel_all_slots``: the same model with the policy's ``active_index=None`` (rollout inference on every
   slot, as plain PPO does): ``mrmel_all_slots`` vs ``ppo`` is the cost of what MRMEL adds (mixer, MRMEL
@@ -58,7 +58,7 @@ CONFIG = Path(__file__).resolve().parents[1] / "configs" / "mrmel.yaml"
 
 SIDES: tuple[str, ...] = ("mrmel", "mrmel_all_slots", "ppo")
 WHAT: dict[str, str] = {
-    "mrmel": "`factory.wrap_env` + `factory.make_model` as the runner trains it: MRMEL mixing (pool of five) "
+    "mrmel": "`factory.wrap_env` + `factory.make_model` as `mrmel-sb3 train` trains it: MRMEL mixing (pool of five) "
     "in the VecEnv stack, `MRMELPolicy(active_index=...)`: rollout inference on the occupied slots only",
     "mrmel_all_slots": "the same, but the policy's `active_index=None`: rollout inference on every slot",
     "ppo": 'plain `PPO("MlpPolicy")` over `VecNormalize(norm_obs=False)`, same net, hyperparameters and '
@@ -266,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
         os.environ["MRMEL_SB3_CACHE"] = tempfile.mkdtemp(prefix="mrmel-sb3-bench-cache-")
     cfg = load_config(CONFIG, overrides(args))
     threads = args.threads if args.threads is not None else cfg.train.torch_threads
-    torch.set_num_threads(threads)  # as the runner does
+    torch.set_num_threads(threads)  # as mrmel_sb3.experiments.train does
     train_set, _, _ = factory.scenario_sets(cfg.env)
     rollout = cfg.ppo.n_steps * cfg.env.n_sims * cfg.env.slots_per_sim
     wall = time.perf_counter()

@@ -10,7 +10,7 @@ running fault counts (``env/...``). The experiment CLI uses it; with the Python 
     model.learn(1_000_000, callback=SimMetricsCallback())
 
 Held-out evaluation during training (benefits against the all-human baseline) is
-:class:`mrmel_sb3.experiments.runner.HeldOutEvalCallback`.
+:class:`mrmel_sb3.experiments.train.HeldOutEvalCallback`.
 """
 
 from __future__ import annotations

@@ -653,7 +653,7 @@ class EcoDrivingVecEnv(VecEnv):
                 "EcoDrivingVecEnv: SB3's evaluate_policy / EvalCallback count every slot's episodes, the empty "
                 "slots' dummy episodes included, and report no traffic metric; evaluate with "
                 "mrmel_sb3.experiments.evaluation (run_tasks / `mrmel-sb3 evaluate`) or "
-                "mrmel_sb3.experiments.runner.HeldOutEvalCallback instead",
+                "mrmel_sb3.experiments.train.HeldOutEvalCallback instead",
                 UserWarning,
                 stacklevel=2,
             )

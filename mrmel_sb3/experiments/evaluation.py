@@ -224,7 +224,7 @@ def run_task(task: EvalTask) -> dict[str, Any]:
         "speed_limit": round(float(np.mean([a.speed_limit for a in context.inflow_approaches])), 3),
         "cycle": round(float(context.signal.cycle), 3),
         "demand": round(float(np.mean([a.demand for a in context.inflow_approaches])), 3),
-        # one built-in expert driving alone (e.g. a task gate's choice) is that expert's whole share
+        # one built-in expert driving alone (``expert:<name>``) is that expert's whole share
         "expert_shares": f"{task.experts[0]}=1.0000" if task.controller == "expert" else _shares_text(controller),
         "model_seed": task.model_seed,
         "horizon": task.horizon,

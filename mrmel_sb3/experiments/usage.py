@@ -45,7 +45,7 @@ def _bins(values: np.ndarray) -> tuple[np.ndarray, list[str]]:
 def _weights_and_shares(rows: Sequence[Mapping[str, Any]]) -> tuple[list[str], np.ndarray, np.ndarray]:
     """The experts, each row's vehicle weight and its shares as a ``(rows, experts)`` matrix."""
     shares = [parse_shares(str(r.get("expert_shares", ""))) for r in rows]
-    # every expert any row names (a task gate's rows name only the one expert that drove the task)
+    # every expert any row names (an ``expert:<name>`` row names only the one expert that drove)
     experts = list(dict.fromkeys(e for s in shares for e in s))
     weight = np.asarray([max(float(r.get("vehicles") or 1.0), 1.0) for r in rows])
     return experts, weight, np.asarray([[s.get(e, 0.0) for e in experts] for s in shares])
