@@ -1,9 +1,10 @@
 """The package's import graph: layers one way, no cycles, no function-local imports dodging either.
 
 Layers, lowest first: the core plugin (``mrmel_sb3/*.py``) ← the eco-driving task (``mrmel_sb3.ecodriving``)
-← the experiments (``mrmel_sb3.experiments``) ← the command line (``mrmel_sb3.experiments.cli``). A module
-may import its own layer and the layers below it. The graph is read with :mod:`ast` from the source
-(module-level and function-local imports), not from what an import loads.
+← the experiments (``mrmel_sb3.experiments``) ← the command line (``mrmel_sb3.experiments.cli`` and
+``mrmel_sb3.__main__``, which runs it). A module may import its own layer and the layers below it. The graph
+is read with :mod:`ast` from the source (module-level and function-local imports), not from what an import
+loads.
 """
 
 from __future__ import annotations
@@ -31,8 +32,8 @@ LOCAL_IMPORTS_ALLOWED: dict[str, str] = {
     "matplotlib": "the experiments extra; plotting only (also keeps a headless import free of a backend)",
     "tensorboard": "the experiments extra; reading event files for the plots only",
 }
-#: The command line: the top layer.
-CLI_MODULES = frozenset({"mrmel_sb3.experiments.cli"})
+#: The command line: the top layer (``python -m mrmel_sb3`` runs it too).
+CLI_MODULES = frozenset({"mrmel_sb3.experiments.cli", "mrmel_sb3.__main__"})
 
 
 @dataclass(frozen=True)

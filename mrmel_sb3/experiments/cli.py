@@ -16,12 +16,25 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from mrmel_sb3.ecodriving.emissions import EMISSION_MODEL_NAMES
+from mrmel_sb3.ecodriving.ray_backend import BACKENDS
+from mrmel_sb3.experiments.compare import compare, read_rows, write_table
+from mrmel_sb3.experiments.evaluate import evaluate
+from mrmel_sb3.experiments.plots import (
+    per_scenario_benefits,
+    plot_benefit_distribution,
+    plot_expert_usage,
+    plot_learning_curves,
+    reference_lines,
+    time_space_figure,
+)
+from mrmel_sb3.experiments.reproduce import quickstart, reproduce
+from mrmel_sb3.experiments.train import train_from_config
+from mrmel_sb3.experiments.usage import expert_usage_table, plot_usage_by_feature, write_usage_table
+from mrmel_sb3.version import __version__
+
 
 def _parser() -> argparse.ArgumentParser:
-    from mrmel_sb3.ecodriving.emissions import EMISSION_MODEL_NAMES
-    from mrmel_sb3.ecodriving.ray_backend import BACKENDS
-    from mrmel_sb3.version import __version__
-
     parser = argparse.ArgumentParser(prog="mrmel-sb3", description="MRMEL for Stable-Baselines3: eco-driving on SUMO")
     parser.add_argument("--version", action="version", version=f"mrmel-sb3 {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -150,22 +163,15 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "compare":
-        from mrmel_sb3.experiments.compare import compare, read_rows, write_table
-
         results = compare(read_rows(args.csv), baseline=args.baseline)
         csv_path, md_path = write_table(results, args.out)
         print(md_path.read_text(), end="")
         print(f"wrote {csv_path} and {md_path}")
         return 0
     if args.command == "plot" and args.kind == "usage":
-        from mrmel_sb3.experiments.plots import plot_expert_usage
-
         print(f"wrote {plot_expert_usage(args.logdir, args.out)}")
         return 0
     if args.command == "plot" and args.kind == "expert-shares":
-        from mrmel_sb3.experiments.compare import read_rows
-        from mrmel_sb3.experiments.usage import expert_usage_table, plot_usage_by_feature, write_usage_table
-
         table = expert_usage_table(read_rows(args.csv))
         csv_path, md_path = write_usage_table(table, args.out)
         png = plot_usage_by_feature(table, Path(args.out) / "expert_usage.png", method=args.method)
@@ -173,16 +179,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         print(f"wrote {csv_path}, {md_path} and {png}")
         return 0
     if args.command == "plot" and args.kind == "curves":
-        from mrmel_sb3.experiments.compare import compare, read_rows
-        from mrmel_sb3.experiments.plots import plot_learning_curves, reference_lines
-
         refs = reference_lines(compare(read_rows(args.reference))) if args.reference else None
         print(f"wrote {plot_learning_curves(args.runs, args.out, references=refs, colour_by=args.colour_by)}")
         return 0
     if args.command == "plot" and args.kind == "benefits":
-        from mrmel_sb3.experiments.compare import read_rows
-        from mrmel_sb3.experiments.plots import per_scenario_benefits, plot_benefit_distribution
-
         rows = read_rows(args.csv)
         if args.penetration is not None:
             rows = [r for r in rows if r["method"] == args.baseline or float(r["penetration"]) == args.penetration]
@@ -194,8 +194,6 @@ def _dispatch(args: argparse.Namespace) -> int:
 
     # The rest needs the SUMO task.
     if args.command == "train":
-        from mrmel_sb3.experiments.train import train_from_config
-
         if args.backend is not None:
             args.overrides.append(f"env.backend={args.backend}")
         if args.ray_address is not None:
@@ -204,8 +202,6 @@ def _dispatch(args: argparse.Namespace) -> int:
                           progress_bar=not args.no_progress)  # fmt: skip
         return 0
     if args.command == "evaluate":
-        from mrmel_sb3.experiments.evaluate import evaluate
-
         path = evaluate(args.what, args.out, config=args.config, profile=args.profile, dataset=args.dataset,
                         split=args.split, n_scenarios=args.n_scenarios, penetrations=args.penetration,
                         seeds=args.seeds, horizon=args.horizon, method=args.method,
@@ -214,23 +210,17 @@ def _dispatch(args: argparse.Namespace) -> int:
         print(f"wrote {path}")
         return 0
     if args.command == "plot" and args.kind == "time-space":
-        from mrmel_sb3.experiments.plots import time_space_figure
-
         png = time_space_figure(args.what, args.out, config=args.config, profile=args.profile, dataset=args.dataset,
                                 scenario=args.scenario, penetration=args.penetration, seed=args.seed,
                                 horizon=args.horizon)  # fmt: skip
         print(f"wrote {png}")
         return 0
     if args.command == "reproduce":
-        from mrmel_sb3.experiments.reproduce import reproduce
-
         reproduce(args.out, args.runs, budget=args.budget, methods=args.methods, variants=args.variants,
                   configs_dir=args.configs, train_seeds=args.train_seeds, seeded_methods=args.seeded_methods,
                   overrides=args.overrides)  # fmt: skip
         return 0
     if args.command == "quickstart":
-        from mrmel_sb3.experiments.reproduce import quickstart
-
         quickstart(args.timesteps, args.out)
         return 0
     raise ValueError(f"unknown command {args.command!r}")

@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import csv
 from collections import defaultdict
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -22,12 +23,21 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")  # headless: no display on servers and CI
-import csv
-
 import matplotlib.pyplot as plt
 import numpy as np
 
+from mrmel_sb3.experiments import factory
 from mrmel_sb3.experiments.compare import aggregate_benefit, mean_by_key
+from mrmel_sb3.experiments.evaluate import (
+    EXPERT_PREFIX,
+    FIXED_CONTROLLERS,
+    env_with_source,
+    fixed_controller_config,
+    fixed_expert,
+)
+from mrmel_sb3.experiments.evaluation import EvalTask, make_controller
+from mrmel_sb3.experiments.runs import model_and_config
+from mrmel_sb3.experiments.timespace import record_time_space
 
 SHARE_PREFIX = "mrmel/expert_share/"
 REWARD_TAGS = ("rollout/ep_rew_mean", "eval/mean_reward")
@@ -367,18 +377,6 @@ def time_space_figure(
     :param horizon: seconds simulated
     :raises ValueError: an invalid argument, before the episode runs
     """
-    from mrmel_sb3.experiments import factory
-    from mrmel_sb3.experiments.evaluate import (
-        EXPERT_PREFIX,
-        FIXED_CONTROLLERS,
-        env_with_source,
-        fixed_controller_config,
-        fixed_expert,
-    )
-    from mrmel_sb3.experiments.evaluation import EvalTask, make_controller
-    from mrmel_sb3.experiments.runs import model_and_config
-    from mrmel_sb3.experiments.timespace import record_time_space
-
     task_kwargs: dict[str, Any]
     if str(what).startswith(EXPERT_PREFIX):
         name, cfg = fixed_expert("plot time-space", what, config)

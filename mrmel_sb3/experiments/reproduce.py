@@ -15,12 +15,21 @@ from dataclasses import replace
 from pathlib import Path
 
 from mrmel_sb3.experiments.checkpoints import latest_checkpoint
-from mrmel_sb3.experiments.compare import PAPER_ORDER
+from mrmel_sb3.experiments.compare import PAPER_ORDER, compare, read_rows, table, write_table
 from mrmel_sb3.experiments.config import ExperimentConfig, load_config
 from mrmel_sb3.experiments.evaluate import evaluate_method
 from mrmel_sb3.experiments.factory import scenario_source
+from mrmel_sb3.experiments.plots import (
+    per_scenario_benefits,
+    plot_benefit_distribution,
+    plot_expert_usage,
+    plot_learning_curves,
+    reference_lines,
+    time_space_figure,
+)
 from mrmel_sb3.experiments.runs import CURVE_FILE, RunPaths, default_configs_dir, is_trained
 from mrmel_sb3.experiments.train import train
+from mrmel_sb3.experiments.usage import expert_usage_table, plot_usage_by_feature, write_usage_table
 
 #: Overrides of every method's config for the one-command reproduction (about 60 minutes on 2 cores).
 REPRODUCE_SETTINGS: tuple[str, ...] = (
@@ -101,17 +110,6 @@ def reproduce(
     :return: the summary ``README.md``
     :raises ValueError: an invalid argument or a missing config, before any training
     """
-    from mrmel_sb3.experiments.compare import compare, read_rows, write_table
-    from mrmel_sb3.experiments.plots import (
-        per_scenario_benefits,
-        plot_benefit_distribution,
-        plot_expert_usage,
-        plot_learning_curves,
-        reference_lines,
-        time_space_figure,
-    )
-    from mrmel_sb3.experiments.usage import expert_usage_table, plot_usage_by_feature, write_usage_table
-
     configs_path = Path(configs_dir) if configs_dir else default_configs_dir()
     budget = budget if budget is not None else REPRODUCE_BUDGET
     if budget < 1:
@@ -213,8 +211,6 @@ def quickstart(timesteps: int | None = None, out: str | Path = "runs/quickstart"
     :param out: run and evaluation folder
     :return: the evaluation CSV of MRMEL
     """
-    from mrmel_sb3.experiments.compare import compare, read_rows, table
-
     out = Path(out)
     overrides = [f"train.av_decisions={timesteps}"] if timesteps is not None else []
     cfg_path = default_configs_dir() / "quickstart.yaml"

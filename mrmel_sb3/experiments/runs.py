@@ -8,12 +8,16 @@ during training), ``model.zip``, ``vecnormalize.pkl`` and ``done.json`` once tra
 from __future__ import annotations
 
 import json
+import warnings
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
+from stable_baselines3.common.save_util import json_to_data
 
 from mrmel_sb3.experiments.config import ExperimentConfig, load_config
+from mrmel_sb3.spaces import MRMELActionSpace
 
 CONFIG_FILE = "config.yaml"
 #: Held-out evaluation during training, one row per evaluation and penetration (``plot curves``).
@@ -123,13 +127,6 @@ def check_model_file(model: Path, cfg: ExperimentConfig, cfg_path: Path | None =
     :param cfg_path: where that config came from (for the message)
     :raises ValueError: unreadable zip, no MRMEL action space, other experts or gating than the config's
     """
-    import warnings
-    import zipfile
-
-    from stable_baselines3.common.save_util import json_to_data
-
-    from mrmel_sb3.spaces import MRMELActionSpace
-
     allowed = "allowed: a model.zip saved by mrmel-sb3 train (PPO with MRMELPolicy)"
     try:
         with zipfile.ZipFile(model) as archive:

@@ -17,9 +17,11 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import torch as th
 import yaml
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.vec_env import VecNormalize
 
 from mrmel_sb3.callbacks import ActiveDecisionBudget, ExpertUsageCallback
 from mrmel_sb3.ecodriving.callbacks import SimMetricsCallback
@@ -29,6 +31,7 @@ from mrmel_sb3.experiments.compare import Benefit, aggregate_benefit, mean_by_ke
 from mrmel_sb3.experiments.config import ExperimentConfig, from_dict, load_config
 from mrmel_sb3.experiments.evaluation import make_tasks, model_tasks, run_tasks
 from mrmel_sb3.experiments.runs import CONFIG_FILE, RunPaths, write_config
+from mrmel_sb3.experiments.usage import weighted_shares
 
 
 class HeldOutEvalCallback(BaseCallback):
@@ -141,8 +144,6 @@ def eval_details(rows: Sequence[dict[str, Any]]) -> dict[str, float]:
 
     :param rows: evaluation rows (:func:`~mrmel_sb3.experiments.evaluation.run_tasks`)
     """
-    from mrmel_sb3.experiments.usage import weighted_shares
-
     out: dict[str, float] = {}
     for pen in sorted({float(r["penetration"]) for r in rows}):
         sub = [r for r in rows if float(r["penetration"]) == pen]
@@ -193,9 +194,6 @@ def train(cfg: ExperimentConfig, run_dir: str | Path, resume: bool = False, prog
     :param progress_bar: show SB3's progress bar
     :return: path of the final model
     """
-    import torch as th
-    from stable_baselines3.common.vec_env import VecNormalize
-
     if not cfg.trains:
         raise ValueError(
             f"method {cfg.method!r} is the fixed controller {cfg.controller!r}; evaluate it instead of training"
