@@ -214,8 +214,8 @@ def learn(model: PPO, s: Settings, active_index: int, name: str, callbacks: Sequ
     model.learn(10**12, callback=[*callbacks, budget], tb_log_name=name)
     seconds = time.perf_counter() - start
     model.save(s.out / f"{name}.zip")
-    print(f"trained {name} for {getattr(model, 'av_decisions', 0)} AV decisions ({model.num_timesteps} slot-steps) in {seconds:.0f} s "
-          f"(TensorBoard: tensorboard --logdir {s.tensorboard})")  # fmt: skip
+    print(f"trained {name} for {getattr(model, 'av_decisions', 0)} AV decisions ({model.num_timesteps} slot-steps) "
+          f"in {seconds:.0f} s (TensorBoard: tensorboard --logdir {s.tensorboard})")  # fmt: skip
     return Path(model.logger.get_dir() or s.tensorboard)
 
 

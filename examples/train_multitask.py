@@ -2,10 +2,11 @@
 
 The baseline MRMEL is measured against: one policy over every training task, conditioned on each task's
 context through the observation (the approach's signal timing, speed limit, length and grade and the AV
-penetration are observed features, :data:`CONTEXT`), learning the acceleration itself. This example shows that the eco-driving env is
-an ordinary SB3 ``VecEnv``: an SB3 policy trains on :class:`~mrmel_sb3.ecodriving.vec_env.EcoDrivingVecEnv`
-directly, with no ``MRMELVecEnv`` and no ``MRMELPolicy``; only the slot bookkeeping (train on occupied
-slots, normalise rewards from them, budget in AV decisions) stays.
+penetration are observed features, :data:`CONTEXT`), learning the acceleration itself. This example shows
+that the eco-driving env is an ordinary SB3 ``VecEnv``: an SB3 policy trains on
+:class:`~mrmel_sb3.ecodriving.vec_env.EcoDrivingVecEnv` directly, with no ``MRMELVecEnv`` and no
+``MRMELPolicy``; only the slot bookkeeping (train on occupied slots, normalise rewards from them, budget in
+AV decisions) stays.
 
 Usage::
 

@@ -47,9 +47,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in the run folder")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.add_argument("--backend", choices=BACKENDS, default=None,
-                   help="where the simulations run: local worker processes or Ray actors (default: the config's env.backend, local)")  # fmt: skip
+                   help="where the simulations run: local worker processes or Ray actors "
+                        "(default: the config's env.backend, local)")  # fmt: skip
     p.add_argument("--ray-address", default=None,
-                   help="Ray cluster address for --backend ray: auto, HOST:6379 or ray://HOST:10001 (default: a local instance on 127.0.0.1)")  # fmt: skip
+                   help="Ray cluster address for --backend ray: auto, HOST:6379 or ray://HOST:10001 "
+                        "(default: a local instance on 127.0.0.1)")  # fmt: skip
 
     p = sub.add_parser("evaluate", help="evaluate a trained model or a built-in controller on a scenario set")
     p.add_argument(
@@ -61,7 +63,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--profile", default=None, help="built-in scenario profile (default: the config's)")
     p.add_argument("--dataset", default=None, help="IntersectionZoo city or intersection folder instead of a profile")
     p.add_argument("--split", choices=("test", "train", "all"), default="test",
-                   help="test: the config's held-out split (env.eval_split: test or validation); train; all (default: %(default)s)")  # fmt: skip
+                   help="test: the config's held-out split (env.eval_split: test or validation); train; all "
+                        "(default: %(default)s)")  # fmt: skip
     p.add_argument("--n-scenarios", type=int, default=None, help="limit the number of scenarios")
     p.add_argument("--penetration", type=float, action="append", default=None, help="AV penetration (repeatable)")
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="simulation seeds")
@@ -70,7 +73,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--emission-model", choices=EMISSION_MODEL_NAMES, default=None,
                    help="CO2 model: sumo (HBEFA4, default) or neuralmoves (the paper's MOVES surrogates)")  # fmt: skip
     p.add_argument("--residual-scale", type=float, default=1.0,
-                   help="factor on a trained model's residual; 0 applies its chosen experts alone, an ablation (default: %(default)s)")  # fmt: skip
+                   help="factor on a trained model's residual; 0 applies its chosen experts alone, an ablation "
+                        "(default: %(default)s)")  # fmt: skip
     p.add_argument("--workers", type=int, default=1, help="local worker processes (default: %(default)s)")
     p.add_argument(
         "--backend", choices=BACKENDS, default="local", help="where to run the episodes (default: %(default)s)"
@@ -91,9 +95,11 @@ def _parser() -> argparse.ArgumentParser:
     q = kinds.add_parser("curves", help="held-out benefit against AV decisions for training runs (learning curves)")
     q.add_argument("runs", nargs="+", help="training run folders (each with the eval_curve.csv training writes)")
     q.add_argument("--reference", nargs="+", default=[], metavar="CSV",
-                   help="evaluation CSVs of fixed controllers and the baseline on the same held-out tasks: dashed lines")  # fmt: skip
+                   help="evaluation CSVs of fixed controllers and the baseline on the same held-out tasks: "
+                        "dashed lines")  # fmt: skip
     q.add_argument("--colour-by", choices=("method", "run"), default="method",
-                   help="one colour per method (training seeds alike) or per run (a sweep) (default: %(default)s)")  # fmt: skip
+                   help="one colour per method (training seeds alike) or per run (a sweep) "
+                        "(default: %(default)s)")  # fmt: skip
     q.add_argument("--out", default="results/learning_curves.png", help="PNG to write (default: %(default)s)")
     q = kinds.add_parser("time-space", help="time-space diagram of one scenario (Figure 3)")
     q.add_argument("what", help="a run folder / model .zip, idm / glosa / sumo, or expert:<name>")
@@ -119,14 +125,17 @@ def _parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("reproduce", help="train and evaluate every method, then write results/ (table, figures)")
     p.add_argument("--budget", type=int, default=None,
-                   help="training budget per method in AV decisions (active slot-steps; default: the reproduction's)")  # fmt: skip
+                   help="training budget per method in AV decisions (active slot-steps; "
+                        "default: the reproduction's)")  # fmt: skip
     p.add_argument("--methods", nargs="+", default=None,
-                   help="methods to train and evaluate (default: the paper's table, the paper's MRMEL and the recipe's)")  # fmt: skip
+                   help="methods to train and evaluate "
+                        "(default: the paper's table, the paper's MRMEL and the recipe's)")  # fmt: skip
     p.add_argument("--variants", action="store_true",
                    help="add our MRMEL variant: soft gating (behind the recipe on validation)")  # fmt: skip
     p.add_argument("--configs", default=None, help="folder of the YAML configs (default: the packaged ones)")
     p.add_argument("--train-seeds", type=int, default=1,
-                   help="independently trained models of each --seeded-methods method (default: %(default)s)")  # fmt: skip
+                   help="independently trained models of each --seeded-methods method "
+                        "(default: %(default)s)")  # fmt: skip
     p.add_argument("--seeded-methods", nargs="+", default=None, metavar="METHOD",
                    help="methods trained --train-seeds times (default: mrmel mrtl)")  # fmt: skip
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",

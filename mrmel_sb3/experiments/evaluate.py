@@ -117,7 +117,8 @@ def evaluate(
     fixed = what in FIXED_CONTROLLERS or is_expert
     if fixed and residual_scale != 1.0:
         raise ValueError(
-            f"--residual-scale={residual_scale} is invalid for {what!r}: it has no residual; use it with a trained model"
+            f"--residual-scale={residual_scale} is invalid for {what!r}: it has no residual; "
+            "use it with a trained model"
         )
     if split not in SPLITS:
         raise ValueError(f"split={split!r} is invalid; allowed: {list(SPLITS)}")
@@ -152,7 +153,8 @@ def evaluate(
         if not 0.0 <= p <= 1.0:
             raise ValueError(f"--penetration={p} is invalid; must be in [0, 1]")
     common: dict[str, Any] = dict(city=city, seeds=seeds, horizon=horizon if horizon is not None else env_cfg.horizon,
-                  warmup=env_cfg.warmup, n_slots=env_cfg.slots_per_sim, scenario_source=factory.scenario_source(env_cfg),
+                  warmup=env_cfg.warmup, n_slots=env_cfg.slots_per_sim,
+                  scenario_source=factory.scenario_source(env_cfg),
                   emission_model=emission_model or env_cfg.emission_model, model_seed=model_seed,
                   residual_scale=residual_scale)  # fmt: skip
     if model_path is not None:
@@ -178,8 +180,9 @@ def evaluate_method(cfg: ExperimentConfig, run_dir: Path | None, out_csv: Path, 
     """
     _, test_set, city = factory.scenario_sets(cfg.env)
     common: dict[str, Any] = dict(city=city, seeds=cfg.evaluate.seeds, horizon=cfg.env.horizon,
-                  warmup=cfg.env.warmup, n_slots=cfg.env.slots_per_sim, scenario_source=factory.scenario_source(cfg.env),
-                  emission_model=cfg.env.emission_model, model_seed=cfg.train.seed if cfg.trains else 0)  # fmt: skip
+                  warmup=cfg.env.warmup, n_slots=cfg.env.slots_per_sim,
+                  scenario_source=factory.scenario_source(cfg.env), emission_model=cfg.env.emission_model,
+                  model_seed=cfg.train.seed if cfg.trains else 0)  # fmt: skip
     pens = cfg.evaluate.penetration
     if cfg.trains:
         if run_dir is None:

@@ -135,8 +135,9 @@ def reproduce(
     out, runs = Path(out), Path(runs)
     jobs = _jobs(configs, runs, train_seeds, seeded)
     started = time.time()
-    print(f"reproduce: {len(all_methods)} methods, budget {budget} AV decisions each"
-          f"{f', {train_seeds} training seeds for {seeded}' if train_seeds > 1 else ''}; settings: {' '.join(settings)}")  # fmt: skip
+    seeds_note = f", {train_seeds} training seeds for {seeded}" if train_seeds > 1 else ""
+    print(f"reproduce: {len(all_methods)} methods, budget {budget} AV decisions each{seeds_note}; "
+          f"settings: {' '.join(settings)}")  # fmt: skip
     for _, cfg, run_dir, name in jobs:
         if run_dir is not None:
             if is_trained(run_dir, budget):

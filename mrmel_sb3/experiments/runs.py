@@ -106,7 +106,8 @@ def model_and_config(what: str | Path, config: str | Path | None = None) -> tupl
         model, cfg_path = path, Path(config) if config else path.parent / CONFIG_FILE
     else:
         raise ValueError(
-            f"{str(what)!r} is neither a run folder, a model .zip, nor a controller; allowed controllers: idm, glosa, sumo"
+            f"{str(what)!r} is neither a run folder, a model .zip, nor a controller; "
+            "allowed controllers: idm, glosa, sumo"
         )
     if not model.is_file():
         raise ValueError(f"{str(model)!r} does not exist; train first (mrmel-sb3 train CONFIG)")
@@ -149,5 +150,6 @@ def check_model_file(model: Path, cfg: ExperimentConfig, cfg_path: Path | None =
         where = f"the config {str(cfg_path)!r}" if cfg_path is not None else "the config"
         raise ValueError(
             f"model file {str(model)!r} was trained with experts {list(space.expert_names)} ({space.gating} gating) "
-            f"but {where} has experts={list(cfg.experts)} ({cfg.gating}); pass --config with the model's training config"
+            f"but {where} has experts={list(cfg.experts)} ({cfg.gating}); "
+            "pass --config with the model's training config"
         )

@@ -244,8 +244,9 @@ def train(cfg: ExperimentConfig, run_dir: str | Path, resume: bool = False, prog
         env.save(str(run.root / "vecnormalize.pkl"))
     finally:
         raw.close()
+    # wall_seconds: this invocation, evaluations included
     done = {"num_timesteps": int(model.num_timesteps), "av_decisions": int(getattr(model, "av_decisions", 0)),
-            "time": time.time(), "wall_seconds": round(time.time() - started, 1)}  # this invocation, evaluations included  # fmt: skip
+            "time": time.time(), "wall_seconds": round(time.time() - started, 1)}  # fmt: skip
     run.done.write_text(json.dumps(done))
     return run.model
 
