@@ -38,7 +38,8 @@ from mrmel_sb3 import (
     MRMELPolicy,
 )
 from mrmel_sb3.ecodriving.context import ScenarioContext
-from mrmel_sb3.ecodriving.metrics import EpisodeMetrics, run_controller
+from mrmel_sb3.ecodriving.metrics import EpisodeMetrics
+from mrmel_sb3.ecodriving.rollout import run_controller
 from mrmel_sb3.ecodriving.scenarios import ScenarioSet
 from mrmel_sb3.ecodriving.vec_env import EcoDrivingVecEnv
 from mrmel_sb3.experiments.compare import aggregate_benefit
