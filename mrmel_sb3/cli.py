@@ -50,7 +50,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--horizon", type=float, default=None, help="episode length in s (default: the config's)")
     p.add_argument("--method", default=None, help="method name written in the CSV")
     p.add_argument("--emission-model", choices=EMISSION_MODEL_NAMES, default=None,
-                   help="CO2 model: sumo (HBEFA4, default) or neuralmoves (the paper's MOVES surrogates)")  # fmt: skip
+                   help="CO2 model: neuralmoves (the paper's MOVES surrogates, default) or sumo (HBEFA4)")  # fmt: skip
     p.add_argument("--residual-scale", type=float, default=1.0,
                    help="factor on a trained model's residual; 0 applies its chosen experts alone, an ablation (default: %(default)s)")  # fmt: skip
     p.add_argument("--min-confidence", type=float, default=0.0,

@@ -14,17 +14,23 @@ generated and imported scenarios alike:
   IntersectionZoo makes X a signalised "ghost" junction with more legs; here X is a plain priority
   junction (its only outgoing edge is ``X2TL``, so it only merges the two feeders).
 
-Demand: one Poisson arrival process per (route, depart lane), depart speed 5 m/s from the feeders, turn
-shares to the right/straight/left exits, each vehicle an AV with probability ``penetration``, its
-vehicle category from the vehicle mix (electric with probability ``electric_share``), human drivers with
-per-driver IDM parameters sampled around the IntersectionZoo values.
+Demand, as IntersectionZoo builds it: per approach, one Poisson arrival process per (route, depart lane) at
+``demand × feeder share × exit share`` veh/h, on every lane of ``X2TL`` (a turn bay ``X2TL_intern`` adds a
+lane at the stop line, not to the demand), departing from that lane of the feeder at 5 m/s; feeder shares
+10 % (A) / 90 % (B); exit shares by the context's turn rule
+(:meth:`~mrmel_sb3.ecodriving.context.ScenarioContext.exit_shares`). Each vehicle is an AV with
+probability ``penetration``, its vehicle category comes from the vehicle mix (electric with probability
+``electric_share``). Human drivers: with ``drivers="intersectionzoo"`` one vType per trip from
+IntersectionZoo's calibrated tables (:mod:`~mrmel_sb3.ecodriving.drivers`); with ``"lognormal"``
+:data:`HUMAN_DRIVERS` drivers per category with IDM parameters sampled around the passenger-car values.
 
 Identifiers in the route file (the simulation may rely on them):
 
-- route ``"{X}{F}_{d}"``: from feeder ``XF2X`` of approach X (F = ``A`` or ``B``) through ``X2TL`` to the
-  exit of movement d (``r``, ``s``, ``l``), e.g. ``"AB_s"`` = ``AB2A A2TL TL2C``;
-- vehicle ``"{route}_{depart lane}.{k}"``, e.g. ``"AB_s_1.17"``;
-- vType ``human_<class>_<fuel>_<age>y_<driver>`` or ``av_<class>_<fuel>_<age>y`` (see :func:`make_vtypes`).
+- route ``"{X}{F}_{Y}"``: from feeder ``XF2X`` of approach X (F = ``A`` or ``B``) through ``X2TL`` to the
+  exit ``TL2Y``, e.g. ``"AB_C"`` = ``AB2A A2TL TL2C``;
+- vehicle ``"{route}_{depart lane}.{k}"``, e.g. ``"AB_C_1.17"``;
+- vType ``human_<class>_<fuel>_<age>y_<driver>`` or ``av_<class>_<fuel>_<age>y`` (see :func:`make_vtypes`);
+  with IntersectionZoo's drivers ``human_<vehicle id>`` (one per trip) and ``av_<moves type>_<fuel>_<age>y``.
 
 Files are cached by content hash in :func:`default_cache_dir` and written atomically (temp file +
 rename), so concurrent worker processes can build the same scenario at the same time.
@@ -54,12 +60,14 @@ from mrmel_sb3.ecodriving.context import (  # noqa: F401  (emission_class is re-
     _hash,
     emission_class,
 )
+from mrmel_sb3.ecodriving.drivers import AV_VTYPE, IDM_COLUMNS, IDM_TABLE, LENGTHS, idm_table
 from mrmel_sb3.ecodriving.sumo_home import ensure_sumo_home, sumo_binary, sumo_version
 
 ensure_sumo_home()
 
-#: Bump when the generated files change for the same context.
-BUILDER_VERSION = 3
+#: Bump when the generated files change for the same context (4: IntersectionZoo's turn rule, demand lanes and
+#: drivers; caches of older builders are never reused).
+BUILDER_VERSION = 4
 #: Length of the feeder edges ``XA2X`` and ``XB2X`` of generated networks (m).
 FEEDER_LENGTH = 100.0
 #: Lane width of generated networks (m), as in IntersectionZoo.
@@ -80,7 +88,8 @@ NETCONVERT_OPTIONS: tuple[str, ...] = (
 #: Environment variable overriding the cache directory.
 CACHE_ENV = "MRMEL_SB3_CACHE"
 
-_DIRECTION_INDEX = {"r": 0, "s": 1, "l": 2}
+# MOVES source type of a vehicle class without one (the NeuralMOVES default, for the driver table)
+_MOVES_OF_CLASS = {"passenger": 21, "delivery": 32, "truck": 32, "bus": 42}
 _UNIT = {"A": (0.0, 1.0), "B": (1.0, 0.0), "C": (0.0, -1.0), "D": (-1.0, 0.0)}
 
 # Nominal IDM parameters per vehicle class: accel (m/s2), decel (m/s2), tau (s), minGap (m), length (m).
@@ -114,6 +123,7 @@ class VTypeInfo:
     :param tau: IDM desired time headway (s)
     :param min_gap: IDM minimal gap (m)
     :param length: vehicle length (m)
+    :param moves_type: MOVES source type (``None``: derived from the vehicle class by the emission model)
     """
 
     is_av: bool
@@ -127,6 +137,7 @@ class VTypeInfo:
     tau: float
     min_gap: float
     length: float
+    moves_type: int | None = None
 
 
 @dataclass(frozen=True)
@@ -206,47 +217,63 @@ def demand_seed(context: ScenarioContext) -> int:
     return int(_hash(data), 16)
 
 
-def make_vtypes(context: ScenarioContext) -> dict[str, VTypeInfo]:
-    """All vehicle types of a context's demand (deterministic from the context).
+def _stem(vehicle_class: str, moves_type: int | None, fuel: str, age: int) -> str:
+    # the MOVES type tells a passenger car (21) from a passenger truck (31), both ``passenger``
+    return f"{vehicle_class}{moves_type or ''}_{fuel}_{age}y"
 
-    Per vehicle-mix entry (and its electric variant when ``electric_share > 0``): :data:`HUMAN_DRIVERS`
-    human types ``human_<class>_<fuel>_<age>y_<k>`` with sampled IDM parameters, and one AV type
-    ``av_<class>_<fuel>_<age>y`` with IntersectionZoo's AV parameters (:data:`AV_PARAMS`).
+
+def make_vtypes(context: ScenarioContext) -> dict[str, VTypeInfo]:
+    """The vehicle types of a context's demand that do not depend on the trips (deterministic from the context).
+
+    Per vehicle-mix entry (and its electric variant when ``electric_share > 0``) one AV type
+    ``av_<class>[<moves type>]_<fuel>_<age>y``: IntersectionZoo's AV parameters (:data:`AV_PARAMS`; with
+    ``drivers="intersectionzoo"`` its whole ``RL_VEHICLE``, length 5 m). With ``drivers="lognormal"`` also
+    :data:`HUMAN_DRIVERS` human types ``human_<class>[<moves type>]_<fuel>_<age>y_<k>`` with sampled IDM
+    parameters; IntersectionZoo's human drivers are one vType per trip, made with the routes
+    (:attr:`BuiltScenario.vtypes` has them all).
 
     :param context: the scenario context
     :return: vType id -> info, in a fixed order
     """
     rng = np.random.default_rng(demand_seed(context))  # the same human drivers at every penetration
+    izoo = context.drivers == "intersectionzoo"
     out: dict[str, VTypeInfo] = {}
     for entry in context.vehicle_mix:
         variants = [False, True] if context.electric_share > 0 else [False]
         for electric in variants:
             fuel = "electric" if electric else entry.fuel
-            stem = f"{entry.vehicle_class}_{fuel}_{entry.age}y"
+            stem = _stem(entry.vehicle_class, entry.moves_type, fuel, entry.age)
             nominal = _NOMINAL[entry.vehicle_class]
             common: dict[str, Any] = {
                 "vehicle_class": entry.vehicle_class,
                 "fuel": fuel,
                 "age": entry.age,
-                "emission_class": emission_class(entry.vehicle_class, entry.fuel, entry.age, electric),
+                "emission_class": emission_class(
+                    entry.vehicle_class, entry.fuel, entry.age, electric, moves_type=entry.moves_type
+                ),
                 "electric": electric,
-                "length": nominal["length"],
+                "moves_type": entry.moves_type,
             }
-            for k in range(HUMAN_DRIVERS):
-                params: dict[str, Any] = {
-                    key: round(float(nominal[key] * np.clip(np.exp(sigma * rng.standard_normal()), 0.5, 2.0)), 3)
-                    for key, sigma in _SPREAD.items()
-                }
-                out[f"human_{stem}_{k}"] = VTypeInfo(is_av=False, **common, **params)
-            params = dict(AV_PARAMS)
-            out[f"av_{stem}"] = VTypeInfo(is_av=True, **common, **params)
+            if not izoo:
+                for k in range(HUMAN_DRIVERS):
+                    params: dict[str, Any] = {
+                        key: round(float(nominal[key] * np.clip(np.exp(sigma * rng.standard_normal()), 0.5, 2.0)), 3)
+                        for key, sigma in _SPREAD.items()
+                    }
+                    out[f"human_{stem}_{k}"] = VTypeInfo(is_av=False, **common, **params, length=nominal["length"])
+                av: dict[str, Any] = {**AV_PARAMS, "length": nominal["length"]}
+            else:
+                av = dict(AV_VTYPE)
+            out[f"av_{stem}"] = VTypeInfo(is_av=True, **common, **av)
     return out
 
 
-def _vtype_xml(vtype_id: str, info: VTypeInfo) -> str:
+def _vtype_xml(vtype_id: str, info: VTypeInfo, izoo: bool) -> str:
     attrs = {
         "id": vtype_id,
-        "vClass": info.vehicle_class,
+        # IntersectionZoo leaves every vType at SUMO's default class (passenger): its buses and trucks get the
+        # passenger defaults of the attributes not set here (speedDev, maxSpeed, lane permissions)
+        "vClass": "passenger" if izoo else info.vehicle_class,
         "emissionClass": info.emission_class,
         "carFollowModel": "IDM",
         "accel": f"{info.accel:g}",
@@ -255,7 +282,9 @@ def _vtype_xml(vtype_id: str, info: VTypeInfo) -> str:
         "minGap": f"{info.min_gap:g}",
         "length": f"{info.length:g}",
     }
-    if info.is_av:
+    if izoo:
+        attrs.update(speedFactor="1")  # SUMO's default speedDev (0.1) stays, for humans and AVs alike
+    elif info.is_av:
         attrs.update(speedFactor="1", speedDev="0")  # the policy sets the speed; no hidden speed spread
     return "    <vType " + " ".join(f"{k}={quoteattr(v)}" for k, v in attrs.items()) + "/>"
 
@@ -270,11 +299,13 @@ class NetTopology:
     :param approach_edges: per approach with lanes, incoming edges from junction X to ``TL``
     :param exit_edges: per exit, the edge ``TL2X``
     :param feeders: per approach, feeder letter (``"A"``, ``"B"``...) -> (edge id, lanes connected to the approach)
+    :param approach_lanes: per approach, the lanes of ``X2TL`` (without the lane a turn bay adds)
     """
 
     approach_edges: dict[str, tuple[str, ...]]
     exit_edges: dict[str, str]
     feeders: dict[str, dict[str, tuple[str, tuple[int, ...]]]]
+    approach_lanes: dict[str, int] = field(default_factory=dict)
 
 
 def read_topology(net_file: str | Path, tl_id: str = "TL") -> NetTopology:
@@ -295,6 +326,7 @@ def read_topology(net_file: str | Path, tl_id: str = "TL") -> NetTopology:
     approach_edges: dict[str, tuple[str, ...]] = {}
     exit_edges: dict[str, str] = {}
     feeders: dict[str, dict[str, tuple[str, tuple[int, ...]]]] = {}
+    approach_lanes: dict[str, int] = {}
     for name in APPROACH_NAMES:
         if f"{tl_id}2{name}" in edges:
             exit_edges[name] = f"{tl_id}2{name}"
@@ -308,6 +340,7 @@ def read_topology(net_file: str | Path, tl_id: str = "TL") -> NetTopology:
                 raise ValueError(f"network {net_file}: approach edge {chain[-1]} does not lead to {tl_id}")
             chain.append(nxt[0])
         approach_edges[name] = tuple(chain)
+        approach_lanes[name] = sum(1 for _ in edges[first].iter("lane"))
         node = edges[first].get("from", "")
         feeders[name] = {}
         for eid in sorted(by_to.get(node, [])):
@@ -316,7 +349,7 @@ def read_topology(net_file: str | Path, tl_id: str = "TL") -> NetTopology:
                 feeders[name][letter] = (eid, tuple(sorted(lanes_to[(eid, first)])))
     if not approach_edges:
         raise ValueError(f"network {net_file}: no approach edge X2{tl_id} (X in {', '.join(APPROACH_NAMES)})")
-    return NetTopology(approach_edges, exit_edges, feeders)
+    return NetTopology(approach_edges, exit_edges, feeders, approach_lanes)
 
 
 def _network_files(context: ScenarioContext) -> dict[str, str]:
@@ -458,16 +491,6 @@ def _check_program(net_file: Path, context: ScenarioContext) -> None:
 # --- demand -------------------------------------------------------------------------------------------
 
 
-def _turn_shares(context: ScenarioContext, approach: str) -> dict[str, float]:
-    # a movement without exit (T junction) gives its share to the others, proportionally
-    present = context.destinations(approach)
-    shares = {d: context.turn_shares[_DIRECTION_INDEX[d]] for d in present}
-    total = sum(shares.values())
-    if total <= 0:  # only movements whose nominal share is 0 exist: split evenly
-        return {d: 1.0 / len(shares) for d in shares}
-    return {d: s / total for d, s in shares.items()}
-
-
 def _route_key(context: ScenarioContext, seed: int, horizon: float) -> str:
     extra: list[object] = [BUILDER_VERSION, seed, horizon]
     if context.net_file is not None:  # the routes depend on the dataset net's feeders
@@ -477,38 +500,39 @@ def _route_key(context: ScenarioContext, seed: int, horizon: float) -> str:
 
 
 def _routes_xml(
-    context: ScenarioContext, topology: NetTopology, vtypes: dict[str, VTypeInfo], seed: int, horizon: float
-) -> str:
-    # The stream ignores the penetration: the same scenario and seed give the same arrivals, routes and
-    # vehicles at every penetration (common random numbers), and the AVs at a lower penetration are a
+    context: ScenarioContext, topology: NetTopology, seed: int, horizon: float
+) -> tuple[str, dict[str, VTypeInfo]]:
+    """The route file's text and every vType it declares."""
+    # The stream ignores the penetration: the same scenario and seed give the same arrivals, routes, vehicles
+    # and human drivers at every penetration (common random numbers), and the AVs at a lower penetration are a
     # subset of those at a higher one (is_av = u < p on the same u), so a method is compared with the
     # all-human baseline on exactly the same traffic.
     rng = np.random.default_rng([seed, demand_seed(context)])
+    vtypes = make_vtypes(context)
     routes: list[str] = []
     arrivals: list[tuple[float, str, str, int]] = []  # (depart, route id, vehicle id stem, lane)
     for approach in context.inflow_approaches:  # a single-approach task: the other approaches stay empty
         chain = topology.approach_edges.get(approach.name)
         if chain is None:
             raise ValueError(f"ScenarioContext {context.name!r}: the network has no approach edge {approach.name}2TL")
+        # IntersectionZoo's demand lanes: those of X2TL, without the lane a turn bay adds at the stop line
+        lanes = tuple(range(topology.approach_lanes.get(approach.name, approach.lanes)))
         feeders = topology.feeders.get(approach.name, {})
         shares = {f: FEEDER_SHARES[f] for f in FEEDER_SHARES if f in feeders}
+        feeder_edges: dict[str, str | None] = {f: feeders[f][0] for f in shares}
         if not shares:  # unusual dataset net: depart on the approach itself
-            feeder_edges: dict[str, tuple[str | None, tuple[int, ...]]] = {"0": (None, tuple(range(approach.lanes)))}
-            shares = {"0": 1.0}
-        else:
-            feeder_edges = {f: (feeders[f][0], feeders[f][1]) for f in shares}
+            feeder_edges, shares = {"0": None}, {"0": 1.0}
         total = sum(shares.values())
-        for letter, (feeder, lanes) in feeder_edges.items():
-            for direction, turn_share in _turn_shares(context, approach.name).items():
-                target = context.destinations(approach.name)[direction]
+        for letter, feeder in feeder_edges.items():
+            for target, exit_share in context.exit_shares(approach.name).items():
                 exit_edge = topology.exit_edges.get(target)
                 if exit_edge is None:
                     raise ValueError(f"ScenarioContext {context.name!r}: the network has no exit edge TL2{target}")
-                route_id = f"{approach.name}{letter}_{direction}"
+                route_id = f"{approach.name}{letter}_{target}"
                 edges = ([feeder] if feeder else []) + list(chain) + [exit_edge]
                 routes.append(f'    <route id="{route_id}" edges="{" ".join(edges)}"/>')
-                # veh/s per depart lane of this (route, lane) process
-                rate = approach.flow / 3600.0 * shares[letter] / total * turn_share / len(lanes)
+                # veh/s of each (route, depart lane) process
+                rate = approach.demand / 3600.0 * shares[letter] / total * exit_share
                 for lane in lanes:
                     if rate <= 0:
                         continue
@@ -521,7 +545,7 @@ def _routes_xml(
                     for k, t in enumerate(times[times < horizon]):
                         arrivals.append((float(t), route_id, f"{route_id}_{lane}.{k}", lane))
     arrivals.sort(key=lambda a: (a[0], a[2]))
-    # vehicle categories: mix entry, electric, AV, driver
+    # vehicle categories: mix entry, electric, AV, driver (all drawn for every trip: common random numbers)
     mix = context.vehicle_mix
     weights = np.array([e.share for e in mix])
     n = len(arrivals)
@@ -529,24 +553,48 @@ def _routes_xml(
     electric = rng.random(n) < context.electric_share
     is_av = rng.random(n) < context.penetration
     driver = rng.integers(0, HUMAN_DRIVERS, size=n)
+    izoo = context.drivers == "intersectionzoo"
+    row_u = rng.random(n) if izoo else np.zeros(n)  # IntersectionZoo: one table row per trip
     lines = [
         '<?xml version="1.0" encoding="UTF-8"?>',
         f"<!-- mrmel-sb3 scenario {context.name} seed {seed} -->",
         "<routes>",
     ]
-    lines += [_vtype_xml(vid, info) for vid, info in vtypes.items()]
-    lines += routes
+    vehicles: list[str] = []
     for i, (t, route_id, vid, lane) in enumerate(arrivals):
         entry = mix[entry_idx[i]]
         fuel = "electric" if electric[i] else entry.fuel
-        stem = f"{entry.vehicle_class}_{fuel}_{entry.age}y"
-        vtype = f"av_{stem}" if is_av[i] else f"human_{stem}_{driver[i]}"
-        lines.append(
+        stem = _stem(entry.vehicle_class, entry.moves_type, fuel, entry.age)
+        if is_av[i]:
+            vtype = f"av_{stem}"
+        elif izoo:
+            vtype = f"human_{vid}"
+            moves_type = entry.moves_type or _MOVES_OF_CLASS[entry.vehicle_class]
+            table = idm_table(IDM_TABLE[moves_type])
+            row = table[min(int(row_u[i] * len(table)), len(table) - 1)]
+            av = vtypes[f"av_{stem}"]
+            vtypes[vtype] = VTypeInfo(
+                is_av=False,
+                vehicle_class=av.vehicle_class,
+                fuel=av.fuel,
+                age=av.age,
+                emission_class=av.emission_class,
+                electric=av.electric,
+                moves_type=av.moves_type,
+                length=LENGTHS[moves_type],
+                **{key: round(float(v), 4) for key, v in zip(IDM_COLUMNS, row)},
+            )
+        else:
+            vtype = f"human_{stem}_{driver[i]}"
+        vehicles.append(
             f'    <vehicle id="{vid}" type="{vtype}" route="{route_id}" depart="{t:.2f}" '
             f'departLane="{lane}" departSpeed="{DEPART_SPEED:g}"/>'
         )
+    lines += [_vtype_xml(vid, info, izoo) for vid, info in vtypes.items()]
+    lines += routes
+    lines += vehicles
     lines.append("</routes>\n")
-    return "\n".join(lines)
+    return "\n".join(lines), vtypes
 
 
 def build_scenario(
@@ -573,12 +621,13 @@ def build_scenario(
     root = _resolve_cache(cache_dir)
     net_file = build_network(context, root)
     topology = read_topology(net_file)
-    vtypes = make_vtypes(context)
     route_dir = root / "routes"
     route_dir.mkdir(parents=True, exist_ok=True)
     route_file = route_dir / f"{_route_key(context, seed, horizon)}.rou.xml"
+    # made again on a cache hit too (a few ms): the per-trip vTypes of IntersectionZoo's drivers come with it
+    text, vtypes = _routes_xml(context, topology, seed, horizon)
     if not route_file.is_file():
-        _atomic_write(route_file, _routes_xml(context, topology, vtypes, seed, horizon))
+        _atomic_write(route_file, text)
     return BuiltScenario(
         context=context,
         net_file=net_file,

@@ -63,6 +63,19 @@ MAX_LINKS = 64
 
 # Turn shares of IntersectionZoo: right, straight, left.
 DEFAULT_TURN_SHARES = (0.1, 0.8, 0.1)
+#: How an approach's traffic is split over its exits (see :meth:`ScenarioContext.exit_shares`):
+#: ``"intersectionzoo"`` orders the exits by letter as IntersectionZoo does, ``"sumo_direction"`` by SUMO's
+#: right / straight / left labels of the links.
+TURN_RULES: tuple[str, ...] = ("intersectionzoo", "sumo_direction")
+#: Human drivers: ``"intersectionzoo"``: one vType per trip from IntersectionZoo's calibrated IDM tables, by
+#: MOVES type; ``"lognormal"``: a few sampled drivers per vehicle category around the passenger-car values.
+DRIVERS: tuple[str, ...] = ("intersectionzoo", "lognormal")
+#: MOVES source types of the fleet: passenger car, passenger truck, light commercial truck, transit bus.
+MOVES_TYPES: tuple[int, ...] = (21, 31, 32, 42)
+#: Our vehicle class of each MOVES source type (a passenger truck is a ``passenger`` vehicle).
+MOVES_VEHICLE_CLASS: dict[int, str] = {21: "passenger", 31: "passenger", 32: "delivery", 42: "bus"}
+#: Model year of a vehicle of age 0 in IntersectionZoo's fleet (its MOVES surrogates span 2009-2019).
+MOVES_REFERENCE_YEAR = 2019
 _TOL = 1e-6
 
 
@@ -284,12 +297,17 @@ class VehicleMixEntry:
         :attr:`ScenarioContext.electric_share`
     :param age: vehicle age in years (sets the emission standard)
     :param share: share of the fleet (shares of a mix sum to 1)
+    :param moves_type: MOVES source type (21, 31, 32, 42) of IntersectionZoo's fleet; it then sets the NeuralMOVES
+        surrogate, the HBEFA class and, with IntersectionZoo's drivers, the IDM table and the length.
+        ``vehicle_class`` must be its class (:data:`MOVES_VEHICLE_CLASS`); a transit bus may be ``gasoline``.
+        ``None``: derived from the vehicle class (``passenger`` 21, ``delivery`` and ``truck`` 32, ``bus`` 42)
     """
 
     vehicle_class: str = "passenger"
     fuel: str = "gasoline"
     age: int = 8
     share: float = 1.0
+    moves_type: int | None = None
 
     def __post_init__(self) -> None:
         if self.vehicle_class not in VEHICLE_CLASSES:
@@ -297,6 +315,17 @@ class VehicleMixEntry:
                 f"VehicleMixEntry: vehicle_class={self.vehicle_class!r} is invalid; allowed {', '.join(VEHICLE_CLASSES)}"
             )
         allowed = FUELS[self.vehicle_class]
+        if self.moves_type is not None:
+            if self.moves_type not in MOVES_TYPES or isinstance(self.moves_type, bool):
+                raise ValueError(
+                    f"VehicleMixEntry: moves_type={self.moves_type!r} is invalid; allowed None or {MOVES_TYPES}"
+                )
+            if MOVES_VEHICLE_CLASS[self.moves_type] != self.vehicle_class:
+                raise ValueError(
+                    f"VehicleMixEntry: moves_type={self.moves_type} is a {MOVES_VEHICLE_CLASS[self.moves_type]}; "
+                    f"vehicle_class={self.vehicle_class!r} does not match"
+                )
+            allowed = ("gasoline", "diesel")  # IntersectionZoo's fleet has a few gasoline transit buses
         if self.fuel not in allowed:
             raise ValueError(
                 f"VehicleMixEntry: fuel={self.fuel!r} is invalid for {self.vehicle_class}; allowed {', '.join(allowed)}"
@@ -319,21 +348,38 @@ _EURO_CARS = ((2020, "6d"), (2015, "6ab"), (2011, "5"), (2006, "4"), (2001, "3")
 _EURO_HEAVY = ((2014, "VI_A-C"), (2009, "V_SCR"), (2006, "IV_SCR"), (2001, "III"), (1996, "II"), (0, "I"))
 
 
-def emission_class(vehicle_class: str, fuel: str, age: int, electric: bool = False) -> str:
+def emission_class(
+    vehicle_class: str, fuel: str, age: int, electric: bool = False, moves_type: int | None = None
+) -> str:
     """SUMO (HBEFA 4) emission class of a vehicle category.
 
-    The model year is ``REFERENCE_YEAR - age``; the Euro standard is the one in force for new vehicles
-    that year. Electric vehicles get SUMO's ``Zero`` class.
+    The model year is ``REFERENCE_YEAR - age`` (``MOVES_REFERENCE_YEAR - age`` for a vehicle of
+    IntersectionZoo's fleet, whose ages count from 2019); the Euro standard is the one in force for new
+    vehicles that year. Electric vehicles get SUMO's ``Zero`` class. A MOVES source type maps to the nearest
+    HBEFA 4 class by kind and mass: 21 passenger car → ``PC``; 31 passenger truck (SUVs, pick-ups, minivans)
+    → light commercial vehicle ``LCV_..._N1-II`` (1305-1760 kg); 32 light commercial truck → ``LCV_..._N1-III``
+    (1760-3500 kg); 42 transit bus → ``UBus_Std_gt15-18t`` (HBEFA has no gasoline bus: a gasoline transit bus
+    gets the diesel bus class).
 
     :param vehicle_class: ``passenger``, ``delivery``, ``truck`` or ``bus``
     :param fuel: ``gasoline`` or ``diesel``
     :param age: vehicle age (years)
     :param electric: battery-electric vehicle
+    :param moves_type: MOVES source type of IntersectionZoo's fleet (``None``: by the vehicle class)
     :return: emission class name accepted by SUMO 1.28
     """
-    VehicleMixEntry(vehicle_class, fuel, age, 1.0)  # validates the category
+    VehicleMixEntry(vehicle_class, fuel, age, 1.0, moves_type)  # validates the category
     if electric:
         return "Zero"
+    if moves_type is not None:
+        year = MOVES_REFERENCE_YEAR - age
+        petrol = "petrol" if fuel == "gasoline" else "diesel"
+        if moves_type == 42:
+            return f"HBEFA4/UBus_Std_gt15-18t_Euro-{next(e for y, e in _EURO_HEAVY if year >= y)}"
+        euro = next(e for y, e in _EURO_CARS if year >= y)
+        if moves_type == 21:
+            return f"HBEFA4/PC_{petrol}_Euro-{euro}"
+        return f"HBEFA4/LCV_{petrol}_{'N1-II' if moves_type == 31 else 'N1-III'}_Euro-{euro}"
     year = REFERENCE_YEAR - age
     if vehicle_class in ("passenger", "delivery"):
         euro = next(e for y, e in _EURO_CARS if year >= y)
@@ -368,6 +414,10 @@ class ScenarioContext:
     :param longitude: longitude of the intersection (deg), when known
     :param task_approach: the IntersectionZoo task's approach: only this approach gets inflow, the others
         stay empty (``None``: every approach gets its demand, the whole intersection at once)
+    :param turn_rule: how an approach's traffic is split over its exits, one of :data:`TURN_RULES`
+        (see :meth:`exit_shares`); IntersectionZoo datasets default to ``"intersectionzoo"``
+    :param drivers: human drivers, one of :data:`DRIVERS`; IntersectionZoo datasets default to
+        ``"intersectionzoo"`` (per-trip vTypes from its calibrated tables, the AV vType as its ``RL_VEHICLE``)
     """
 
     name: str
@@ -385,6 +435,8 @@ class ScenarioContext:
     latitude: float | None = None
     longitude: float | None = None
     task_approach: str | None = None
+    turn_rule: str = "sumo_direction"
+    drivers: str = "lognormal"
     _index: dict[str, ApproachContext] = field(init=False, repr=False, compare=False, hash=False)
 
     def __post_init__(self) -> None:
@@ -432,9 +484,15 @@ class ScenarioContext:
             raise ValueError(
                 f"{owner}: vehicle_mix shares sum to {sum(e.share for e in self.vehicle_mix):.6g}; must sum to 1"
             )
-        keys = [(e.vehicle_class, e.fuel, e.age) for e in self.vehicle_mix]
+        keys = [(e.vehicle_class, e.fuel, e.age, e.moves_type) for e in self.vehicle_mix]
         if len(set(keys)) != len(keys):
-            raise ValueError(f"{owner}: vehicle_mix has duplicate (vehicle_class, fuel, age) entries; merge them")
+            raise ValueError(
+                f"{owner}: vehicle_mix has duplicate (vehicle_class, fuel, age, moves_type) entries; merge them"
+            )
+        if self.turn_rule not in TURN_RULES:
+            raise ValueError(f"{owner}: turn_rule={self.turn_rule!r} is invalid; allowed {', '.join(TURN_RULES)}")
+        if self.drivers not in DRIVERS:
+            raise ValueError(f"{owner}: drivers={self.drivers!r} is invalid; allowed {', '.join(DRIVERS)}")
         if self.latitude is not None:
             _check_range(owner, "latitude", self.latitude, (-90.0, 90.0), " deg")
         if self.longitude is not None:
@@ -507,6 +565,63 @@ class ScenarioContext:
             if link.approach == approach_name and direction in ("r", "s", "l"):
                 out.setdefault(direction, link.to_approach)
         return out
+
+    def exit_shares(self, approach_name: str) -> dict[str, float]:
+        """Share of an approach's traffic going to each exit, by :attr:`turn_rule`.
+
+        ``"intersectionzoo"`` (IntersectionZoo's rule, its ``get_turns``): the exits reached by the approach's
+        links (turnarounds included) are ordered by ``(letter(exit) - letter(approach)) mod n`` descending, ``n``
+        the number of approaches with lanes; the dataset's letters run one way around the junction, so this is
+        meant to run from the right to the left. Ties (when an exit-only leg makes two keys equal) are broken by
+        the same key counted over every leg, descending, then by the letter: IntersectionZoo leaves them to the
+        iteration order of a Python set, which depends on the string-hash seed. Then
+
+        - 1 exit: all the traffic; 3 exits: right / straight / left shares of :attr:`turn_shares` in that order;
+        - 2 exits: the straight share plus the larger of the other two (0.9) to the first exit when both exits
+          have the same number of links or the first has more, else the right share (0.1) to the first and the
+          rest to the second (IntersectionZoo's right and left shares are equal, so this rule reads them as the
+          first and last of :attr:`turn_shares`);
+        - 4 or more exits: in proportion to the number of links to each exit.
+
+        ``"sumo_direction"``: the shares of :attr:`turn_shares` by SUMO's right / straight / left labels of the
+        links (:meth:`destinations`); a movement without exit gives its share to the others, in proportion.
+
+        :param approach_name: approach name
+        :return: exit approach name -> share (summing to 1), in the rule's order
+        """
+        self.approach(approach_name)
+        right, straight, left = self.turn_shares
+        if self.turn_rule == "sumo_direction":
+            index = {"r": 0, "s": 1, "l": 2}
+            by_direction = {d: self.turn_shares[index[d]] for d in self.destinations(approach_name)}
+            total = sum(by_direction.values())
+            exits = self.destinations(approach_name)
+            if total <= 0:  # only movements whose nominal share is 0 exist: split evenly
+                return {exits[d]: 1.0 / len(exits) for d in exits}
+            return {exits[d]: s / total for d, s in by_direction.items()}
+        counts: dict[str, int] = {}
+        for link in self.signal.links:
+            if link.approach == approach_name:
+                counts[link.to_approach] = counts.get(link.to_approach, 0) + 1
+        legs = sorted(set(self.approach_names) | {link.to_approach for link in self.signal.links})
+        letter = APPROACH_NAMES.index
+        origin = letter(approach_name)
+        n, n_legs = len(self.approaches), len(legs)
+        order = sorted(
+            counts,
+            key=lambda d: (-((letter(d) - origin) % n), -((letter(d) - origin) % n_legs), d),
+        )
+        if len(order) == 1:
+            return {order[0]: 1.0}
+        if len(order) == 3:
+            return dict(zip(order, (right, straight, left)))
+        if len(order) == 2:
+            first, second = order
+            if counts[first] >= counts[second]:
+                return {first: 1.0 - left, second: left}
+            return {first: right, second: 1.0 - right}
+        total = sum(counts.values())
+        return {d: counts[d] / total for d in order}
 
     def replace(self, **changes: Any) -> ScenarioContext:
         """A copy with some fields changed (validated again).

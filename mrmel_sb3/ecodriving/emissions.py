@@ -1,9 +1,10 @@
 """Per-vehicle CO2 emission models behind one small interface.
 
 The simulation calls ``model(inputs)`` once per step with every vehicle in the network at once and
-expects grams of CO2 emitted during that step, one per vehicle (float64 numpy). The default,
-:class:`SumoEmissionModel`, uses SUMO's own model chosen by each vType's ``emissionClass`` (HBEFA /
-PHEMlight, grade-aware: SUMO uses the lane slope), read through a libsumo subscription of
+expects grams of CO2 emitted during that step, one per vehicle (float64 numpy). The default is
+IntersectionZoo's NeuralMOVES (:mod:`~mrmel_sb3.ecodriving.neuralmoves`), each vehicle with its own MOVES
+type, the benchmark's metric. :class:`SumoEmissionModel` (``"sumo"``) uses SUMO's own model chosen by each
+vType's ``emissionClass`` (HBEFA 4, grade-aware: SUMO uses the lane slope), read through libsumo's
 ``VAR_CO2EMISSION`` (mg/s) and multiplied by the step length. Battery-electric vehicles emit zero
 tailpipe CO2 whatever their emission class.
 
@@ -43,6 +44,8 @@ class EmissionInputs:
     :param emission_class: SUMO emission class names (object array of str)
     :param step_length: simulation step, s
     :param sumo_co2: SUMO's CO2 emission rate in mg/s, when the model asked for it (else ``None``)
+    :param source_type: MOVES source type of each vehicle (21, 31, 32, 42; 0 where the vehicle has none and the
+        model derives it from the vehicle class), ``None`` when no vehicle has one
     """
 
     speed: np.ndarray
@@ -57,6 +60,7 @@ class EmissionInputs:
     emission_class: np.ndarray
     step_length: float
     sumo_co2: np.ndarray | None = None
+    source_type: np.ndarray | None = None
 
 
 class EmissionModel(ABC):
@@ -134,20 +138,21 @@ class FunctionEmissionModel(EmissionModel):
         return f"FunctionEmissionModel(name={self.name!r})"
 
 
-#: Emission models selectable by name: SUMO's (HBEFA4 by the vTypes' classes, the default) and
-#: IntersectionZoo's NeuralMOVES surrogates (the MRMEL paper's metric, :mod:`mrmel_sb3.ecodriving.neuralmoves`).
-EMISSION_MODEL_NAMES: tuple[str, ...] = ("sumo", "neuralmoves")
+#: Emission models selectable by name: IntersectionZoo's NeuralMOVES surrogates with each vehicle's own MOVES
+#: type (the benchmark's and the MRMEL paper's metric, :mod:`mrmel_sb3.ecodriving.neuralmoves`, the default) and
+#: SUMO's (HBEFA4 by the vTypes' classes).
+EMISSION_MODEL_NAMES: tuple[str, ...] = ("neuralmoves", "sumo")
 
 
 def make_emission_model(model: EmissionModel | Callable[[EmissionInputs], np.ndarray] | str | None) -> EmissionModel:
     """Resolve the ``emission_model`` argument of the env.
 
-    :param model: ``None`` or ``"sumo"`` for SUMO's model, ``"neuralmoves"`` for the MOVES surrogates, an
-        :class:`EmissionModel`, or a function
+    :param model: ``None`` or ``"neuralmoves"`` for the MOVES surrogates (the default), ``"sumo"`` for SUMO's
+        model, an :class:`EmissionModel`, or a function
     """
-    if model is None or (isinstance(model, str) and model == "sumo"):
+    if isinstance(model, str) and model == "sumo":
         return SumoEmissionModel()
-    if isinstance(model, str) and model == "neuralmoves":
+    if model is None or (isinstance(model, str) and model == "neuralmoves"):
         from mrmel_sb3.ecodriving.neuralmoves import NeuralMOVESEmissionModel
 
         return NeuralMOVESEmissionModel()

@@ -12,8 +12,17 @@ rebuilt); the context is derived from it:
 - signal plan: the static program of ``TL`` with its link indices from the network's connections;
 - demand: ``inflows.txt`` holds one AADT-per-lane value per approach *name* in alphabetical order,
   including approaches without lanes (their value is ignored). veh/h/lane = AADT × peak factor (0.084),
-  capped at 900. Mapping by name fixes the original code's shift of inflows when an approach has no
-  lanes;
+  capped at 900 (IntersectionZoo's training and evaluation values), on the lanes of ``X2TL`` (a turn bay's
+  extra lane gets no demand of its own). Mapping by name (``inflow_mapping="name"``, the default) fixes the
+  original code's shift of inflows when an approach has no lanes; ``inflow_mapping="intersectionzoo_zip"``
+  reproduces it (IntersectionZoo zips the values with the approaches that have lanes, so the values of the
+  approaches after a lane-less one move up). The two differ on 62 of the 1,048 Salt Lake City tasks
+  (:func:`inflow_mapping_differences` lists them);
+- turn shares: IntersectionZoo's rule by default (``turn_rule="intersectionzoo"``, see
+  :meth:`~mrmel_sb3.ecodriving.context.ScenarioContext.exit_shares`), SUMO's direction labels as an option;
+- fleet and drivers: IntersectionZoo's vehicle mix and per-trip human drivers by default
+  (:mod:`~mrmel_sb3.ecodriving.drivers`); weather 20 °C (68 °F) and 46 %, IntersectionZoo's condition
+  ``68_46`` of its benchmark emission;
 - latitude and longitude: from ``summary.csv`` when present;
 - tasks: IntersectionZoo's tasks are one approach of one intersection (``single_approach``): only that
   approach gets inflow. :func:`load_intersectionzoo` returns one context per approach with inflow
@@ -38,7 +47,6 @@ from pathlib import Path
 from mrmel_sb3.ecodriving.context import (
     APPROACH_NAMES,
     DEFAULT_TURN_SHARES,
-    DEFAULT_VEHICLE_MIX,
     ApproachContext,
     ScenarioContext,
     SignalLink,
@@ -46,6 +54,7 @@ from mrmel_sb3.ecodriving.context import (
     SignalPlan,
     VehicleMixEntry,
 )
+from mrmel_sb3.ecodriving.drivers import intersectionzoo_vehicle_mix
 from mrmel_sb3.ecodriving.scenarios import DEMAND_CAP, PEAK_FACTOR
 
 NET_FILE = "net.net.xml"
@@ -54,6 +63,8 @@ SUMMARY_FILE = "summary.csv"
 TL_ID = "TL"
 _IN = re.compile(rf"^([A-Z])2{TL_ID}$")
 _OUT = re.compile(rf"^{TL_ID}2([A-Z])$")
+#: How ``inflows.txt`` is matched to the approaches: by name (correct) or zipped as IntersectionZoo does.
+INFLOW_MAPPINGS: tuple[str, ...] = ("name", "intersectionzoo_zip")
 
 
 class UnsupportedIntersection(ValueError):
@@ -148,9 +159,12 @@ def context_from_intersection(
     demand_cap: float = DEMAND_CAP,
     turn_shares: tuple[float, float, float] = DEFAULT_TURN_SHARES,
     temperature: float = 20.0,
-    humidity: float = 50.0,
-    vehicle_mix: Sequence[VehicleMixEntry] = DEFAULT_VEHICLE_MIX,
+    humidity: float = 46.0,
+    vehicle_mix: Sequence[VehicleMixEntry] | None = None,
     electric_share: float = 0.0,
+    turn_rule: str = "intersectionzoo",
+    drivers: str = "intersectionzoo",
+    inflow_mapping: str = "name",
 ) -> ScenarioContext:
     """Context of one IntersectionZoo intersection folder (``net.net.xml`` + ``inflows.txt``).
 
@@ -161,13 +175,22 @@ def context_from_intersection(
     :param peak_factor: AADT -> veh/h (0.084 peak, 0.055 off-peak)
     :param demand_cap: cap of the demand (veh/h/lane)
     :param turn_shares: (right, straight, left) shares
-    :param temperature: air temperature (degC)
-    :param humidity: relative humidity (%)
-    :param vehicle_mix: fleet composition
+    :param temperature: air temperature (degC; 20 = IntersectionZoo's 68 degF)
+    :param humidity: relative humidity (%; IntersectionZoo's benchmark condition 46)
+    :param vehicle_mix: fleet composition (default: IntersectionZoo's fleet with MOVES types)
     :param electric_share: share of electric vehicles
+    :param turn_rule: ``"intersectionzoo"`` (default) or ``"sumo_direction"``, see
+        :meth:`~mrmel_sb3.ecodriving.context.ScenarioContext.exit_shares`
+    :param drivers: ``"intersectionzoo"`` (default, per-trip calibrated drivers) or ``"lognormal"``
+    :param inflow_mapping: ``"name"`` (default) or ``"intersectionzoo_zip"`` (IntersectionZoo's shift, for
+        exact reproduction of its numbers)
     :raises ValueError: malformed files (the message names the folder and the file)
     :raises UnsupportedIntersection: well-formed but not representable (more than 4 legs, ...)
     """
+    if inflow_mapping not in INFLOW_MAPPINGS:
+        raise ValueError(
+            f"context_from_intersection: inflow_mapping={inflow_mapping!r} is invalid; allowed {', '.join(INFLOW_MAPPINGS)}"
+        )
     folder = Path(folder).resolve()
     net_path = folder / NET_FILE
     where = f"IntersectionZoo {folder}: {NET_FILE}"
@@ -207,7 +230,8 @@ def context_from_intersection(
             f"IntersectionZoo {folder}: {INFLOWS_FILE} has {len(inflows)} line(s); expected {len(names)}, "
             f"one per approach {', '.join(names)} (0 for an approach without lanes)"
         )
-    aadt = dict(zip(names, inflows))
+    # IntersectionZoo's zip: the values in order, to the approaches with lanes (a lane-less one shifts the rest)
+    aadt = dict(zip(names, inflows)) if inflow_mapping == "name" else dict(zip(incoming, inflows))
     tl = junctions[TL_ID]
     for name in incoming:
         chain = [f"{name}2{TL_ID}"]
@@ -289,8 +313,10 @@ def context_from_intersection(
             penetration=penetration,
             temperature=temperature,
             humidity=humidity,
-            vehicle_mix=tuple(vehicle_mix),
+            vehicle_mix=tuple(intersectionzoo_vehicle_mix() if vehicle_mix is None else vehicle_mix),
             electric_share=electric_share,
+            turn_rule=turn_rule,
+            drivers=drivers,
             net_file=str(net_path),
             city=city,
             intersection_id=folder.name,
@@ -326,7 +352,8 @@ def load_intersectionzoo(
         instead of raising; malformed files always raise
     :param cache_dir: where a built-in dataset is extracted (default: the builder's cache)
     :param kwargs: options of :func:`context_from_intersection` (``peak_factor``, ``demand_cap``,
-        ``turn_shares``, ``temperature``, ``humidity``, ``vehicle_mix``, ``electric_share``)
+        ``turn_shares``, ``temperature``, ``humidity``, ``vehicle_mix``, ``electric_share``, ``turn_rule``,
+        ``drivers``, ``inflow_mapping``)
     :return: contexts, in natural order of the intersection ids (then approaches)
     """
     if tasks not in TASKS:
@@ -371,3 +398,29 @@ def load_intersectionzoo(
     if not contexts:
         raise ValueError(f"IntersectionZoo {label}: no supported intersection")
     return contexts
+
+
+def inflow_mapping_differences(
+    path: str | os.PathLike[str], cache_dir: str | os.PathLike[str] | None = None
+) -> list[str]:
+    """Tasks whose demand differs between ``inflow_mapping="name"`` and IntersectionZoo's ``"intersectionzoo_zip"``.
+
+    :param path: as in :func:`load_intersectionzoo` (e.g. ``"salt-lake-city"``)
+    :param cache_dir: where a built-in dataset is extracted
+    :return: task names ``"<city>/<id>/<approach>"`` of approaches with inflow under either mapping whose
+        demand differs
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the unsupported intersections are named by load_intersectionzoo
+        by_name, zipped = (
+            load_intersectionzoo(path, tasks="intersection", cache_dir=cache_dir, inflow_mapping=m)
+            for m in INFLOW_MAPPINGS
+        )
+    out: list[str] = []
+    for a, b in zip(by_name, zipped):
+        out.extend(
+            f"{a.name}/{x.name}"
+            for x, y in zip(a.approaches, b.approaches)
+            if x.demand != y.demand and (x.demand > 0 or y.demand > 0)
+        )
+    return out

@@ -1,10 +1,15 @@
 """Per-episode evaluation metrics of one simulation, and a one-call evaluation loop.
 
-Only *completed* vehicles count: vehicles that departed after the warm-up and left the network before
-the episode ended (the IntersectionZoo protocol). For them:
+Only *completed* vehicles count, as IntersectionZoo counts them: vehicles that left the network before the
+episode ended and were never in the control region (approach, junction, exit) during the warm-up and the
+step after it (IntersectionZoo's reset runs 50 + 1 uncontrolled steps; a vehicle still on a feeder then
+counts). For them:
 
 - ``co2_per_vehicle``: mean over vehicles of the CO2 (g) emitted on the approach (the edges from the
-  ghost junction to the stop line, ``X2TL`` and ``X2TL_intern``), the paper's emission metric;
+  ghost junction to the stop line, ``X2TL`` and ``X2TL_intern``), the paper's emission metric (with the
+  default NeuralMOVES model and IntersectionZoo's fleet, its ``regular_approach_vehicle_emission``);
+- ``control_time``: mean time in the control region (s); ``stopped_time``: mean time there below 1 m/s
+  (IntersectionZoo's ``stopping_time``);
 - ``co2_total_per_vehicle``: the same over the whole trip;
 - ``throughput``: number of completed vehicles;
 - ``travel_time``: mean time from departure to arrival (s);
@@ -35,6 +40,8 @@ import numpy as np
 #: Stop detection with hysteresis (m/s).
 STOP_ENTER_SPEED = 0.1
 STOP_LEAVE_SPEED = 1.0
+#: IntersectionZoo's stopped time counts the steps in the control region below this speed (m/s).
+SLOW_SPEED = 1.0
 
 
 @dataclass(eq=False)
@@ -62,6 +69,8 @@ class EpisodeMetrics:
     :param sentinel_readings: SUMO readings replaced because they were sentinel values
     :param av_steps_controlled: AV-steps in the control region with a slot
     :param av_steps_uncontrolled: AV-steps in the control region without one (SUMO drove)
+    :param control_time: mean time of a completed vehicle in the control region (s)
+    :param stopped_time: mean time of a completed vehicle in the control region below 1 m/s (s)
     """
 
     scenario: str
@@ -85,6 +94,8 @@ class EpisodeMetrics:
     sentinel_readings: int = 0
     av_steps_controlled: int = 0
     av_steps_uncontrolled: int = 0
+    control_time: float = math.nan
+    stopped_time: float = math.nan
 
     @property
     def uncontrolled_av_share(self) -> float:
@@ -128,6 +139,8 @@ class MetricsRecorder:
     :param horizon: horizon (s)
     :param warmup: warm-up (s)
     :param step_length: step (s)
+    :param by_region: IntersectionZoo's vehicle set: exclude the vehicles in the control region at a warm-up
+        step (given to :meth:`on_step`), not all the vehicles that departed during the warm-up
     """
 
     # per-row arrays, created (and grown) by ``_grow``
@@ -138,8 +151,13 @@ class MetricsRecorder:
     co2_total: np.ndarray
     stops: np.ndarray
     stopped: np.ndarray
+    region_steps: np.ndarray
+    slow_steps: np.ndarray
 
-    def __init__(self, scenario: str, seed: int, horizon: float, warmup: float, step_length: float) -> None:
+    def __init__(
+        self, scenario: str, seed: int, horizon: float, warmup: float, step_length: float, by_region: bool = False
+    ) -> None:
+        self.by_region = bool(by_region)
         self.scenario = scenario
         self.seed = int(seed)
         self.horizon = float(horizon)
@@ -177,6 +195,8 @@ class MetricsRecorder:
         grow("co2_total", 0.0, np.float64)
         grow("stops", 0, np.int64)
         grow("stopped", False, bool)
+        grow("region_steps", 0, np.int64)
+        grow("slow_steps", 0, np.int64)
         self._cap = cap
 
     def on_departed(self, row: int, time: float, warm: bool, is_av: bool) -> None:
@@ -184,12 +204,13 @@ class MetricsRecorder:
 
         :param row: vehicle row
         :param time: simulation time (s)
-        :param warm: departed during the warm-up
+        :param warm: departed during the warm-up (excluded unless the recorder counts ``by_region``: then only
+            a vehicle in the control region at a warm-up step is)
         :param is_av: vehicle is an AV
         """
         self._grow(row + 1)
         self.depart[row] = time
-        self.warm[row] = warm
+        self.warm[row] = warm and not self.by_region
         # a vehicle departs at 5 m/s: not stopped
         self.stopped[row] = False
 
@@ -202,7 +223,13 @@ class MetricsRecorder:
         self.arrive[row] = time
 
     def on_step(
-        self, rows: np.ndarray, speed: np.ndarray, emission_g: np.ndarray, on_approach: np.ndarray, warm: bool
+        self,
+        rows: np.ndarray,
+        speed: np.ndarray,
+        emission_g: np.ndarray,
+        on_approach: np.ndarray,
+        warm: bool,
+        in_region: np.ndarray | None = None,
     ) -> None:
         """Accumulate one step of every vehicle in the network.
 
@@ -210,10 +237,17 @@ class MetricsRecorder:
         :param speed: speeds (m/s)
         :param emission_g: CO2 of the step (g)
         :param on_approach: vehicle is on the approach
-        :param warm: the step belongs to the warm-up
+        :param warm: the step belongs to the warm-up (IntersectionZoo's: its 50 + 1 uncontrolled steps)
+        :param in_region: vehicle is in the control region (time there; with ``by_region`` a vehicle there at a
+            warm-up step is excluded)
         """
         if len(rows) == 0:
             return
+        if in_region is not None:
+            if warm and self.by_region:
+                self.warm[rows[in_region]] = True
+            self.region_steps[rows] += in_region
+            self.slow_steps[rows] += in_region & (speed < SLOW_SPEED)
         self.co2_total[rows] += emission_g
         self.co2_approach[rows] += np.where(on_approach, emission_g, 0.0)
         was = self.stopped[rows]
@@ -258,6 +292,8 @@ class MetricsRecorder:
             sentinel_readings=int(self.sentinel_readings),
             av_steps_controlled=int(self.av_steps_controlled),
             av_steps_uncontrolled=int(self.av_steps_uncontrolled),
+            control_time=mean(self.region_steps[:n] * self.step_length),
+            stopped_time=mean(self.slow_steps[:n] * self.step_length),
         )
 
 
@@ -316,7 +352,7 @@ def run_controller(
     :param warmup: warm-up (s)
     :param step_length: SUMO step (s)
     :param n_slots: slots (AVs beyond it are left to SUMO; the default covers any realistic scenario)
-    :param emission_model: emission model (default SUMO's)
+    :param emission_model: emission model (default NeuralMOVES, see :func:`~mrmel_sb3.ecodriving.emissions.make_emission_model`)
     :param cache_dir: builder cache directory
     :param lane_change_guard: apply the lane-change guard
     :param in_subprocess: run in a fresh process (libsumo holds one simulation per process); the

@@ -7,10 +7,11 @@ evaluates them in numpy, vectorised over vehicles, as an :class:`~mrmel_sb3.ecod
 selected by name (``make_emission_model("neuralmoves")``, ``env.emission_model: neuralmoves``,
 ``mrmel-sb3 evaluate --emission-model neuralmoves``).
 
-SUMO's HBEFA4 model (``"sumo"``) stays the default: every other measurement of this package (rewards
-of the shipped configs, README tables, benchmarks) uses it, it follows each vType's emission class and
-SUMO's own lane slope, and it is a physical model; this surrogate is offered to compute the paper's
-metric the way the paper did.
+This is the default emission model (of the env's reward, of evaluation, ``reproduce`` and ``quickstart``):
+the benchmark's emission is NeuralMOVES with each vehicle's own MOVES type (IntersectionZoo's fleet,
+:mod:`~mrmel_sb3.ecodriving.drivers`) at 68 °F / 46 %. SUMO's HBEFA4 model stays selectable (``"sumo"``);
+it follows each vType's emission class (a MOVES type maps to the nearest HBEFA 4 class,
+:func:`~mrmel_sb3.ecodriving.context.emission_class`) and SUMO's own lane slope.
 
 How IntersectionZoo uses the networks (its ``code/sumo/physical_models.py``), and what we do:
 
@@ -24,7 +25,9 @@ How IntersectionZoo uses the networks (its ``code/sumo/physical_models.py``), an
   (IntersectionZoo's evaluation script default ``"20_50"`` passes 20 unconverted, i.e. −6.7 °C if read
   as °F; we do not reproduce that);
 - **vehicle**: model year ``2019 − min(age, 10)`` (networks exist for 2009–2019); fuel ``gasoline`` →
-  ``gas``, ``diesel`` → ``diesel``; our SUMO classes map to MOVES source types by :data:`SOURCE_TYPES`
+  ``gas``, ``diesel`` → ``diesel``; the source type is the vehicle's own MOVES type when it has one
+  (``EmissionInputs.source_type``: IntersectionZoo's fleet, 21 / 31 / 32 / 42), else its class maps to one
+  by :data:`SOURCE_TYPES`
   (``passenger`` → 21 passenger car, ``delivery`` → 32 light commercial truck, ``truck`` → 32: no
   heavy-truck surrogate exists and IntersectionZoo itself drives type 32 as its truck, so heavy trucks
   are underestimated; ``bus`` → 42 transit bus); electric vehicles emit 0;
@@ -257,16 +260,37 @@ class NeuralMOVESEmissionModel(EmissionModel):
             self._table = table
         return self._table
 
-    def network_index(self, vehicle_class: np.ndarray, fuel: np.ndarray, age: np.ndarray) -> np.ndarray:
+    def network_index(
+        self,
+        vehicle_class: np.ndarray,
+        fuel: np.ndarray,
+        age: np.ndarray,
+        source_type: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Network position of each vehicle, ``-1`` for electric ones.
 
         :param vehicle_class: our vehicle classes (``passenger``, ``delivery``, ``truck``, ``bus``)
         :param fuel: ``gasoline``, ``diesel`` or ``electric``
         :param age: vehicle age (years)
+        :param source_type: each vehicle's own MOVES source type (IntersectionZoo's fleet); 0 or ``None``: by
+            its vehicle class (:attr:`source_types`)
         """
         table = self._network_table()
         fuel_code = _codes(fuel, self._fuel_codes, "fuel")
         type_code = _codes(vehicle_class, self._type_codes, "vehicle_class")
+        if source_type is not None:
+            own = np.asarray(source_type, dtype=np.int64)
+            known = own > 0
+            if known.any():
+                lookup = np.full(max(self._types) + 1, -1, dtype=np.int64)
+                lookup[self._types] = np.arange(len(self._types))
+                wanted = own[known]
+                codes = np.where(wanted < len(lookup), lookup[np.minimum(wanted, len(lookup) - 1)], -1)
+                if (codes < 0).any():
+                    bad = sorted(set(wanted[codes < 0].tolist()))
+                    raise ValueError(f"NeuralMOVES: source_type {bad} has no network; allowed: {self._types}")
+                type_code = type_code.copy()
+                type_code[known] = codes
         year_code = np.clip(model_year(age) - self._years[0], 0, table.shape[1] - 1)
         index = table[np.maximum(fuel_code, 0), year_code, type_code]
         return np.where(fuel_code < 0, -1, index)
@@ -295,7 +319,7 @@ class NeuralMOVESEmissionModel(EmissionModel):
         rates = np.zeros(n)
         if n == 0:
             return rates
-        index = self.network_index(inputs.vehicle_class, inputs.fuel, inputs.age)
+        index = self.network_index(inputs.vehicle_class, inputs.fuel, inputs.age, inputs.source_type)
         index[np.asarray(inputs.electric, dtype=bool)] = -1
         x = moves_inputs(inputs.speed, inputs.acceleration, inputs.grade, inputs.temperature, inputs.humidity,
                          self.grade_unit)  # fmt: skip

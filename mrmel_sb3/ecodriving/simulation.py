@@ -13,8 +13,8 @@ Episode (one "sim episode" = one scenario run):
   ``--step-length 0.5 --time-to-teleport -1 --collision.check-junctions --collision.action warn
   --seed <episode seed>`` (IntersectionZoo's options, with ``warn`` for its ``none``: the same dynamics, but
   SUMO registers the collisions so that they are counted);
-- warm-up (default 25 s = 50 steps): SUMO drives everyone; vehicles that departed during the warm-up
-  are excluded from the metrics;
+- warm-up (default 25 s = 50 steps): SUMO drives everyone; vehicles in the control region during the
+  warm-up or the step after it are excluded from the metrics (IntersectionZoo's 50 + 1 steps);
 - then every step: each AV in a slot gets ``setSpeed``-like control, a *near-instant slow-down*
   ``slowDown(v_target, 1 ms)`` with ``v_target = clip(v + a·dt, 0, lane speed limit)``: SUMO applies
   it for the next step only, and its safe speed (leader, signal) stays in force (speed mode 25: safe
@@ -26,9 +26,10 @@ Episode (one "sim episode" = one scenario run):
   exit; on the feeders SUMO drives them. An AV that enters the region takes the lowest free slot
   (:mod:`~mrmel_sb3.ecodriving.slots`); while no slot is free SUMO drives it (its vType's IDM) and the
   AV-step counts in :attr:`EpisodeMetrics.uncontrolled_av_share`;
-- the episode ends at the horizon (default 1000 s including the warm-up) or at a gridlock (more than
-  150 vehicles in the network and a mean speed below 0.5 m/s): active slots are truncated, the metrics
-  of the episode are handed out, a new scenario is drawn and started.
+- the episode ends at the horizon (default 1000 s including the warm-up) or at a gridlock (as
+  IntersectionZoo: more than 150 AVs in the control region and a mean speed there below 0.5 m/s; an
+  all-human episode never ends early): active slots are truncated, the metrics of the episode are handed
+  out, a new scenario is drawn and started.
 
 Action bounds: accelerations in ``[-3, 3]`` m/s² (:data:`ACTION_LOW`, :data:`ACTION_HIGH`), a
 comfortable envelope containing the paper's ±0.1 constant experts and IDM/GLOSA outputs; SUMO's own
@@ -84,9 +85,9 @@ from mrmel_sb3.ecodriving.vehicles import (
 #: Action bounds (m/s²).
 ACTION_LOW = MIN_ACCEL
 ACTION_HIGH = MAX_ACCEL
-#: Gridlock: more than this many vehicles ...
+#: Gridlock: more than this many AVs in the control region ...
 GRIDLOCK_VEHICLES = 150
-#: ... with a mean speed below this (m/s) ends the episode.
+#: ... with a mean speed there below this (m/s) ends the episode.
 GRIDLOCK_SPEED = 0.5
 #: Duration of the near-instant slow-down (s).
 SLOWDOWN_DURATION = 1e-3
@@ -138,7 +139,8 @@ class SlotSimulation:
     :param step_length: SUMO step (s)
     :param seed: seed of this simulation's RNG (scenario draws, episode seeds, fleet-reward draws)
     :param reward_config: reward weights
-    :param emission_model: ``"sumo"``/``None``, an :class:`EmissionModel` or a function
+    :param emission_model: ``"neuralmoves"``/``None`` (NeuralMOVES, the default), ``"sumo"`` (HBEFA4), an
+        :class:`EmissionModel` or a function
     :param layout: observation layout
     :param gui: run ``sumo-gui`` through TraCI instead of libsumo
     :param cache_dir: cache directory of the builder
@@ -451,11 +453,16 @@ class SlotSimulation:
             horizon=self.horizon,
             warmup=self.warmup,
             step_length=self.step_length,
+            by_region=True,
         )
+        # IntersectionZoo's vehicle set leaves out the vehicles in the control region during its 50 + 1
+        # uncontrolled steps (its reset steps once, then the warm-up); our control starts after the warm-up
+        self._metric_warm_steps = round(self.warmup / self.step_length) + 1
         self._temperature = float(getattr(ctx, "temperature", 20.0))
         self._humidity = float(getattr(ctx, "humidity", 50.0))
         self.state: VehicleState | None = None
         self._emission = np.zeros(0)
+        self._in_region = np.zeros(0, dtype=bool)
 
     @property
     def _slot_row(self) -> np.ndarray:
@@ -577,7 +584,9 @@ class SlotSimulation:
         self._emission = self._emissions(state)
         lanes = state.lanes
         on_approach = self.tables.lane_on_approach[np.maximum(lanes, 0)] & (lanes >= 0)
-        rec.on_step(state.rows, state.speed, self._emission, on_approach, warm=self._warm)
+        self._in_region = self.tables.lane_controlled[np.maximum(lanes, 0)] & (lanes >= 0)
+        warm = self.warmup > 0 and self._steps <= self._metric_warm_steps
+        rec.on_step(state.rows, state.speed, self._emission, on_approach, warm=warm, in_region=self._in_region)
 
     def _emissions(self, state: VehicleState) -> np.ndarray:
         """CO2 (g) of every vehicle in the network during the last step."""
@@ -605,6 +614,7 @@ class SlotSimulation:
             emission_class=veh.emclass[rows],
             step_length=self.step_length,
             sumo_co2=state.sumo_co2,
+            source_type=veh.moves_type[rows],
         )
         emission = np.asarray(model(inputs), dtype=np.float64)
         bad = ~np.isfinite(emission) | (emission < 0)
@@ -879,10 +889,15 @@ class SlotSimulation:
         # free slots go to the AVs waiting in the control region (new arrivals in it)
         self._assign_slots()
         self._read_slots()
-        # horizon or gridlock: truncate every active slot, restart
+        # horizon or gridlock: truncate every active slot, restart. As IntersectionZoo, a gridlock counts the AVs
+        # in the control region (its agents) and the mean speed of every vehicle there, so it never ends an
+        # all-human episode
         state = self.state
-        n_veh = len(state) if state is not None else 0
-        gridlock = n_veh > GRIDLOCK_VEHICLES and float(np.mean(state.speed)) < GRIDLOCK_SPEED  # type: ignore[union-attr]
+        gridlock = False
+        if state is not None and len(state):
+            region = self._in_region
+            n_agents = int((region & self.vehicles.is_av[state.rows]).sum())
+            gridlock = n_agents > GRIDLOCK_VEHICLES and float(np.mean(state.speed[region])) < GRIDLOCK_SPEED
         if self._time >= self.horizon - 1e-9 or gridlock:
             active = np.flatnonzero(self.slots.slot_row >= 0)
             for k in active.tolist():

@@ -321,7 +321,8 @@ class EcoDrivingVecEnv(VecEnv):
     :param step_length: SUMO step (s)
     :param seed: base seed; simulation ``k`` seeds its RNGs with ``(seed, k)``
     :param reward_config: reward weights (:class:`~mrmel_sb3.ecodriving.reward.RewardConfig`)
-    :param emission_model: ``"sumo"`` (default, HBEFA4), ``"neuralmoves"`` (the paper's MOVES surrogates), an
+    :param emission_model: ``"neuralmoves"`` (default: the benchmark's MOVES surrogates, each vehicle's own
+        MOVES type), ``"sumo"`` (HBEFA4), an
         :class:`EmissionModel` or a function (picklable for worker processes)
     :param start_method: multiprocessing start method (default ``forkserver`` where available, else
         ``spawn``), or ``"inprocess"`` to run a single simulation (``n_sims=1``) in this process; with

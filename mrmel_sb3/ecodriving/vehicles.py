@@ -2,7 +2,7 @@
 
 Every vehicle that departs gets the next row (rows are never reused within an episode), with its static
 attributes cached per vType and route (AV or human, electric, length, min gap, age, vehicle class, fuel,
-emission class, exit). :meth:`VehicleTable.read` reads the dynamic state of every vehicle in the network
+emission class, MOVES type, exit). :meth:`VehicleTable.read` reads the dynamic state of every vehicle in the network
 once per step — speed, lane, lane position and, when the emission model wants it, SUMO's CO2 rate — with
 libsumo's per-vehicle getters (subscriptions through TraCI for ``sumo-gui``) and returns it as a
 :class:`VehicleState` of aligned arrays.
@@ -53,6 +53,7 @@ _COLUMNS: dict[str, tuple[Any, Any]] = {
     "vclass": ("", object),
     "fuel": ("", object),
     "emclass": ("", object),
+    "moves_type": (0, np.int64),  # MOVES source type, 0 when the vType has none (derived from the class)
     "prev_speed": (np.nan, np.float64),
     "exit_code": (0, np.int64),
     "default_link": (-1, np.int64),
@@ -117,6 +118,7 @@ class VehicleTable:
     vclass: np.ndarray
     fuel: np.ndarray
     emclass: np.ndarray
+    moves_type: np.ndarray
     prev_speed: np.ndarray
     exit_code: np.ndarray
     default_link: np.ndarray
@@ -184,7 +186,7 @@ class VehicleTable:
         if cached is None:
             info = _resolve_vtype(self.vtypes, type_id)
             if info is None:  # a vType unknown to the builder: treat by its id prefix
-                cached = (type_id.startswith("av"), False, 5.0, 2.5, 0.0, "passenger", "gasoline", "")
+                cached = (type_id.startswith("av"), False, 5.0, 2.5, 0.0, "passenger", "gasoline", "", 0)
             else:
                 cached = (
                     bool(info.is_av),
@@ -195,6 +197,7 @@ class VehicleTable:
                     str(info.vehicle_class),
                     str(info.fuel),
                     str(info.emission_class),
+                    int(getattr(info, "moves_type", None) or 0),
                 )
             self._vtype_cache[type_id] = cached
         (
@@ -206,6 +209,7 @@ class VehicleTable:
             self.vclass[row],
             self.fuel[row],
             self.emclass[row],
+            self.moves_type[row],
         ) = cached
         route_id = sumo.vehicle.getRouteID(vid)
         route = self._route_cache.get(route_id)

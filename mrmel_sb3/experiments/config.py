@@ -80,7 +80,7 @@ class EnvSection:
     warmup: float = 25.0
     n_sims: int = 2
     slots_per_sim: int = 32
-    emission_model: str = "sumo"
+    emission_model: str = "neuralmoves"
     backend: str = "local"
     ray_address: str | None = None
     reward: RewardSection = field(default_factory=RewardSection)

@@ -104,7 +104,7 @@ class EvalTask:
     step_length: float = 0.5
     scenario_source: str = ""
     model_seed: int = 0
-    emission_model: str = "sumo"
+    emission_model: str = "neuralmoves"
     hold_steps: int = 1
     residual_scale: float = 1.0
     min_confidence: float = 0.0
@@ -345,7 +345,7 @@ def make_tasks(
     step_length: float = 0.5,
     scenario_source: str = "",
     model_seed: int = 0,
-    emission_model: str = "sumo",
+    emission_model: str = "neuralmoves",
     hold_steps: int = 1,
     residual_scale: float = 1.0,
     min_confidence: float = 0.0,

@@ -258,7 +258,9 @@ def test_poisson_rates_shares_and_penetration(tmp_path, tiny_context_factory):
     tol = 5 * math.sqrt(0.25 / n)
     # 10 % from feeder A, 90 % from feeder B; turn shares 0.1 / 0.8 / 0.1
     assert sum(v["route"][1] == "A" for v in vehs) / n == pytest.approx(0.1, abs=tol)
-    turns = Counter(v["route"].split("_")[1] for v in vehs)
+    # routes are named by their exit: "AB_C" = feeder B of approach A to exit C
+    direction = {(a, x): d for a in context.approach_names for d, x in context.destinations(a).items()}
+    turns = Counter(direction[v["route"][0], v["route"].split("_")[1]] for v in vehs)
     for d, share in zip("rsl", context.turn_shares):
         assert turns[d] / n == pytest.approx(share, abs=tol)
     # AVs: Bernoulli(penetration); electric: Bernoulli(electric_share); mix shares
@@ -270,9 +272,9 @@ def test_poisson_rates_shares_and_penetration(tmp_path, tiny_context_factory):
     assert departs == sorted(departs) and departs[0] >= 0 and departs[-1] < horizon
     assert {v["departSpeed"] for v in vehs} == {"5"}
     # exponential inter-arrival times within one (route, lane) stream: mean = 1 / rate
-    stream = [float(v["depart"]) for v in vehs if v["id"].startswith("AB_s_0.")]
+    stream = [float(v["depart"]) for v in vehs if v["id"].startswith("AB_C_0.")]  # A straight on, lane 0
     gaps = [b - a for a, b in itertools.pairwise(stream)]
-    rate = context.approach("A").flow / 3600 * 0.9 * 0.8 / 2
+    rate = context.approach("A").demand / 3600 * 0.9 * 0.8  # veh/h per lane x feeder share x exit share
     assert sum(gaps) / len(gaps) == pytest.approx(1 / rate, rel=5 / math.sqrt(len(gaps)))
 
 

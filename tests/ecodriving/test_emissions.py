@@ -53,7 +53,9 @@ def test_function_model():
 
 
 def test_make_emission_model():
-    assert isinstance(make_emission_model(None), SumoEmissionModel)
+    from mrmel_sb3.ecodriving.neuralmoves import NeuralMOVESEmissionModel
+
+    assert isinstance(make_emission_model(None), NeuralMOVESEmissionModel)  # the benchmark's model is the default
     assert isinstance(make_emission_model("sumo"), SumoEmissionModel)
     assert isinstance(make_emission_model(lambda x: x.speed), FunctionEmissionModel)
     with pytest.raises(ValueError, match="emission_model"):

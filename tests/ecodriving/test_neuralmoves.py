@@ -171,7 +171,7 @@ def test_runs_in_a_real_simulation(tiny_built_scenario):
     from mrmel_sb3.ecodriving.metrics import run_controller
 
     moves = run_controller(tiny_built_scenario, "glosa", seed=0, horizon=90.0, emission_model="neuralmoves")
-    sumo = run_controller(tiny_built_scenario, "glosa", seed=0, horizon=90.0)
+    sumo = run_controller(tiny_built_scenario, "glosa", seed=0, horizon=90.0, emission_model="sumo")
     assert moves.throughput == sumo.throughput > 0  # the emission model does not change the traffic
     assert math.isfinite(moves.co2_per_vehicle) and moves.co2_per_vehicle > 0
     assert moves.co2_per_vehicle != sumo.co2_per_vehicle
@@ -185,5 +185,5 @@ def test_selected_by_name_in_cli_and_eval_tasks():
     assert args.emission_model == "neuralmoves"
     task = EvalTask("glosa", "c", 0, {}, 0.3, 0, 100.0, 25.0, "glosa", emission_model="neuralmoves")
     assert task.emission_model == "neuralmoves"
-    with pytest.raises(ValueError, match=r"emission_model='moves' is invalid; allowed: \['sumo', 'neuralmoves'\]"):
+    with pytest.raises(ValueError, match=r"emission_model='moves' is invalid; allowed: \['neuralmoves', 'sumo'\]"):
         EvalTask("glosa", "c", 0, {}, 0.3, 0, 100.0, 25.0, "glosa", emission_model="moves")
