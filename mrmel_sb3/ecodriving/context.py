@@ -105,7 +105,8 @@ class ApproachContext:
     :param length: length of the approach, ghost junction to stop junction (m)
     :param speed_limit: speed limit (m/s)
     :param grade: rise / run in the direction of travel towards the junction (positive = uphill)
-    :param demand: arrivals per lane (veh/h/lane)
+    :param demand: arrivals per lane (veh/h/lane), on each lane of ``X2TL``: a turn bay's extra lane at the stop
+        line gets none (IntersectionZoo's demand; ``lanes`` then counts one lane more than the demand does)
     """
 
     name: str
@@ -127,7 +128,7 @@ class ApproachContext:
 
     @property
     def flow(self) -> float:
-        """Total arrivals on the approach (veh/h): demand per lane × lanes."""
+        """Demand per lane × lanes at the stop line (veh/h); the arrivals of a turn-bay approach are one lane fewer."""
         return self.demand * self.lanes
 
 

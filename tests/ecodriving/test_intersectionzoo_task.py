@@ -323,3 +323,25 @@ def test_caches_of_an_older_builder_are_not_reused(tiny_context, tmp_path, monke
     old = builder.build_scenario(tiny_context, seed=0, horizon=30.0, cache_dir=tmp_path)
     assert old.route_file != new.route_file and builder.network_key(tiny_context) != key
     assert old.net_file != new.net_file
+
+
+def test_gathered_and_grouped_forwards_agree(monkeypatch):
+    from mrmel_sb3.ecodriving import neuralmoves
+
+    rng = np.random.default_rng(0)
+    mix = drivers.intersectionzoo_vehicle_mix()
+    n = 300
+    fleet = [mix[i] for i in rng.choice(len(mix), n, p=[e.share for e in mix])]
+    inputs = EmissionInputs(
+        speed=rng.uniform(0, 15, n), acceleration=rng.uniform(-3, 3, n), grade=rng.uniform(-0.1, 0.1, n),
+        temperature=np.full(n, 20.0), humidity=np.full(n, 46.0), electric=rng.random(n) < 0.1,
+        vehicle_class=np.array([e.vehicle_class for e in fleet], object),
+        fuel=np.array([e.fuel for e in fleet], object), age=np.array([e.age for e in fleet], float),
+        emission_class=np.array([""] * n, object), step_length=0.5,
+        source_type=np.array([e.moves_type for e in fleet]),
+    )  # fmt: skip
+    model = NeuralMOVESEmissionModel()
+    gathered = model(inputs)
+    monkeypatch.setattr(neuralmoves, "GROUPED_NETWORKS", 1000)
+    np.testing.assert_allclose(model(inputs), gathered, rtol=1e-12, atol=1e-12)
+    assert (gathered[inputs.electric] == 0).all() and (gathered > 0).sum() > 250
