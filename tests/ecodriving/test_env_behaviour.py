@@ -53,7 +53,9 @@ def test_reward_is_the_formula_on_the_realised_speed_emission_and_acceleration(t
 
 
 def test_a_gridlock_ends_the_episode_early(tasks, monkeypatch):
-    monkeypatch.setattr(simulation, "GRIDLOCK_VEHICLES", 25)  # a small jam is enough for the test
+    # a small jam is enough for the test: the AVs stopped in the control region (IntersectionZoo counts its
+    # agents there; the AVs queued behind them on the feeders do not count)
+    monkeypatch.setattr(simulation, "GRIDLOCK_VEHICLES", 5)
     task = tasks["salt-lake-city/0/A"].replace(penetration=1.0)
     sim = simulation.SlotSimulation([task], n_slots=128, horizon=1000.0, seed=0, auto_restart=False)
     try:
