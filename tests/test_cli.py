@@ -331,7 +331,9 @@ def test_plot_benefits(evaluations: dict[str, Path], tmp_path: Path, figures: li
     from mrmel_sb3.experiments.plots import per_scenario_benefits
 
     out = tmp_path / "benefits.png"
-    assert cli("plot", "benefits", evaluations["run"], evaluations["idm"], "--method", "mrmel", "--out", out) == 0
+    # the 100 % rows, as the expected values below (without --penetration the plot pools every penetration)
+    assert cli("plot", "benefits", evaluations["run"], evaluations["idm"], "--method", "mrmel", "--penetration", "1",
+               "--out", out) == 0  # fmt: skip
     assert_png(out, 5 * 120, 6 * 120)
     (fig,) = figures
     ax = fig.axes[0]
@@ -351,10 +353,14 @@ def test_evaluation_rows_carry_expert_shares_and_the_usage_table(
     from mrmel_sb3.experiments.evaluation import parse_shares
 
     _, model_rows = read_csv(evaluations["run"])
+    decided = 0
     for r in model_rows:
         shares = parse_shares(r["expert_shares"])
-        assert list(shares) == list(EXPERTS) and abs(sum(shares.values()) - 1.0) < 1e-3
+        # an episode in which no AV reached the control region in the short horizon has no decision: all 0
+        assert list(shares) == list(EXPERTS) and min(abs(sum(shares.values()) - 1.0), sum(shares.values())) < 1e-3
+        decided += sum(shares.values()) > 0.5
         assert float(r["speed_limit"]) > 0 and float(r["cycle"]) > 0 and float(r["demand"]) > 0
+    assert decided >= len(model_rows) // 2
     assert all(r["expert_shares"] == "" for r in read_csv(evaluations["glosa"])[1])  # fixed controllers: none
     out = tmp_path / "usage"
     assert cli("plot", "expert-shares", evaluations["run"], evaluations["glosa"], "--out", out) == 0
