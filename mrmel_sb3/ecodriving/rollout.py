@@ -77,7 +77,8 @@ def run_controller(
     :param warmup: warm-up (s)
     :param step_length: SUMO step (s)
     :param n_slots: slots (AVs beyond it are left to SUMO; the default covers any realistic scenario)
-    :param emission_model: emission model (default SUMO's)
+    :param emission_model: emission model (default NeuralMOVES, see
+        :func:`~mrmel_sb3.ecodriving.simulation.make_emission_model`)
     :param cache_dir: builder cache directory
     :param lane_change_guard: apply the lane-change guard
     :param in_subprocess: run in a fresh process (libsumo holds one simulation per process); the

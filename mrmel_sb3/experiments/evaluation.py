@@ -131,7 +131,7 @@ class EvalTask:
     step_length: float = 0.5
     scenario_source: str = ""
     model_seed: int = 0
-    emission_model: str = "sumo"
+    emission_model: str = "neuralmoves"
     residual_scale: float = 1.0
 
     def __post_init__(self) -> None:
@@ -346,7 +346,7 @@ def make_tasks(
     step_length: float = 0.5,
     scenario_source: str = "",
     model_seed: int = 0,
-    emission_model: str = "sumo",
+    emission_model: str = "neuralmoves",
     residual_scale: float = 1.0,
 ) -> list[EvalTask]:
     """The scenario × penetration × seed product (the baseline runs once per scenario and seed).
