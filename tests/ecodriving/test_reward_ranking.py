@@ -36,13 +36,21 @@ def cruise(fraction: float, layout: ObservationLayout):
     return act
 
 
-def run(task, controller, reward: RewardConfig) -> tuple[float, float]:
+def run(task, controller, reward: RewardConfig, emission_model: str) -> tuple[float, float]:
     """(mean per-vehicle return, mean per-vehicle CO2 g + time s) of one episode, both over the control region.
 
     The return is earned while an AV is controlled (approach, junction, exit), so the objective is measured
     there too: per completed vehicle, the CO2 emitted and the time spent in the control region.
     """
-    sim = SlotSimulation([task], n_slots=256, horizon=HORIZON, seed=0, auto_restart=False, reward_config=reward)
+    sim = SlotSimulation(
+        [task],
+        n_slots=256,
+        horizon=HORIZON,
+        seed=0,
+        auto_restart=False,
+        reward_config=reward,
+        emission_model=emission_model,
+    )
     returns: list[float] = []
     co2: dict[int, float] = {}
     time: dict[int, float] = {}
@@ -67,7 +75,7 @@ def run(task, controller, reward: RewardConfig) -> tuple[float, float]:
     return float(np.mean(returns)), float(np.mean([co2[r] + time[r] for r in done]))
 
 
-def rankings(reward: RewardConfig) -> tuple[list[str], list[str], dict]:
+def rankings(reward: RewardConfig, emission_model: str) -> tuple[list[str], list[str], dict]:
     tasks = ScenarioSet.from_intersectionzoo("salt-lake-city")
     # the first approach of 8 intersections spread over the dataset
     seen: dict[str, object] = {}
@@ -82,15 +90,33 @@ def rankings(reward: RewardConfig) -> tuple[list[str], list[str], dict]:
         "cruise30": cruise(0.3, lay),
         "cruise15": cruise(0.15, lay),
     }
-    scores = {name: [run(t.replace(penetration=1.0), c, reward) for t in picked] for name, c in controllers.items()}
+    scores = {
+        name: [run(t.replace(penetration=1.0), c, reward, emission_model) for t in picked]
+        for name, c in controllers.items()
+    }
     mean = {name: np.mean(np.array(v), axis=0) for name, v in scores.items()}
     by_return = sorted(mean, key=lambda n: -mean[n][0])
     by_objective = sorted(mean, key=lambda n: mean[n][1])
     return by_return, by_objective, mean
 
 
-def test_default_reward_ranks_controllers_like_the_objective():
-    by_return, by_objective, mean = rankings(RewardConfig())
+@pytest.mark.parametrize(
+    "emission_model",
+    [
+        "sumo",
+        pytest.param(
+            "neuralmoves",
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="the reward's weights were tuned on HBEFA4 grams (2-3x NeuralMOVES' on these tasks); measured "
+                "under NeuralMOVES: by return human-like > cruise60 > glosa > cruise30 > cruise15, by the objective "
+                "cruise60 < human-like < glosa < cruise30 < cruise15",
+            ),
+        ),
+    ],
+)
+def test_default_reward_ranks_controllers_like_the_objective(emission_model: str):
+    by_return, by_objective, mean = rankings(RewardConfig(), emission_model)
     assert all(np.isfinite(v).all() for v in mean.values()), mean
     assert by_return == by_objective, {n: (round(r, 1), round(j, 1)) for n, (r, j) in mean.items()}
     assert by_objective[-1] == "cruise15"
@@ -98,6 +124,7 @@ def test_default_reward_ranks_controllers_like_the_objective():
 
 def test_the_literal_speed_reward_misranks_them():
     """The paper's literal speed term ``v`` misranks them (measured: cruising at 60 % of the limit ahead of
-    human-like driving, which takes less time and CO2): why the default is ``v - v_lim``."""
-    by_return, by_objective, _ = rankings(RewardConfig(speed_term="speed"))
+    human-like driving, which takes less time and CO2): why the default is ``v - v_lim``. On HBEFA4 grams, where
+    the default ranks them right."""
+    by_return, by_objective, _ = rankings(RewardConfig(speed_term="speed"), "sumo")
     assert by_return != by_objective
