@@ -110,7 +110,8 @@ def rankings(reward: RewardConfig, emission_model: str) -> tuple[list[str], list
                 strict=True,
                 reason="the reward's weights were tuned on HBEFA4 grams (2-3x NeuralMOVES' on these tasks); measured "
                 "under NeuralMOVES: by return human-like > cruise60 > glosa > cruise30 > cruise15, by the objective "
-                "cruise60 < human-like < glosa < cruise30 < cruise15",
+                "cruise60 < human-like < glosa < cruise30 < cruise15 (return / objective: cruise60 -212.7 / 204.8, "
+                "glosa -222.1 / 276.3, cruise30 -386.5 / 378.2, cruise15 -789.0 / 754.1)",
             ),
         ),
     ],
