@@ -80,7 +80,7 @@ def test_the_readme_is_a_front_page():
     text = (ROOT / "README.md").read_text()
     assert len(text.splitlines()) <= 300
     assert "python -m pytest -q" in text and "torch==2.13.0" in text
-    assert "<!-- generic-benchmark:start -->" in text and "<!-- generic-benchmark:end -->" in text
+    assert "<!-- generated: generic-benchmark -->" in text  # the plugin on gymnasium tasks
 
 
 def test_the_research_log_index_lists_every_entry():

@@ -387,6 +387,7 @@ GENERATORS: dict[str, Callable[[], str]] = {
     "reproduction-taskgate-32": _include("research/results/reproduction-taskgate/test32/table.md"),
     "reproduction-taskgate-158": _include("research/results/reproduction-taskgate/test158/table.md"),
     "default-reproduction-times": default_reproduction_times,
+    "generic-benchmark": _include("benchmarks/results/generic/table.md"),
 }
 
 
