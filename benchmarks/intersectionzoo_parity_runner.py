@@ -229,9 +229,11 @@ def main() -> None:
     work = izoo / "wd" / f"parity_{os.getpid()}"
     work.mkdir(parents=True, exist_ok=True)
     done = _done_keys(out)
-    for condition in args.conditions:  # every all-human row first: the baseline is needed first
-        for task in args.tasks:
-            for seed in args.seeds:
+    # every all-human row first (the baseline is needed first); seed by seed, so that a run cut short has
+    # every task at the same number of seeds
+    for condition in args.conditions:
+        for seed in args.seeds:
+            for task in args.tasks:
                 if (task, str(seed), condition) in done:
                     continue
                 row = run_episode(task, seed, condition, args.horizon, work)
