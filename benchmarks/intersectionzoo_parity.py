@@ -678,6 +678,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--horizon", type=float, default=1000.0, help="IZ's simulation_duration, s (default 1000)")
     parser.add_argument("--ours-only", action="store_true", help="reuse the cached IZ rows, run only our env")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/intersectionzoo_parity"))
+    parser.add_argument(
+        "--reuse-ours",
+        action="store_true",
+        help="keep the rows of ours_rows.csv from an earlier run at the same code (default: rerun)",
+    )
     parser.add_argument("--n-boot", type=int, default=2000)
     args = parser.parse_args(argv)
     out: Path = args.out
@@ -695,11 +700,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     excluded = exclusions(flags, our_demand)
 
     ours_path = out / "ours_rows.csv"
-    if ours_path.is_file():
-        ours_path.unlink()  # our side is always measured afresh (it is the side that changes)
+    done: set[tuple[str, int, str]] = set()
+    if ours_path.is_file() and args.reuse_ours:
+        done = {(r["task"], r["seed"], r["condition"]) for r in read_rows(ours_path)}
+    elif ours_path.is_file():
+        ours_path.unlink()  # our side is measured afresh by default (it is the side that changes)
     for condition in args.conditions:
-        for task in args.tasks:
-            for seed in seeds:
+        for seed in seeds:
+            for task in args.tasks:
+                if (task, seed, condition) in done:
+                    continue
                 row = run_ours(contexts[task], task, seed, condition, args.horizon)
                 append_row(ours_path, row, ROW_FIELDS)
                 print(f"ours {condition} {task} seed {seed}: throughput {row['throughput']}, "
