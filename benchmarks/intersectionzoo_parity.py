@@ -368,10 +368,15 @@ class IZMetricProbe:
     in the control region stays there until it leaves the network: routes end on ``TL2X``).
     """
 
-    def __init__(self) -> None:
-        from mrmel_sb3.ecodriving.neuralmoves import load_weights
+    def __init__(self, weights: Any = None, sumo: Any = None) -> None:
+        """:param weights: NeuralMOVES networks (``index``, ``rate``; default: the packaged ones)
+        :param sumo: the libsumo module or a TraCI connection (default: libsumo)"""
+        if weights is None:
+            from mrmel_sb3.ecodriving.neuralmoves import load_weights
 
-        self.weights = load_weights()
+            weights = load_weights()
+        self.weights = weights
+        self.sumo = sumo
         self.warm: set[str] = set()
         self.arrived: set[str] = set()
         self.steps: dict[str, int] = {}
@@ -385,10 +390,17 @@ class IZMetricProbe:
         self._cache: dict[tuple[int, float, float, float], float] = {}
         self.last_time = 0.0
 
-    def _network_of(self, sim: Any, type_id: str) -> tuple[int, float]:
-        hit = self._net.get(type_id)
-        if hit is not None:
-            return hit
+    def moves_key(self, sim: Any, vid: str, type_id: str) -> tuple[str, tuple[str, int, int] | None]:
+        """The vehicle's MOVES network ``(fuel, model year, source type)`` (``None``: electric) and a cache key.
+
+        From its vType in ``sim.built.vtypes``: the vType's own MOVES type when it has one (``moves_type``
+        ``"{source type}.{fuel}.{age}"`` or ``moves_source_type``), else our vehicle class mapped by
+        :data:`~mrmel_sb3.ecodriving.neuralmoves.SOURCE_TYPES`, with its fuel and age.
+
+        :param sim: our simulation
+        :param vid: vehicle id
+        :param type_id: its vType id
+        """
         from mrmel_sb3.ecodriving.neuralmoves import MAX_AGE, MOVES_FUELS, NEWEST_MODEL_YEAR, SOURCE_TYPES
 
         vtypes = sim.built.vtypes
@@ -403,16 +415,25 @@ class IZMetricProbe:
             age = info.age
             self.moves_kind = "own" if getattr(info, "moves_source_type", None) else "vclass_map"
         if fuel not in ("gas", "diesel") or getattr(info, "electric", False):
+            return type_id, None
+        return type_id, (fuel, NEWEST_MODEL_YEAR - min(int(age), MAX_AGE), int(source))
+
+    def _network_of(self, sim: Any, vid: str, type_id: str) -> tuple[int, float]:
+        key, network = self.moves_key(sim, vid, type_id)
+        hit = self._net.get(key)
+        if hit is not None:
+            return hit
+        if network is None:
             hit = (-1, 0.0)
         else:
-            index = self.weights.index(fuel, NEWEST_MODEL_YEAR - min(int(age), MAX_AGE), int(source))
+            index = self.weights.index(*network)
             floor = max(0.0, float(self.weights.rate(index, np.array([[0.0, 0.0, 0.0, EMISSION_T, EMISSION_H]]))[0]))
             hit = (index, floor)
-        self._net[type_id] = hit
+        self._net[key] = hit
         return hit
 
-    def _grams(self, sim: Any, type_id: str, speed: float, accel: float, slope_deg: float) -> float:
-        index, floor = self._network_of(sim, type_id)
+    def _grams(self, sim: Any, vid: str, type_id: str, speed: float, accel: float, slope_deg: float) -> float:
+        index, floor = self._network_of(sim, vid, type_id)
         if index < 0:
             return 0.0
         key = (index, round(speed, 1), round(accel, 1), float(round(slope_deg / 5) * 5))
@@ -424,8 +445,11 @@ class IZMetricProbe:
         return rate * STEP
 
     def __call__(self, sim: Any) -> None:
-        import libsumo as sumo
+        if self.sumo is None:
+            import libsumo
 
+            self.sumo = libsumo
+        sumo = self.sumo
         t = float(sumo.simulation.getTime())
         self.last_time = t
         self.arrived.update(sumo.simulation.getArrivedIDList())
@@ -446,7 +470,9 @@ class IZMetricProbe:
             self.stopped[vid] = self.stopped.get(vid, 0) + (speed < 1)
             if _APPROACH_LANE.match(lane):
                 type_id = sumo.vehicle.getTypeID(vid)
-                grams = self._grams(sim, type_id, speed, sumo.vehicle.getAcceleration(vid), sumo.vehicle.getSlope(vid))
+                grams = self._grams(
+                    sim, vid, type_id, speed, sumo.vehicle.getAcceleration(vid), sumo.vehicle.getSlope(vid)
+                )
                 self.co2[vid] = self.co2.get(vid, 0.0) + grams
             if vid not in self.rl and sumo.vehicle.getTypeID(vid).startswith("av"):
                 self.rl.add(vid)
