@@ -635,13 +635,20 @@ def plot_ratios(results: Sequence[dict[str, Any]], path: Path) -> None:
             ax.axvline(0, color="0.3", lw=0.8)
             ax.errorbar(np.clip(ratio, -100, 100), y, xerr=[np.clip(ratio - lo, 0, 200), np.clip(hi - ratio, 0, 200)],
                         fmt="none", ecolor="0.5", lw=0.8)  # fmt: skip
-            ax.scatter(np.clip(ratio, -100, 100), y, c=colors, s=14, zorder=3)
+            for mask, marker in ((np.abs(ratio) <= 100, "o"), (ratio > 100, ">"), (ratio < -100, "<")):
+                # beyond ±100 %: drawn at the edge as an arrow head
+                if mask.any():
+                    ax.scatter(np.clip(ratio[mask], -100, 100), y[mask], c=np.array(colors, dtype=object)[mask].tolist(),
+                               s=16, marker=marker, zorder=3)  # fmt: skip
             ax.set_yticks(y)
             ax.set_yticklabels([r["task"] + (" (excl.)" if r["excluded"] else "") for r in sel], fontsize=7)
             ax.set_xlim(-100, 100)
             ax.set_title(f"{condition}: {metric}", fontsize=8)
             ax.set_xlabel("ours / IZ - 1 (%)", fontsize=8)
-    fig.suptitle("Our env against IntersectionZoo's env (green: ±3 %, grey: excluded, black: total)", fontsize=9)
+    fig.suptitle(
+        "Our env against IntersectionZoo's env (green: ±3 %, grey: excluded, black: total, arrow: beyond ±100 %)",
+        fontsize=9,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -678,6 +685,19 @@ def write_report(out: Path, command: str, results: Sequence[dict[str, Any]], exc
         "## Totals",
         "",
         markdown_table(results, "TOTAL"),
+        "IZ episodes per condition: "
+        + ", ".join(
+            f"{c} {sum(1 for r in rows if r['env'] == 'intersectionzoo' and r['condition'] == c)}"
+            for c in dict.fromkeys(r["condition"] for r in rows)
+        )
+        + ". Tasks of a condition without rows of both envs are not in the tables.",
+        "",
+        "The probe that measures our env gives IZ's own numbers when run on IZ's simulation "
+        "(`benchmarks/intersectionzoo_parity_check.py`: same vehicle set and the same four metrics on 1_B "
+        "and 22_B, seed 0). Differences of the task outside the metrics, kept as they are: IZ moves its first "
+        "trip to 35 s and makes it an AV even at penetration 0 (`n_rl` = 1); IZ's AV vType has SUMO's "
+        "speedDev 0.1 (ours 0); IZ's early end counts AVs only (ours every vehicle, `early_end`).",
+        "",
         "## Excluded tasks",
         "",
         *([f"- {t}: {why}" for t, why in excluded.items()] or ["- none"]),
