@@ -393,8 +393,8 @@ class IZMetricProbe:
     def moves_key(self, sim: Any, vid: str, type_id: str) -> tuple[str, tuple[str, int, int] | None]:
         """The vehicle's MOVES network ``(fuel, model year, source type)`` (``None``: electric) and a cache key.
 
-        From its vType in ``sim.built.vtypes``: the vType's own MOVES type when it has one (``moves_type``
-        ``"{source type}.{fuel}.{age}"`` or ``moves_source_type``), else our vehicle class mapped by
+        From its vType in ``sim.built.vtypes``: the vType's own MOVES type when it has one (``moves_type``:
+        a source type, or ``"{source type}.{fuel}.{age}"``), else our vehicle class mapped by
         :data:`~mrmel_sb3.ecodriving.neuralmoves.SOURCE_TYPES`, with its fuel and age.
 
         :param sim: our simulation
@@ -405,15 +405,17 @@ class IZMetricProbe:
 
         vtypes = sim.built.vtypes
         info = vtypes.get(type_id) or vtypes.get(type_id.split("@", 1)[0])
-        moves_type = getattr(info, "moves_type", None)
-        if moves_type:  # "{source type}.{fuel}.{age}", IZ's own naming
-            source, fuel, age = str(moves_type).split(".")
+        own = getattr(info, "moves_type", None) or getattr(info, "moves_source_type", None)
+        fuel, age = MOVES_FUELS.get(info.fuel, info.fuel), info.age
+        if isinstance(own, str) and "." in own:  # "{source type}.{fuel}.{age}", IZ's own naming
+            source, fuel, age = own.split(".")
+            self.moves_kind = "own"
+        elif own:  # the vehicle's own MOVES source type, with its fuel and age
+            source = own
             self.moves_kind = "own"
         else:
-            source = getattr(info, "moves_source_type", None) or SOURCE_TYPES[info.vehicle_class]
-            fuel = MOVES_FUELS.get(info.fuel, "electric")
-            age = info.age
-            self.moves_kind = "own" if getattr(info, "moves_source_type", None) else "vclass_map"
+            source = SOURCE_TYPES[info.vehicle_class]
+            self.moves_kind = "vclass_map"
         if fuel not in ("gas", "diesel") or getattr(info, "electric", False):
             return type_id, None
         return type_id, (fuel, NEWEST_MODEL_YEAR - min(int(age), MAX_AGE), int(source))
