@@ -19,6 +19,12 @@ warm-up steps (t ≤ 25.5 s). Both envs run up to t = 1000.5 s (IZ's 2001st step
 ``--horizon`` + one step). Conditions: ``all_human`` (penetration 0; IZ's env stepped with no action)
 and ``av_sumo`` (penetration 1: every vehicle an AV with the AV vType, left to SUMO).
 
+Diagnostic columns: ``n_warmup_excluded`` (vehicles in the control region at a warm-up step), ``n_rl``
+(AVs), ``early_end`` (the episode ended before the horizon), ``agent_steps`` (vehicle-steps in the control
+region), ``n_departed`` (IZ: vehicles inserted; ours: vehicles in the network at t ≥ 25.5 s), and for
+ours the env's own metrics ``env_*`` (its vehicle set: departed after the warm-up, completed; its default
+emission model).
+
 IZ's side runs as a subprocess under the checkout's venv python, through
 ``benchmarks/intersectionzoo_parity_runner.py``; its rows are cached in ``iz_rows.csv`` (appended
 episode by episode, an interrupted run resumes). Our side uses the public API
