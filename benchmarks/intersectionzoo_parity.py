@@ -348,6 +348,29 @@ def markdown_table(results: Sequence[dict[str, Any]], task_filter: str | None = 
     return "\n".join(lines) + "\n"
 
 
+def group_table(
+    rows: Sequence[dict[str, Any]], tasks: Sequence[str], conditions: Sequence[str], excluded: dict[str, str]
+) -> str:
+    """Markdown of the totals per task group of :data:`TASK_GROUPS` (only the groups' tasks in ``tasks``).
+
+    :param rows: episode rows of both envs
+    :param tasks: tasks of the run
+    :param conditions: conditions
+    :param excluded: task -> reason (left out of the totals)
+    """
+    lines: list[str] = []
+    for name, (group, _) in TASK_GROUPS.items():
+        members = [t for t in group if t in set(tasks) and t not in excluded]
+        if not members:
+            continue
+        totals = [r for r in compare_envs(rows, members, conditions, n_boot=500) if r["task"] == "TOTAL"]
+        for r in totals:
+            r["task"] = f"{name} ({len(members)})"
+        table = markdown_table(totals)
+        lines += table.splitlines()[(2 if lines else 0) :]
+    return "\n".join(lines) + "\n" if lines else "-\n"
+
+
 def append_row(path: Path, row: dict[str, Any], fields: Sequence[str]) -> None:
     """Append one row (header first when the file is new), flushed at once.
 
@@ -706,6 +729,9 @@ def write_report(out: Path, command: str, results: Sequence[dict[str, Any]], exc
         "trip to 35 s and makes it an AV even at penetration 0 (`n_rl` = 1); IZ's AV vType has SUMO's "
         "speedDev 0.1 (ours 0); IZ's early end counts AVs only (ours every vehicle, `early_end`).",
         "",
+        "## Totals by task group",
+        "",
+        group_table(rows, tasks, list(dict.fromkeys(r["condition"] for r in rows)), excluded),
         "## Excluded tasks",
         "",
         *([f"- {t}: {why}" for t, why in excluded.items()] or ["- none"]),
