@@ -778,6 +778,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     flags = iz_flags(izoo, args.tasks, out / "flags.csv") if (izoo or (out / "flags.csv").is_file()) else []
     our_demand = {t: float(c.approach(c.task_approach).demand) for t, c in contexts.items()}
     excluded = exclusions(flags, our_demand)
+    if not flags:
+        print("intersectionzoo_parity: no flags.csv and no --izoo: no task is excluded", file=sys.stderr)
 
     ours_path = out / "ours_rows.csv"
     done: set[tuple[str, int, str]] = set()
