@@ -292,9 +292,10 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     names = [name for name in TASKS if any(r["task"] == name for r in rows)]
+    methods = [m for m in METHODS if any(r["method"] == m for r in rows)]
     fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.6), squeeze=False)
     for ax, name in zip(axes[0], names):
-        for i, method in enumerate(METHODS):
+        for i, method in enumerate(methods):
             returns = [r["mean_return"] for r in rows if r["task"] == name and r["method"] == method]
             if not returns:
                 continue
@@ -303,10 +304,10 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
             jitter = np.linspace(-0.15, 0.15, len(returns)) if len(returns) > 1 else [0.0]
             ax.scatter(i + np.asarray(jitter), returns, color=colour, zorder=3, s=18)
         ax.axhline(TASKS[name].solved, color="tab:green", ls="--", lw=1, label="solved")
-        ax.set_xticks(range(len(METHODS)), METHODS)
+        ax.set_xticks(range(len(methods)), methods)
         ax.set_title(f"{TASKS[name].env_id}\n{TASKS[name].timesteps // 1000} k steps", fontsize=9)
         ax.set_ylabel("deterministic return")
-        ax.legend(fontsize=8, loc="lower right")
+        ax.legend(fontsize=8, loc="center right", framealpha=0.6)
     fig.suptitle("MRMEL vs PPO, equal budget and hyperparameters (dots: seeds, bars: median)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
