@@ -600,8 +600,8 @@ def run_iz(izoo: Path, tasks: Sequence[str], seeds: Sequence[int], conditions: S
     :param horizon: horizon (s)
     :param out: IZ rows CSV
     """
-    cmd = [str(_iz_python(izoo)), "-W", "ignore", str(_runner()), "--izoo", str(izoo), "--tasks", *tasks,
-           "--seeds", *map(str, seeds), "--conditions", *conditions, "--horizon", f"{horizon:g}", "--out", str(out)]  # fmt: skip
+    cmd = [str(_iz_python(izoo)), "-W", "ignore", str(_runner()), "--izoo", str(izoo), "--tasks", *tasks]
+    cmd += ["--seeds", *map(str, seeds), "--conditions", *conditions, "--horizon", f"{horizon:g}", "--out", str(out)]
     subprocess.run(cmd, check=True, env={**os.environ, "PYTHONHASHSEED": "0"})
 
 
@@ -669,8 +669,8 @@ def plot_ratios(results: Sequence[dict[str, Any]], path: Path) -> None:
             for mask, marker in ((np.abs(ratio) <= 100, "o"), (ratio > 100, ">"), (ratio < -100, "<")):
                 # beyond ±100 %: drawn at the edge as an arrow head
                 if mask.any():
-                    ax.scatter(np.clip(ratio[mask], -100, 100), y[mask], c=np.array(colors, dtype=object)[mask].tolist(),
-                               s=16, marker=marker, zorder=3)  # fmt: skip
+                    edge_colors = np.array(colors, dtype=object)[mask].tolist()
+                    ax.scatter(np.clip(ratio[mask], -100, 100), y[mask], c=edge_colors, s=16, marker=marker, zorder=3)
             ax.set_yticks(y)
             ax.set_yticklabels([r["task"] + (" (excl.)" if r["excluded"] else "") for r in sel], fontsize=7)
             ax.set_xlim(-100, 100)
