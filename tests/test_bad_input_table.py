@@ -250,7 +250,7 @@ TABLE: list[Any] = [
             "cli",
             lambda tmp, a: [
                 "train",
-                str(_config_text(tmp, CONFIG.read_text().replace("  n_sims: 2", "  n_simz: 2"))),
+                str(_config_text(tmp, CONFIG.read_text().replace("\nenv:\n", "\nenv:\n  n_simz: 2\n", 1))),
                 "--out",
                 str(tmp / "run"),
             ],
