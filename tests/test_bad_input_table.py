@@ -327,7 +327,7 @@ TABLE: list[Any] = [
         Row(
             "cli",
             lambda tmp, a: ["train", str(_config_text(tmp, "- glosa\n- idm\n")), "--out", str(tmp / "r")],
-            ("['glosa', 'idm'] is invalid", "expected a mapping"),
+            ("bad.yaml' is invalid", "expected a mapping at the top level"),
         ),
         id="config-not-a-mapping",
     ),
