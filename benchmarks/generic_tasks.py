@@ -41,6 +41,13 @@ from typing import Any
 
 import numpy as np
 
+# Pendulum is trained with the example's hyperparameters (examples/pendulum_mrmel.py), not a copy of them.
+EXAMPLES_DIR = Path(__file__).resolve().parents[1] / "examples"
+if str(EXAMPLES_DIR) not in sys.path:
+    sys.path.insert(0, str(EXAMPLES_DIR))
+
+from pendulum_mrmel import PPO_KWARGS as PENDULUM_PPO_KWARGS  # noqa: E402
+
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "generic"
 #: ``MRMEL``: the library's defaults (the policy observes the env's observation);
 #: ``MRMEL-nominal``: ``append_nominal_actions=True``, the policy also observes every expert's proposal.
@@ -77,12 +84,11 @@ def lunar_hover(obs: np.ndarray) -> np.ndarray:
 
     The altitude/speed loop of ``gymnasium.envs.box2d.lunar_lander.heuristic``, rewritten vectorised.
     """
-    x, y, vx, vy = obs[:, 0], obs[:, 1], obs[:, 2], obs[:, 3]
+    x, y, vy = obs[:, 0], obs[:, 1], obs[:, 3]
     legs = (obs[:, 6] > 0) | (obs[:, 7] > 0)
     hover_target = 0.55 * np.abs(x)
     hover = (hover_target - y) * 0.5 - vy * 0.5
     hover = np.where(legs, -vy * 0.5, hover)  # touching down: only brake the fall
-    del vx
     main = np.clip(hover * 20.0 - 1.0, -1.0, 1.0)
     return np.stack([main, np.zeros_like(main)], axis=1)
 
@@ -139,16 +145,7 @@ TASKS: dict[str, Task] = {
         pendulum_experts,
         60_000,
         -200.0,
-        {
-            "n_steps": 1024,
-            "batch_size": 64,
-            "gae_lambda": 0.95,
-            "gamma": 0.9,
-            "n_epochs": 10,
-            "ent_coef": 0.0,
-            "learning_rate": 1e-3,
-            "clip_range": 0.2,
-        },
+        {**PENDULUM_PPO_KWARGS, "batch_size": 64},
     ),
     # rl-zoo's PPO LunarLanderContinuous setting at a smaller budget and 4 envs.
     "lunarlander": Task(
