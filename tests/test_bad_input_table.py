@@ -250,7 +250,7 @@ TABLE: list[Any] = [
             "cli",
             lambda tmp, a: [
                 "train",
-                str(_config_text(tmp, CONFIG.read_text().replace("  n_sims: 2", "  n_simz: 2"))),
+                str(_config_text(tmp, CONFIG.read_text().replace("\nenv:\n", "\nenv:\n  n_simz: 2\n", 1))),
                 "--out",
                 str(tmp / "run"),
             ],
@@ -327,7 +327,7 @@ TABLE: list[Any] = [
         Row(
             "cli",
             lambda tmp, a: ["train", str(_config_text(tmp, "- glosa\n- idm\n")), "--out", str(tmp / "r")],
-            ("['glosa', 'idm'] is invalid", "expected a mapping"),
+            ("bad.yaml' is invalid", "expected a mapping at the top level"),
         ),
         id="config-not-a-mapping",
     ),
