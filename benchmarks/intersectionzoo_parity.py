@@ -554,7 +554,7 @@ def run_ours(context: Any, task: str, seed: int, condition: str, horizon: float)
     :param condition: ``all_human`` or ``av_sumo``
     :param horizon: IZ's ``simulation_duration`` (ours runs one step more, to IZ's last step)
     """
-    from mrmel_sb3.ecodriving.metrics import run_controller
+    from mrmel_sb3.ecodriving.rollout import run_controller
 
     probe = IZMetricProbe()
     t0 = time.time()

@@ -17,9 +17,9 @@ from mrmel_sb3.experiments.config import (
     read_config_data,
 )
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 #: Every packaged config written out in full, as it was before the configs became overrides of ``base.yaml``.
-FULL_CONFIGS = Path(__file__).resolve().parent / "fixtures" / "packaged_configs.json"
+FULL_CONFIGS = Path(__file__).resolve().parents[1] / "fixtures" / "packaged_configs.json"
 PAPER_METHODS = {
     "idm",
     "glosa",

@@ -28,7 +28,7 @@ from gymnasium import spaces
 
 from mrmel_sb3.experiments.cli import main
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "configs" / "mrmel.yaml"
 IDM_CONFIG = ROOT / "configs" / "idm.yaml"
 ZOO = ROOT / "tests" / "fixtures" / "intersectionzoo" / "testville" / "0"

@@ -69,7 +69,7 @@ def test_ray_backend_is_bit_identical_to_local(
     from mrmel_sb3.experiments.config import load_config
 
     monkeypatch.setenv("MRMEL_SB3_CACHE", str(tmp_path))
-    config = Path(__file__).resolve().parents[1] / "configs" / "mrmel.yaml"
+    config = Path(__file__).resolve().parents[2] / "configs" / "mrmel.yaml"
     cfg = load_config(
         config,
         [
@@ -157,7 +157,7 @@ def test_evaluated_model_drives_as_in_training(gating: str, tmp_path, monkeypatc
     from mrmel_sb3.experiments.evaluation import make_controller
 
     monkeypatch.setenv("MRMEL_SB3_CACHE", str(tmp_path / "cache"))
-    config = Path(__file__).resolve().parents[1] / "configs" / "mrmel.yaml"
+    config = Path(__file__).resolve().parents[2] / "configs" / "mrmel.yaml"
     cfg = load_config(
         config,
         [
@@ -219,7 +219,7 @@ def test_evaluation_controller_takes_the_tasks_ablation_options(tmp_path, monkey
     from mrmel_sb3.experiments.evaluation import make_controller
 
     monkeypatch.setenv("MRMEL_SB3_CACHE", str(tmp_path / "cache"))
-    config = Path(__file__).resolve().parents[1] / "configs" / "mrmel.yaml"
+    config = Path(__file__).resolve().parents[2] / "configs" / "mrmel.yaml"
     cfg = load_config(
         config,
         [

@@ -1,6 +1,6 @@
 """The ``mrmel-sb3`` command line end to end on a tiny budget: train (and resume), evaluate, compare, plot.
 
-The one-line errors on bad input are rows of ``tests/test_bad_input_table.py``; only the one that needs a
+The one-line errors on bad input are rows of ``tests/experiments/test_bad_input_table.py``; only the one that needs a
 trained run (an existing run folder without ``--resume``) is here.
 
 One tiny MRMEL run is trained once for the module (:func:`run`) and reused, on the built-in Salt Lake City
@@ -29,7 +29,7 @@ SUBPROCESS_TIMEOUT = 600
 
 pytest.importorskip("libsumo")
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "configs" / "mrmel.yaml"
 
 # Scenario builds go to a temporary cache for the test run, never ~/.cache. Set at import (collection), so

@@ -49,7 +49,7 @@ import torch as th
 
 pytest.importorskip("libsumo")
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "configs" / "mrmel.yaml"
 
 # The in-process resume (:func:`resume_start`) builds scenarios too: a temporary cache, never ~/.cache. Set at
