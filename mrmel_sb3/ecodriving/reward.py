@@ -1,17 +1,25 @@
 """The paper's eco-driving reward with a travel-time-consistent speed term, and the fleet reward sharing.
 
-Per vehicle and step (the MRMEL paper's form and weights, eco-driving CMDP):
+Per vehicle and step (the MRMEL paper's form, eco-driving CMDP):
 
 .. math::
 
     r = \\frac{w_v \\, (v - v_{lim}) - w_e \\, e / e_0 - w_s \\, s - w_a \\, |a|}{R}
 
 with ``v`` the speed in m/s, ``v_lim`` the speed limit of the vehicle's lane, ``e`` the CO2 emitted during
-the step in grams, ``e_0 = 10 g`` (so the paper's ``w_e = 30`` makes idling, ~0.3 g per 0.5 s step, cost
-~1 and a hard acceleration, ~3 g, cost ~9), ``s = 1`` at the step a vehicle comes to a stop (its speed
-falls below ``stop_speed``, 1 m/s; ``stop_penalty="step"``: at every step below it) and 0 otherwise,
-``|a|`` the magnitude of the realised acceleration in m/s², and ``R = 15``. Paper weights:
-``w_v = 1, w_e = 30, w_s = 15, w_a = 10``.
+the step in grams, ``e_0 = 10 g``, ``s = 1`` at the step a vehicle comes to a stop (its speed falls below
+``stop_speed``, 1 m/s; ``stop_penalty="step"``: at every step below it) and 0 otherwise, ``|a|`` the
+magnitude of the realised acceleration in m/s², and ``R = 15``. Defaults: ``w_v = 1, w_e = 300, w_s = 15,
+w_a = 10``; the paper's are the same but ``w_e = 30``.
+
+Why ``w_e = 300``: over a trip the speed term sums to a travel-time cost of ``w_v · v_lim / dt`` per second
+(28 per second at 50 km/h and 0.5 s steps) and the emission term to ``w_e / e_0`` per gram. The paper's
+objective, emissions plus travel time, weighs a gram like a second; ``w_e = 300`` (30 per gram) is that
+exchange rate, the paper's 30 prices a gram at a ninth of a second. Measured on the 8 real intersections
+of ``tests/ecodriving/test_reward_ranking.py`` (IntersectionZoo's task, 100 % AVs): with ``w_e = 30`` the
+return misranks fixed controllers under NeuralMOVES (human-like driving ahead of cruising at 60 % of the
+limit, which the objective ranks first) and under HBEFA4 (GLOSA ahead of cruising at 60 %); with 300 it
+ranks them as the objective under both. 300 is also the value the recipe chose on validation.
 
 Why ``v - v_lim`` and not the paper's ``v`` (``speed_term="speed"`` keeps the paper's literal form): over a
 trip of length ``L`` and travel time ``T``, ``Σ v·dt = L`` whatever the speed, so a speed reward does not
@@ -64,7 +72,7 @@ class RewardConfig:
     """
 
     w_speed: float = 1.0
-    w_emission: float = 30.0
+    w_emission: float = 300.0
     w_stop: float = 15.0
     w_accel: float = 10.0
     emission_unit: float = 10.0

@@ -10,21 +10,21 @@ from mrmel_sb3.ecodriving.reward import RewardConfig, individual_reward, share_r
 
 def test_formula_on_known_values():
     cfg = RewardConfig()
-    # cruising 12 m/s on a 13.4 m/s lane, 1 g in the step, 0.5 m/s^2: ((12 - 13.4) - 30*1/10 - 0 - 10*0.5) / 15
+    # cruising 12 m/s on a 13.4 m/s lane, 1 g in the step, 0.5 m/s^2: ((12 - 13.4) - 300*1/10 - 0 - 10*0.5) / 15
     r = individual_reward(cfg, np.array([12.0]), np.array([1.0]), np.array([-0.5]), 13.4, np.array([12.25]))
-    assert r[0] == pytest.approx((12.0 - 13.4 - 3.0 - 5.0) / 15.0)
+    assert r[0] == pytest.approx((12.0 - 13.4 - 30.0 - 5.0) / 15.0)
     # coming to a stop this step (1.1 -> 0.2 m/s), 0.3 g: a stop event
     r = individual_reward(cfg, np.array([0.2]), np.array([0.3]), np.array([-1.8]), 13.4, np.array([1.1]))
-    assert r[0] == pytest.approx((0.2 - 13.4 - 0.9 - 15.0 - 18.0) / 15.0)
+    assert r[0] == pytest.approx((0.2 - 13.4 - 9.0 - 15.0 - 18.0) / 15.0)
     # standing (0.2 -> 0.2 m/s), idling 0.3 g: no new stop, the time still costs
     r = individual_reward(cfg, np.array([0.2]), np.array([0.3]), np.array([0.0]), 13.4, np.array([0.2]))
-    assert r[0] == pytest.approx((0.2 - 13.4 - 0.9) / 15.0)
+    assert r[0] == pytest.approx((0.2 - 13.4 - 9.0) / 15.0)
 
 
 def test_literal_form_and_per_step_stop_penalty():
     cfg = RewardConfig(speed_term="speed", stop_penalty="step")
     r = individual_reward(cfg, np.array([0.2, 12.0]), np.array([0.3, 1.0]), np.array([0.0, -0.5]), 13.4)
-    np.testing.assert_allclose(r, [(0.2 - 0.9 - 15.0) / 15.0, (12.0 - 3.0 - 5.0) / 15.0])
+    np.testing.assert_allclose(r, [(0.2 - 9.0 - 15.0) / 15.0, (12.0 - 30.0 - 5.0) / 15.0])
 
 
 def test_custom_weights():

@@ -6,7 +6,8 @@ driving; the default ``v - v_lim`` makes the return a travel-time cost. Five fix
 AV (100 % penetration) on 8 real intersections: SUMO's own driver with the AV vehicle type ("human-like"),
 GLOSA, and cruising at 60 %, 30 % and 15 % of the speed limit. Their order by mean per-vehicle return must
 be their order by mean per-vehicle (CO2 in g + time in s), both measured over the control region where
-the return is earned.
+the return is earned, under the default emission model (NeuralMOVES) and under HBEFA4. The paper's
+``w_emission`` of 30 fails both (see :mod:`mrmel_sb3.ecodriving.reward`).
 """
 
 from __future__ import annotations
@@ -100,22 +101,7 @@ def rankings(reward: RewardConfig, emission_model: str) -> tuple[list[str], list
     return by_return, by_objective, mean
 
 
-@pytest.mark.parametrize(
-    "emission_model",
-    [
-        "sumo",
-        pytest.param(
-            "neuralmoves",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="the reward's weights were tuned on HBEFA4 grams (2-3x NeuralMOVES' on these tasks); measured "
-                "under NeuralMOVES: by return human-like > cruise60 > glosa > cruise30 > cruise15, by the objective "
-                "cruise60 < human-like < glosa < cruise30 < cruise15 (return / objective: cruise60 -212.7 / 204.8, "
-                "glosa -222.1 / 276.3, cruise30 -386.5 / 378.2, cruise15 -789.0 / 754.1)",
-            ),
-        ),
-    ],
-)
+@pytest.mark.parametrize("emission_model", ["neuralmoves", "sumo"])
 def test_default_reward_ranks_controllers_like_the_objective(emission_model: str):
     by_return, by_objective, mean = rankings(RewardConfig(), emission_model)
     assert all(np.isfinite(v).all() for v in mean.values()), mean
@@ -124,8 +110,7 @@ def test_default_reward_ranks_controllers_like_the_objective(emission_model: str
 
 
 def test_the_literal_speed_reward_misranks_them():
-    """The paper's literal speed term ``v`` misranks them (measured: cruising at 60 % of the limit ahead of
-    human-like driving, which takes less time and CO2): why the default is ``v - v_lim``. On HBEFA4 grams, where
-    the default ranks them right."""
+    """The paper's literal speed term ``v`` misranks them (a speed reward does not pay for arriving sooner):
+    why the default is ``v - v_lim``. On HBEFA4 grams."""
     by_return, by_objective, _ = rankings(RewardConfig(speed_term="speed"), "sumo")
     assert by_return != by_objective
