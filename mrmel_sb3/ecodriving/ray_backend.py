@@ -22,14 +22,50 @@ from __future__ import annotations
 import collections
 import contextlib
 import os
+import socket
 from typing import Any
 
 from mrmel_sb3.ecodriving.host import SimulationHost
 
-__all__ = ["BACKENDS", "RayProcess", "RayRemote", "init_ray", "spawn_actor"]
+__all__ = ["BACKENDS", "RayProcess", "RayRemote", "check_ray_address", "init_ray", "spawn_actor"]
 
 #: where simulations and evaluation episodes run: worker processes on this machine, or Ray in a cluster
 BACKENDS = ("local", "ray")
+
+#: seconds the TCP probe of a Ray address waits (Ray itself retries an unreachable GCS for minutes)
+PROBE_TIMEOUT = 5.0
+
+
+def check_ray_address(address: str, timeout: float = PROBE_TIMEOUT) -> None:
+    """Fail fast when nothing listens at a Ray address.
+
+    ``ray.init`` retries an unreachable GCS for minutes, logging "Failed to connect to GCS" every few
+    seconds; one TCP connection with a short timeout tells a wrong address at once. ``"auto"`` is left to
+    Ray, which finds the cluster of this machine or says at once that there is none.
+
+    :param address: ``"host:port"`` (a head node's GCS) or ``"ray://host:port"`` (a Ray client server)
+    :param timeout: seconds to wait for the connection
+    :raises RuntimeError: nothing accepts connections at the address, or the address has no port
+    """
+    if address == "auto":
+        return
+    target = address.removeprefix("ray://")
+    host, sep, port = target.rpartition(":")
+    if not sep or not port.isdigit():
+        raise RuntimeError(f"Ray address {address!r} has no port: give HOST:6379, ray://HOST:10001 or auto")
+    host = host.strip("[]") or "127.0.0.1"  # [::1]:6379 is an IPv6 address
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout):
+            pass
+    except OSError as error:
+        if isinstance(error, TimeoutError):
+            reason = f"no answer within {timeout:g} s"
+        else:
+            reason = (error.strerror or type(error).__name__).lower()
+        raise RuntimeError(
+            f"cannot reach a Ray cluster at {address} ({reason}): "
+            "start one with `ray start --head` or fix --ray-address"
+        ) from None
 
 
 def init_ray(address: str | None, num_cpus: int | None = None) -> bool:
@@ -57,7 +93,11 @@ def init_ray(address: str | None, num_cpus: int | None = None) -> bool:
             _node_ip_address="127.0.0.1",
         )
     else:
-        ray.init(address=address, log_to_driver=False)
+        check_ray_address(address)
+        try:
+            ray.init(address=address, log_to_driver=False)
+        except ConnectionError as error:  # "auto" without a cluster on this machine
+            raise RuntimeError(f"cannot connect to Ray at {address}: {error}") from None
     return True
 
 

@@ -8,6 +8,10 @@ on the next scenario in a new actor); ``mrmel-sb3 train --backend ray`` trains t
 from __future__ import annotations
 
 import json
+import os
+import socket
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +20,7 @@ import pytest
 pytest.importorskip("libsumo")
 ray = pytest.importorskip("ray")
 
+from mrmel_sb3.ecodriving.ray_backend import check_ray_address  # noqa: E402
 from mrmel_sb3.ecodriving.vec_env import EcoDrivingVecEnv  # noqa: E402
 
 FAST = {"horizon": 60.0, "warmup": 20.0}  # 80 control steps per sim episode
@@ -172,3 +177,33 @@ def test_train_cli_with_the_ray_backend(tmp_path: Path) -> None:
     more = [*tiny[:-3], "train.av_decisions=400", "train.checkpoint_freq=200", "train.eval_freq=0"]
     assert main([*args, "--resume", *[x for item in more for x in ("--set", item)]]) == 0
     assert json.loads((out / "done.json").read_text())["av_decisions"] >= 400
+
+
+def _closed_port() -> int:
+    """A local port nothing listens on (bound, then released)."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def test_unreachable_ray_address_fails_at_once(tmp_path: Path) -> None:
+    """A wrong --ray-address ends in one line naming it, not in minutes of Ray's GCS retries."""
+    address = f"127.0.0.1:{_closed_port()}"
+    cmd = [sys.executable, "-m", "mrmel_sb3", "train", "quickstart", "--backend", "ray", "--ray-address", address,
+           "--out", str(tmp_path / "run"), "--no-progress", "--set", "env.n_train_scenarios=2"]  # fmt: skip
+    env = {**os.environ, "RAY_ADDRESS": ""}  # Ray prefers RAY_ADDRESS to the address it is given
+    # generous: the command builds its scenarios before connecting; Ray's own retries last minutes
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=150, env=env)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert lines == [f"mrmel-sb3: error: cannot reach a Ray cluster at {address} (connection refused): "
+                     "start one with `ray start --head` or fix --ray-address"], proc.stderr  # fmt: skip
+    assert "Failed to connect to GCS" not in proc.stderr
+    assert not (tmp_path / "run" / "done.json").exists()
+
+
+def test_ray_address_without_port_is_refused() -> None:
+    with pytest.raises(RuntimeError, match="Ray address 'head-node' has no port"):
+        check_ray_address("head-node")
+    with pytest.raises(RuntimeError, match=r"at ray://127\.0\.0\.1:\d+ \(connection refused\)"):
+        check_ray_address(f"ray://127.0.0.1:{_closed_port()}")
