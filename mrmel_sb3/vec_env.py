@@ -3,7 +3,9 @@
 For every env it takes the chosen expert's nominal action (all experts evaluated at once, vectorised in
 numpy, on the *raw* observation of the inner VecEnv), adds the residual, clips to the inner action
 bounds and steps the inner VecEnv. Put it directly on the raw env and any ``VecNormalize`` outside it:
-experts then see physical observations while the policy sees normalised ones.
+experts then see physical observations while the policy sees normalised ones. An SB3 wrapper that changes
+observations (``VecNormalize`` with ``norm_obs=True``, ``VecFrameStack``, ``VecTransposeImage``,
+``VecExtractDictObs``) inside it is refused at construction.
 
 Observation it exposes:
 
@@ -21,7 +23,14 @@ from typing import Any
 
 import numpy as np
 from gymnasium import spaces
-from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env import (
+    VecEnv,
+    VecEnvWrapper,
+    VecExtractDictObs,
+    VecFrameStack,
+    VecNormalize,
+    VecTransposeImage,
+)
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 from mrmel_sb3.experts import ACCEPTS_HANDOVER, Expert
@@ -77,6 +86,35 @@ class ExpertUsageStats:
         return out
 
 
+#: SB3 wrappers that change what the observation is; the experts need the task's own observation
+_OBSERVATION_WRAPPERS: dict[type[VecEnvWrapper], str] = {
+    VecNormalize: "normalises the observations",
+    VecFrameStack: "stacks the observations",
+    VecTransposeImage: "transposes the observations",
+    VecExtractDictObs: "replaces the observation by one of its keys",
+}
+
+
+def _refuse_observation_wrappers(venv: VecEnv) -> None:
+    """Refuse an inner env whose observations an SB3 wrapper changed: the experts would read them silently.
+
+    A :class:`VecNormalize` with ``norm_obs=False`` (rewards only) changes nothing the experts read.
+
+    :param venv: the env :class:`MRMELVecEnv` is asked to wrap
+    :raises ValueError: one line naming the wrapper and the fix
+    """
+    env: Any = venv
+    while isinstance(env, VecEnvWrapper):
+        for kind, change in _OBSERVATION_WRAPPERS.items():
+            if isinstance(env, kind) and not (isinstance(env, VecNormalize) and not env.norm_obs):
+                name = type(env).__name__
+                raise ValueError(
+                    f"MRMELVecEnv: the inner env is wrapped in {name}, which {change}, so the experts would read "
+                    f"those instead of the task's; wrap {name} outside MRMELVecEnv: {name}(MRMELVecEnv(venv, experts))"
+                )
+        env = env.venv
+
+
 class MRMELVecEnv(VecEnvWrapper):
     """Expert-mixing VecEnv wrapper: the agent's action is ``[residual | one-hot expert]``.
 
@@ -115,6 +153,7 @@ class MRMELVecEnv(VecEnvWrapper):
         check_finite: bool = True,
         experts_on_active_only: bool = False,
     ) -> None:
+        _refuse_observation_wrappers(venv)
         self.experts_on_active_only = bool(experts_on_active_only)
         self.mixer = ExpertMixer(
             experts,

@@ -11,7 +11,7 @@ import pytest
 import torch as th
 from helpers_envs import PointMassEnv, RecordingExpert, make_point_mass
 from stable_baselines3 import PPO
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor, VecNormalize
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecFrameStack, VecMonitor, VecNormalize
 
 from mrmel_sb3 import ConstantExpert, MRMELActionSpace, MRMELPolicy, MRMELVecEnv, ZeroExpert, find_mrmel_wrapper
 from mrmel_sb3.experts import is_hand_over
@@ -188,6 +188,28 @@ def test_experts_see_raw_observations_inside_vecnormalize(point_vec_1d: DummyVec
         differs |= not np.allclose(obs, inner_raw, atol=1e-2)
         obs, _, _, _ = env.step(random_flat_actions(mrmel.action_space, 2, rng))
     assert differs  # the policy really sees normalised observations
+
+
+@pytest.mark.parametrize(
+    ("wrap", "name"),
+    [
+        (lambda v: VecNormalize(v), "VecNormalize"),
+        (lambda v: VecMonitor(VecNormalize(v, norm_reward=False)), "VecNormalize"),  # found under other wrappers
+        (lambda v: VecFrameStack(v, n_stack=2), "VecFrameStack"),
+    ],
+)
+def test_observation_wrappers_inside_are_refused(point_vec_1d: DummyVecEnv, wrap: Any, name: str) -> None:
+    """Inside MRMELVecEnv they would hand the experts normalised or stacked observations, silently."""
+    with pytest.raises(ValueError, match=rf"wrapped in {name}.*wrap {name} outside MRMELVecEnv") as err:
+        MRMELVecEnv(wrap(point_vec_1d), [ZeroExpert()])
+    assert "\n" not in str(err.value)
+
+
+def test_reward_only_vecnormalize_inside_is_accepted(point_vec_1d: DummyVecEnv) -> None:
+    expert = RecordingExpert("p_ctrl")
+    env = MRMELVecEnv(VecNormalize(point_vec_1d, norm_obs=False), [expert])
+    env.reset()
+    np.testing.assert_array_equal(expert.seen[-1], np.stack([e._obs() for e in point_vec_1d.envs]))
 
 
 def test_vecnormalize_with_dict_obs_keeps_nominals_and_mask_raw(point_vec_1d: DummyVecEnv) -> None:
