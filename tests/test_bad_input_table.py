@@ -303,6 +303,14 @@ TABLE: list[Any] = [
         id="config-bad-gating",
     ),
     pytest.param(
+        Row("cli", _train("--set", "method=nosuch"), ("method 'nosuch' is unknown", "allowed", "'mrtl'", "'mrmel'")),
+        id="config-unknown-method-set",
+    ),
+    pytest.param(
+        Row("cli", _train("--set", "method=mrtl"), ("would only relabel 'mrmel'", "mrmel-sb3 train mrtl")),
+        id="config-relabelling-method-set",
+    ),
+    pytest.param(
         Row(
             "cli",
             lambda tmp, a: ["train", str(tmp / "missing.yaml"), "--out", str(tmp / "run")],

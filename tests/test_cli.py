@@ -493,6 +493,37 @@ def test_every_flag_has_help() -> None:
     assert not missing, missing
 
 
+def test_every_optional_value_states_its_default() -> None:
+    """An optional flag that takes a value says in ``--help`` what applies without it."""
+    import argparse
+
+    from mrmel_sb3.experiments.cli import _parser
+
+    silent = []
+
+    def walk(parser: argparse.ArgumentParser, name: str) -> None:
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for sub_name, sub in action.choices.items():
+                    walk(sub, f"{name} {sub_name}")
+            elif (
+                action.option_strings
+                and action.nargs != 0  # flags (store_true, --help, --version) take no value
+                and not action.required
+                and action.default != []  # repeatable additions (--set, --reference): nothing by default
+                and "default" not in (action.help or "")
+            ):
+                silent.append(f"{name} {action.option_strings[0]}")
+
+    walk(_parser(), "mrmel-sb3")
+    assert not silent, silent
+    evaluate = _parser()._subparsers._group_actions[0].choices["evaluate"].format_help()  # type: ignore[union-attr]
+    for flag in ("--seeds", "--penetration", "--n-scenarios", "--method"):
+        assert flag in evaluate
+    quickstart = _parser()._subparsers._group_actions[0].choices["quickstart"].format_help()  # type: ignore[union-attr]
+    assert "AV decisions" in quickstart and "not env timesteps" in quickstart
+
+
 def test_baseline_without_config_follows_the_packaged_configs(tmp_path: Path) -> None:
     """``evaluate idm`` without ``--config`` uses the packaged ``idm`` config: the same tasks, slots and
     settings as the packaged learned configs, so its rows compare with theirs."""

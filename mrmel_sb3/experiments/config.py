@@ -381,8 +381,35 @@ def apply_overrides(data: dict[str, Any], overrides: Sequence[str]) -> dict[str,
             node = node.setdefault(part, {})
             if not isinstance(node, dict):
                 raise ConfigError(f"--set {item!r}: {part} is not a section")
-        node[parts[-1]] = yaml.safe_load(raw)
+        value = yaml.safe_load(raw)
+        if parts == ["method"]:
+            _check_method_override(item, value, data.get("method"))
+        node[parts[-1]] = value
     return data
+
+
+def _check_method_override(item: str, value: Any, current: Any) -> None:
+    """``--set method=...`` would only relabel the run: what trains is the config's experts, gating and controller.
+
+    :param item: the ``--set`` string, for the message
+    :param value: the method it names
+    :param current: the config's own method
+    :raises ConfigError: a method that is not a packaged config's, or another one than the config's
+    """
+    # the methods of the packaged configs (quickstart.yaml trains mrmel: a config's name is not always its method)
+    names = sorted(
+        {str(read_config_data(PACKAGED_CONFIGS / f"{name}.yaml").get("method")) for name in packaged_config_names()}
+    )
+    if value not in names:
+        raise ConfigError(
+            f"--set {item!r}: method {value!r} is unknown; allowed: {names} (a method is its config: "
+            "mrmel-sb3 train <method>; a new one is a YAML file with its own method: label)"
+        )
+    if current is not None and value != current:
+        raise ConfigError(
+            f"--set {item!r} would only relabel {current!r}'s run (its experts, gating and controller stay); "
+            f"train {value!r} with its config: mrmel-sb3 train {value}"
+        )
 
 
 #: The configs shipped with the package (one YAML per method, each a short override of ``base.yaml``).
