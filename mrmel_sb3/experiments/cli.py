@@ -62,16 +62,20 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default=None, help="config of the trained model (default: the run folder's config.yaml)")
     p.add_argument("--profile", default=None, help="built-in scenario profile (default: the config's)")
     p.add_argument("--dataset", default=None,
-                   help="IntersectionZoo city or intersection folder instead of a profile (default: the config's)")  # fmt: skip
+                   help="IntersectionZoo city or intersection folder instead of a profile "
+                        "(default: the config's)")  # fmt: skip
     p.add_argument("--split", choices=("test", "train", "all"), default="test",
                    help="test: the config's held-out split (env.eval_split: test or validation); train; all "
                         "(default: %(default)s)")  # fmt: skip
     p.add_argument("--n-scenarios", type=int, default=None,
-                   help="only the first N scenarios of the split (default: all of them, env.n_test_scenarios for test)")  # fmt: skip
+                   help="only the first N scenarios of the split "
+                        "(default: all of them, env.n_test_scenarios for test)")  # fmt: skip
     p.add_argument("--penetration", type=float, action="append", default=None,
-                   help="AV penetration, repeatable (default: the config's evaluate.penetration; [0.3, 1.0] in the packaged configs)")  # fmt: skip
+                   help="AV penetration, repeatable "
+                        "(default: the config's evaluate.penetration; [0.3, 1.0] in the packaged configs)")  # fmt: skip
     p.add_argument("--seeds", type=int, nargs="+", default=None,
-                   help="simulation seeds (default: the config's evaluate.seeds; [0, 1, 2] in the packaged configs)")  # fmt: skip
+                   help="simulation seeds "
+                        "(default: the config's evaluate.seeds; [0, 1, 2] in the packaged configs)")  # fmt: skip
     p.add_argument("--horizon", type=float, default=None, help="episode length in s (default: the config's)")
     p.add_argument("--method", default=None,
                    help="method name written in the CSV (default: the config's method, or the controller's name; "
