@@ -18,6 +18,7 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -471,6 +472,67 @@ def test_console_script_exit_status(tmp_path: Path) -> None:
     )
     assert done.returncode == 2
     assert done.stderr.startswith("mrmel-sb3: error: --n-scenarios=-1 is invalid")
+
+
+def _interrupted_train(out: Path, budget_sets: list[str], ready: Any) -> str:
+    """``mrmel-sb3 train`` in its own process group, Ctrl-C (SIGINT to the group) once ``ready()``: its stderr."""
+    import shlex
+    import signal
+    import time
+
+    overrides = [*[x for x in TINY if not x.startswith("train.")], *budget_sets]
+    cmd = [sys.executable, "-m", "mrmel_sb3", "train", "mrmel", "--out", str(out), "--no-progress", *sets(overrides)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:  # the run line: training started
+            if "AV decisions (0 done)" in line:
+                break
+        deadline = time.monotonic() + SUBPROCESS_TIMEOUT  # a limit for a hung run, not a speed check
+        while not ready() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.5)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=SUBPROCESS_TIMEOUT)
+    finally:
+        if proc.poll() is None:  # pragma: no cover - a hung run
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, err
+    hint = err.strip().splitlines()[-1]
+    assert hint.startswith("mrmel-sb3: interrupted"), err
+    assert str(out) in hint and shlex.quote("policy.net_arch=[16,16]") in hint  # the run folder, the same config
+    return hint
+
+
+def _run_hint(hint: str, *extra: str) -> subprocess.CompletedProcess:
+    """Run the command a hint prints (between backticks), as ``python -m mrmel_sb3``."""
+    import shlex
+
+    command = shlex.split(hint.split("`")[1])
+    assert command[0] == "mrmel-sb3"
+    return subprocess.run([sys.executable, "-m", "mrmel_sb3", *command[1:], *extra, "--no-progress"],
+                          capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT)  # fmt: skip
+
+
+@pytest.mark.slow
+def test_ctrl_c_prints_a_command_that_works(tmp_path: Path) -> None:
+    """Ctrl-C during training names the command that continues: start over before the first checkpoint (nothing
+    to resume), ``--resume`` after it; each printed command runs."""
+    far = ["train.av_decisions=1000000", "train.eval_freq=0"]
+    early = tmp_path / "early"
+    hint = _interrupted_train(early, [*far, "train.checkpoint_freq=1000000"], ready=lambda: True)
+    assert "before the first checkpoint" in hint and "nothing to resume" in hint and "--resume" not in hint
+    # the same run, now with a budget that ends: the printed command starts it over in the same folder
+    done = _run_hint(hint, *sets([f"train.av_decisions={ROLLOUT}"]))
+    assert done.returncode == 0, done.stderr
+    assert (early / "done.json").is_file()
+
+    late = tmp_path / "late"
+    hint = _interrupted_train(late, [*far, f"train.checkpoint_freq={ROLLOUT // 2}"],
+                              ready=lambda: (late / "checkpoints" / "latest").is_file())  # fmt: skip
+    assert "; resume from step_" in hint and hint.endswith("--resume`"), hint
+    done = _run_hint(hint, *sets(["train.av_decisions=1"]))  # resume; the checkpoint already spent that budget
+    assert done.returncode == 0, done.stderr
+    assert "resuming mrmel from step_" in done.stdout and (late / "done.json").is_file()
 
 
 def test_every_flag_has_help() -> None:

@@ -160,6 +160,21 @@ def test_quickstart_prints_a_benefit_table(tmp_path: Path, monkeypatch: pytest.M
     assert printed == expected
 
 
+def test_quickstart_banner_names_the_split_of_its_training_tasks() -> None:
+    """The training tasks come from the train split; the held-out ones from env.eval_split (test)."""
+    from mrmel_sb3.experiments.config import load_config
+    from mrmel_sb3.experiments.reproduce import quickstart_banner
+    from mrmel_sb3.experiments.runs import default_configs_dir
+
+    path = default_configs_dir() / "quickstart.yaml"
+    banner = quickstart_banner(load_config(path), path)
+    assert "trained on 16 tasks from the train split of salt-lake-city (approach tasks)" in banner
+    assert "evaluated on 4 held-out tasks from its test split" in banner
+    assert ":test tasks" not in banner  # the evaluation rows' source, which names the held-out split
+    validation = quickstart_banner(load_config(path, ["env.eval_split=validation"]), path)
+    assert "from its validation split" in validation and "from the train split" in validation
+
+
 def test_default_methods_are_the_papers_table_and_variants_are_opt_in() -> None:
     from mrmel_sb3.experiments.reproduce import VARIANTS, reproduce_methods
 

@@ -12,13 +12,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from mrmel_sb3.ecodriving.emissions import EMISSION_MODEL_NAMES
 from mrmel_sb3.ecodriving.ray_backend import BACKENDS
+from mrmel_sb3.experiments.checkpoints import latest_checkpoint
 from mrmel_sb3.experiments.compare import compare, read_rows, write_table
+from mrmel_sb3.experiments.config import load_config
 from mrmel_sb3.experiments.evaluate import evaluate
 from mrmel_sb3.experiments.plots import (
     per_scenario_benefits,
@@ -29,6 +32,7 @@ from mrmel_sb3.experiments.plots import (
     time_space_figure,
 )
 from mrmel_sb3.experiments.reproduce import quickstart, reproduce
+from mrmel_sb3.experiments.runs import RunPaths
 from mrmel_sb3.experiments.train import train_from_config
 from mrmel_sb3.experiments.usage import expert_usage_table, plot_usage_by_feature, write_usage_table
 from mrmel_sb3.version import __version__
@@ -173,12 +177,39 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return _dispatch(args)
     except KeyboardInterrupt:
-        print("mrmel-sb3: interrupted; resume with `mrmel-sb3 train CONFIG --resume`", file=sys.stderr)
+        print(f"mrmel-sb3: interrupted{_resume_hint(args)}", file=sys.stderr)
         return 130
     except (ValueError, FileNotFoundError, ImportError, RuntimeError) as err:
         message = " ".join(str(err).split()) or type(err).__name__
         print(f"mrmel-sb3: error: {message}", file=sys.stderr)
         return 2
+
+
+def _resume_hint(args: argparse.Namespace) -> str:
+    """How to continue after Ctrl-C: the command that works from what is on disk (empty if nothing to say)."""
+    if args.command == "quickstart":
+        return f"; `mrmel-sb3 quickstart --out {shlex.quote(args.out)}` continues from the last checkpoint"
+    if args.command == "reproduce":
+        return "; the same command continues (finished trainings and evaluations are kept)"
+    if args.command != "train":
+        return ""
+    try:
+        cfg = load_config(args.config, args.overrides)
+    except (ValueError, FileNotFoundError):  # pragma: no cover - interrupted while the config loaded
+        return ""
+    run = RunPaths(Path(args.out) if args.out else Path(cfg.train.output_dir) / cfg.method)
+    command = ["mrmel-sb3", "train", str(args.config), "--out", str(run.root)]
+    command += [arg for item in args.overrides for arg in ("--set", item)]  # --resume needs the same config
+    try:
+        checkpoint = latest_checkpoint(run.checkpoints)
+    except ValueError:  # pragma: no cover - a half-written pointer
+        checkpoint = None
+    if checkpoint is None:
+        return (
+            f" before the first checkpoint (every {cfg.train.checkpoint_freq} AV decisions): nothing to resume; "
+            f"start over with `{shlex.join(command)}`"
+        )
+    return f"; resume from {checkpoint.name} with `{shlex.join([*command, '--resume'])}`"
 
 
 def _dispatch(args: argparse.Namespace) -> int:

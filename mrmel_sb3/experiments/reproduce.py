@@ -205,6 +205,28 @@ def reproduce(
     return readme
 
 
+def quickstart_banner(cfg: ExperimentConfig, cfg_path: Path) -> str:
+    """The quick start's first line: what trains, on which split's tasks, and where it is evaluated.
+
+    :param cfg: the quick-start config
+    :param cfg_path: its file
+    """
+    env = cfg.env
+    if env.dataset is not None:
+        # training tasks come from the train split; scenario_source names the held-out split of the rows
+        source = f"{env.dataset} ({env.tasks} tasks)"
+        where = f"the train split of {source}"
+        held_out = f"its {env.eval_split} split"
+    else:
+        where = f"the training part of profile {env.profile} (seed {env.scenario_seed})"
+        held_out = "its held-out part"
+    return (
+        f"quickstart: MRMEL (pool of five: {', '.join(cfg.experts)}) trained on {env.n_train_scenarios} tasks from "
+        f"{where}, {cfg.train.av_decisions} AV decisions; evaluated on {env.n_test_scenarios} held-out tasks from "
+        f"{held_out}; config {cfg_path}"
+    )
+
+
 def quickstart(timesteps: int | None = None, out: str | Path = "runs/quickstart") -> Path:
     """A few minutes of MRMEL training and a readable evaluation (``mrmel-sb3 quickstart``).
 
@@ -216,8 +238,7 @@ def quickstart(timesteps: int | None = None, out: str | Path = "runs/quickstart"
     overrides = [f"train.av_decisions={timesteps}"] if timesteps is not None else []
     cfg_path = default_configs_dir() / "quickstart.yaml"
     cfg = load_config(cfg_path, overrides)
-    print(f"quickstart: MRMEL (pool of five: {', '.join(cfg.experts)}) on {cfg.env.n_train_scenarios} "
-          f"{scenario_source(cfg.env)} tasks, {cfg.train.av_decisions} AV decisions; config {cfg_path}")  # fmt: skip
+    print(quickstart_banner(cfg, cfg_path))
     run_dir = out / "run"
     if not is_trained(run_dir, cfg.train.av_decisions):
         train(cfg, run_dir, resume=latest_checkpoint(RunPaths(run_dir).checkpoints) is not None)
