@@ -129,8 +129,12 @@ class ActiveDecisionBudget(BaseCallback):
             from tqdm.auto import tqdm
 
             self._bar = tqdm(
-                total=self.budget, initial=self.decisions, desc="AV decisions", unit="dec", unit_scale=True
+                total=self.budget, initial=self._shown(self.decisions), desc="AV decisions", unit="dec", unit_scale=True
             )
+
+    def _shown(self, decisions: int) -> int:
+        """What the bar shows: the decisions, at most the budget (the last rollout runs past it to its end)."""
+        return decisions if self.budget is None else min(decisions, self.budget)
 
     def _on_rollout_start(self) -> None:
         self._fresh_rollout = True
@@ -154,9 +158,10 @@ class ActiveDecisionBudget(BaseCallback):
                 self.model.num_timesteps -= self.training_env.num_envs
                 return False
         n = self._active_count()
-        self.model.av_decisions = self.decisions + n  # type: ignore[attr-defined]
+        before = self.decisions
+        self.model.av_decisions = before + n  # type: ignore[attr-defined]
         if self._bar is not None:
-            self._bar.update(n)
+            self._bar.update(self._shown(before + n) - self._shown(before))
         return True
 
     def _on_rollout_end(self) -> None:
@@ -170,5 +175,7 @@ class ActiveDecisionBudget(BaseCallback):
 
     def _on_training_end(self) -> None:
         if self._bar is not None:
+            if self.budget is not None and self.decisions > self.budget:
+                self._bar.set_postfix_str(f"{self.decisions} in all: the last rollout ran to its end", refresh=True)
             self._bar.close()
             self._bar = None

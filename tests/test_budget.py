@@ -71,6 +71,29 @@ def test_counts_active_decisions_and_stops_at_a_rollout_boundary(gating):
     assert model.av_decisions - 50 < per_rollout
 
 
+def test_progress_bar_stops_at_its_total(capsys):
+    """The last rollout runs past the budget to its end; the bar ends at the budget, not beyond it."""
+    model = _model()
+    budget = ActiveDecisionBudget(50, active_index=2, progress_bar=True)
+    shown: list[tuple[int, int]] = []
+
+    class Watch(BaseCallback):
+        def _on_step(self) -> bool:
+            shown.append((budget._bar.n, budget._bar.total))  # type: ignore[union-attr]
+            return True
+
+    model.learn(10**9, callback=[budget, Watch()])
+    assert model.av_decisions > 50  # the case at hand: the last rollout went past the budget
+    assert max(n for n, _ in shown) == 50 and {total for _, total in shown} == {50}
+    assert "the last rollout ran to its end" in capsys.readouterr().err
+    # resumed past its budget: the bar starts full, not beyond
+    again = ActiveDecisionBudget(40, active_index=2, progress_bar=True)
+    again.init_callback(model)
+    again.on_training_start(locals(), globals())
+    assert again._bar.n == again._bar.total == 40  # type: ignore[union-attr]
+    again.on_training_end()
+
+
 def test_count_survives_save_and_load(tmp_path):
     model = _model()
     model.learn(10**9, callback=ActiveDecisionBudget(30, active_index=2))
