@@ -79,3 +79,54 @@ def test_colour_by_run_gives_each_run_of_a_method_its_colour(tmp_path, monkeypat
     assert len(set(map(str, colours["run"]))) == 2  # a sweep: a colour per run
     with pytest.raises(ValueError, match="colour_by='x' is invalid"):
         plot_learning_curves([tmp_path / "w30"], tmp_path / "x.png", colour_by="x")
+
+
+def test_flat_curve_files_of_the_committed_results_are_read(tmp_path, monkeypatch):
+    """``results/*/runs/`` keeps each run's curve as ``<name>_eval_curve.csv``: files, or their folder."""
+    from matplotlib import pyplot as plt
+
+    for name, method, slope in (("mrmel", "mrmel", 2.0), ("mrmel_s1", "mrmel", 1.5), ("mrtl", "mrtl", 1.0)):
+        _run(tmp_path / "tmp", method, slope)
+        (tmp_path / "tmp" / "eval_curve.csv").rename(tmp_path / f"{name}_eval_curve.csv")
+        (tmp_path / "tmp").rmdir()
+    files = sorted(tmp_path.glob("*_eval_curve.csv"))
+    assert {r["run"] for r in read_curves(files)} == {"mrmel", "mrmel_s1", "mrtl"}
+    assert {r["run"] for r in read_curves([tmp_path])} == {"mrmel", "mrmel_s1", "mrtl"}  # the folder of them
+    closed = []
+    monkeypatch.setattr(plt, "close", lambda fig: closed.append(fig))
+    assert main(["plot", "curves", str(tmp_path), "--out", str(tmp_path / "curves.png")]) == 0
+    labels = {ln.get_label() for ln in closed[-1].axes[0].get_lines() if not ln.get_label().startswith("_")}
+    # a run named as its method is labelled by the method alone, not "mrmel (mrmel)"
+    assert labels == {"mrmel", "mrmel (mrmel_s1)", "mrtl"}
+
+
+def _usage_rows(method: str, shares: str, n: int = 6) -> list[dict[str, str]]:
+    rows = []
+    for i in range(n):
+        features = {"speed_limit": str(10 + i), "cycle": str(60 + i), "demand": str(300 + 50 * i)}
+        for pen in ("0.3", "1.0"):
+            rows.append({"method": method, "penetration": pen, "expert_shares": shares, "vehicles": "10", **features})
+    return rows
+
+
+def test_expert_shares_figure_draws_every_method_given(tmp_path, monkeypatch):
+    """``plot expert-shares`` with the CSVs of two models draws both (it drew only the first)."""
+    from matplotlib import pyplot as plt
+
+    from mrmel_sb3.experiments.usage import expert_usage_table, plot_usage_by_feature
+
+    rows = [*_usage_rows("mrmel", "glosa=0.7 idm=0.3"), *_usage_rows("mrtl", "glosa=1.0")]
+    table = expert_usage_table(rows)
+    closed = []
+    monkeypatch.setattr(plt, "close", lambda fig: closed.append(fig))
+    png = plot_usage_by_feature(table, tmp_path / "usage.png")
+    titles = [ax.get_title() for ax in closed[-1].axes]
+    assert any(t.startswith("mrmel: ") for t in titles) and any(t.startswith("mrtl: ") for t in titles)
+    assert mpimg.imread(png).shape[0] == int(3.8 * 2 * 120)  # a row of panels per method
+    legend = closed[-1].legends[0]
+    assert [t.get_text() for t in legend.get_texts()] == ["glosa", "idm"]  # one entry per expert
+    plot_usage_by_feature(table, tmp_path / "one.png", method="mrtl")
+    assert {ax.get_title() for ax in closed[-1].axes} == {"all tasks", "demand (veh/h/lane)", "speed limit (m/s)",
+                                                          "signal cycle (s)"}  # fmt: skip
+    with pytest.raises(ValueError, match=r"method 'nope' is not in the table; allowed: \['mrmel', 'mrtl'\]"):
+        plot_usage_by_feature(table, tmp_path / "x.png", method="nope")

@@ -107,7 +107,9 @@ def _parser() -> argparse.ArgumentParser:
     q.add_argument("logdir", help="TensorBoard folder of a run")
     q.add_argument("--out", default="results/expert_usage.png", help="PNG to write (default: %(default)s)")
     q = kinds.add_parser("curves", help="held-out benefit against AV decisions for training runs (learning curves)")
-    q.add_argument("runs", nargs="+", help="training run folders (each with the eval_curve.csv training writes)")
+    q.add_argument("runs", nargs="+",
+                   help="training run folders (each with the eval_curve.csv training writes), or "
+                        "<name>_eval_curve.csv files as results/*/runs/ keep them, or folders of those")  # fmt: skip
     q.add_argument("--reference", nargs="+", default=[], metavar="CSV",
                    help="evaluation CSVs of fixed controllers and the baseline on the same held-out tasks: "
                         "dashed lines")  # fmt: skip

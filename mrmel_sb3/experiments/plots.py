@@ -244,24 +244,42 @@ def _save(fig: Any, out_file: str | Path) -> Path:
     return out
 
 
-def read_curves(run_dirs: Sequence[str | Path]) -> list[dict[str, Any]]:
-    """Rows of the runs' ``eval_curve.csv`` (held-out evaluation during training), with the run folder.
+#: how a copied run's curve is named beside others (``results/*/runs/<name>_eval_curve.csv``)
+FLAT_CURVE_SUFFIX = "_eval_curve.csv"
 
-    :param run_dirs: training run folders (those without the file are skipped)
-    :raises ValueError: when no run has one
+
+def _curve_files(run: Path) -> list[tuple[str, Path]]:
+    """The curves one argument names, each with its run's name.
+
+    :param run: a run folder (its ``eval_curve.csv``), a flat ``<name>_eval_curve.csv`` file, or a folder
+        of those (the committed results)
+    """
+    if run.is_file():
+        name = run.name[: -len(FLAT_CURVE_SUFFIX)] if run.name.endswith(FLAT_CURVE_SUFFIX) else run.stem
+        return [(name, run)]
+    if (run / "eval_curve.csv").is_file():
+        return [(run.name, run / "eval_curve.csv")]
+    return [(p.name[: -len(FLAT_CURVE_SUFFIX)], p) for p in sorted(run.glob(f"*{FLAT_CURVE_SUFFIX}"))]
+
+
+def read_curves(run_dirs: Sequence[str | Path]) -> list[dict[str, Any]]:
+    """Rows of the runs' held-out evaluations during training, each with its run's name.
+
+    :param run_dirs: training run folders (their ``eval_curve.csv``; those without one are skipped), flat
+        ``<name>_eval_curve.csv`` files as the committed results keep them, or folders of those
+    :raises ValueError: when none of them has a curve
     """
 
     rows: list[dict[str, Any]] = []
     for run in run_dirs:
-        path = Path(run) / "eval_curve.csv"
-        if not path.is_file():
-            continue
-        with path.open(newline="") as fh:
-            for row in csv.DictReader(fh):
-                rows.append({**row, "run": Path(run).name})
+        for name, path in _curve_files(Path(run)):
+            with path.open(newline="") as fh:
+                for row in csv.DictReader(fh):
+                    rows.append({**row, "run": name})
     if not rows:
         raise ValueError(
-            f"plot curves: none of {[str(r) for r in run_dirs]} has an eval_curve.csv; train with train.eval_freq > 0"
+            f"plot curves: none of {[str(r) for r in run_dirs]} has an eval_curve.csv; train with train.eval_freq > 0 "
+            f"(or give <name>{FLAT_CURVE_SUFFIX} files)"
         )
     return rows
 
@@ -319,7 +337,8 @@ def plot_learning_curves(
             for i, key in enumerate(("emission_benefit_pct", "throughput_benefit_pct")):
                 y = np.array([float(r[key]) for r in group])[order]
                 colour = colours[method if colour_by == "method" else run]
-                axes[i][j].plot(x[order], y, marker=marker, ms=4, color=colour, label=f"{method} ({run})")
+                label = method if run == method else f"{method} ({run})"  # not "mrmel (mrmel)"
+                axes[i][j].plot(x[order], y, marker=marker, ms=4, color=colour, label=label)
         styles = iter(["--", "-.", ":", (0, (5, 1))])
         for (method, ref_pen), (emission, throughput) in sorted((references or {}).items()):
             if abs(ref_pen - pen) > 1e-9:

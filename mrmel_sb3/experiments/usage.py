@@ -136,57 +136,67 @@ def write_usage_table(table: Sequence[Mapping[str, Any]], out_dir: str | Path) -
 
 
 def plot_usage_by_feature(table: Sequence[Mapping[str, Any]], out_file: str | Path, method: str | None = None) -> Path:
-    """Stacked expert shares: one panel per scenario feature, bars per (penetration, tercile).
+    """Stacked expert shares: one row of panels per method, one panel per scenario feature, bars per
+    (penetration, tercile).
 
     :param table: output of :func:`expert_usage_table`
     :param out_file: PNG path
-    :param method: method to draw (default: the first in the table)
+    :param method: the one method to draw (default: every method of the table, i.e. of every CSV given)
     """
-
-    method = method or str(table[0]["method"])
-    rows = [r for r in table if r["method"] == method]
-    if not rows:
-        raise ValueError(
-            f"expert usage: method {method!r} is not in the table; allowed: {sorted({str(r['method']) for r in table})}"
-        )
-    experts = list(dict.fromkeys(str(r["expert"]) for r in rows))
-    pens = sorted({float(r["penetration"]) for r in rows})
-    features = [f for f in FEATURES if any(r["feature"] == f for r in rows)]
+    allowed = list(dict.fromkeys(str(r["method"]) for r in table))
+    if method is not None and method not in allowed:
+        raise ValueError(f"expert usage: method {method!r} is not in the table; allowed: {sorted(allowed)}")
+    methods = [method] if method is not None else allowed
+    # one colour per expert across every method (a pool of one and a pool of five share the legend)
+    experts = list(dict.fromkeys(str(r["expert"]) for r in table if r["method"] in methods))
+    features = [f for f in FEATURES if any(r["feature"] == f and r["method"] in methods for r in table)]
     colors = plt.get_cmap("tab10")
-    fig, axes = plt.subplots(1, len(features), figsize=(3.2 * len(features) + 1.5, 3.8), sharey=True, squeeze=False)
-    for ax, feature in zip(axes[0], features):
-        sub = [r for r in rows if r["feature"] == feature]
-        labels = list(dict.fromkeys(str(r["bin"]) for r in sub))
-        x, ticks = 0.0, []
-        for pen in pens:
-            for label in labels:
-                bottom = 0.0
-                for k, e in enumerate(experts):
-                    share = next(
-                        (
-                            float(r["share"])
-                            for r in sub
-                            if float(r["penetration"]) == pen and r["bin"] == label and r["expert"] == e
-                        ),
-                        0.0,
-                    )
-                    ax.bar(
-                        x,
-                        share,
-                        bottom=bottom,
-                        color=colors(k),
-                        width=0.8,
-                        label=e if (ax is axes[0][0] and pen == pens[0] and label == labels[0]) else None,
-                    )
-                    bottom += share
-                ticks.append((x, f"{label}\n{pen:.0%} AVs"))
-                x += 1.0
-            x += 0.5
-        ax.set_xticks([t for t, _ in ticks], [s for _, s in ticks], fontsize=7, rotation=45, ha="right")
-        ax.set_title(FEATURES[feature], fontsize=10)
-        ax.set_ylim(0, 1)
-    axes[0][0].set_ylabel("share of AV decisions")
-    fig.legend(loc="center right", fontsize=8, title="expert")
-    fig.suptitle(f"{method}: expert usage at evaluation, by scenario feature (terciles)", fontsize=11)
+    fig, axes = plt.subplots(
+        len(methods),
+        len(features),
+        figsize=(3.2 * len(features) + 1.5, 3.8 * len(methods)),
+        sharey=True,
+        squeeze=False,
+    )
+    drawn: set[str] = set()  # experts with a legend entry already
+    for row_axes, name in zip(axes, methods):
+        rows = [r for r in table if r["method"] == name]
+        pens = sorted({float(r["penetration"]) for r in rows})
+        for ax, feature in zip(row_axes, features):
+            sub = [r for r in rows if r["feature"] == feature]
+            labels = list(dict.fromkeys(str(r["bin"]) for r in sub))
+            x, ticks = 0.0, []
+            for pen in pens:
+                for label in labels:
+                    bottom = 0.0
+                    for k, e in enumerate(experts):
+                        share = next(
+                            (
+                                float(r["share"])
+                                for r in sub
+                                if float(r["penetration"]) == pen and r["bin"] == label and r["expert"] == e
+                            ),
+                            0.0,
+                        )
+                        if share <= 0.0:
+                            continue
+                        ax.bar(x, share, bottom=bottom, color=colors(k), width=0.8, label=None if e in drawn else e)
+                        drawn.add(e)
+                        bottom += share
+                    ticks.append((x, f"{label}\n{pen:.0%} AVs"))
+                    x += 1.0
+                x += 0.5
+            ax.set_xticks([t for t, _ in ticks], [s for _, s in ticks], fontsize=7, rotation=45, ha="right")
+            ax.set_title(FEATURES[feature] if len(methods) == 1 else f"{name}: {FEATURES[feature]}", fontsize=10)
+            ax.set_ylim(0, 1)
+        row_axes[0].set_ylabel("share of AV decisions")
+    handles: dict[str, Any] = {}
+    for ax in axes.flat:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(label, handle)
+    order = [e for e in experts if e in handles]
+    fig.legend([handles[e] for e in order], order, loc="center right", fontsize=8, title="expert")
+    who = methods[0] if len(methods) == 1 else ", ".join(methods)
+    fig.suptitle(f"{who}: expert usage at evaluation, by scenario feature (terciles)", fontsize=11)
     fig.tight_layout(rect=(0, 0, 0.88, 1))
     return _save(fig, out_file)
