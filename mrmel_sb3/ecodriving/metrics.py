@@ -118,6 +118,29 @@ class EpisodeMetrics:
     __hash__ = None  # type: ignore[assignment]  # mutable
 
 
+@dataclass(frozen=True)
+class StepProgress:
+    """What one simulation step adds to the rolling traffic metrics of a training run.
+
+    Vehicles that completed their trip in the step (those :class:`EpisodeMetrics` counts) and the AV-steps
+    in the control region since the last report, so that ``sim/*`` and ``env/uncontrolled_av_share`` reach
+    TensorBoard within minutes rather than after a whole simulated episode
+    (:class:`~mrmel_sb3.ecodriving.callbacks.SimMetricsCallback`).
+
+    :param co2_per_vehicle: approach CO2 of each completed vehicle (g)
+    :param travel_time: its travel time (s)
+    :param stops_per_vehicle: its stops
+    :param av_steps_controlled: AV-steps in the control region with a slot, since the last report
+    :param av_steps_uncontrolled: AV-steps there without one (SUMO drove), since the last report
+    """
+
+    co2_per_vehicle: tuple[float, ...] = ()
+    travel_time: tuple[float, ...] = ()
+    stops_per_vehicle: tuple[float, ...] = ()
+    av_steps_controlled: int = 0
+    av_steps_uncontrolled: int = 0
+
+
 class MetricsRecorder:
     """Accumulates per-vehicle quantities during an episode (vectorised over vehicle rows).
 
@@ -153,6 +176,7 @@ class MetricsRecorder:
         self.av_steps_controlled = 0
         self.av_steps_uncontrolled = 0
         self.warmup_end = 0.0
+        self.completed_rows: list[int] = []  # vehicles counted by finish() that arrived since pop_completed()
         self._cap = 0
         self._grow(1024)
 
@@ -198,6 +222,18 @@ class MetricsRecorder:
         :param time: simulation time (s)
         """
         self.arrive[row] = time
+        if not self.warm[row] and not math.isnan(self.depart[row]):  # the vehicles finish() counts
+            self.completed_rows.append(row)
+
+    def pop_completed(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        """Approach CO2 (g), travel time (s) and stops of the vehicles completed since the last call."""
+        rows = np.asarray(self.completed_rows, dtype=np.int64)
+        self.completed_rows = []
+        return (
+            tuple(self.co2_approach[rows].tolist()),
+            tuple((self.arrive[rows] - self.depart[rows]).tolist()),
+            tuple(self.stops[rows].astype(np.float64).tolist()),
+        )
 
     def on_step(
         self, rows: np.ndarray, speed: np.ndarray, emission_g: np.ndarray, on_approach: np.ndarray, warm: bool

@@ -75,7 +75,7 @@ from mrmel_sb3.ecodriving.emissions import (
     SumoEmissionModel,
 )
 from mrmel_sb3.ecodriving.experts import MAX_ACCEL, MIN_ACCEL, IDMExpert, _clip
-from mrmel_sb3.ecodriving.metrics import EpisodeMetrics, MetricsRecorder
+from mrmel_sb3.ecodriving.metrics import EpisodeMetrics, MetricsRecorder, StepProgress
 from mrmel_sb3.ecodriving.neighbours import find_neighbours
 from mrmel_sb3.ecodriving.network import NetTables, build_tables
 from mrmel_sb3.ecodriving.neuralmoves import NeuralMOVESEmissionModel
@@ -482,6 +482,7 @@ class SlotSimulation:
             warmup=self.warmup,
             step_length=self.step_length,
         )
+        self._reported_av_steps = (0, 0)  # the slots' AV-step counts already in a StepProgress
         self._temperature = float(getattr(ctx, "temperature", 20.0))
         self._humidity = float(getattr(ctx, "humidity", 50.0))
         self.state: VehicleState | None = None
@@ -911,6 +912,7 @@ class SlotSimulation:
         # free slots go to the AVs waiting in the control region (new arrivals in it)
         self._assign_slots()
         self._read_slots()
+        self._attach_progress(infos)
         # horizon or gridlock: truncate every active slot, restart
         state = self.state
         n_veh = len(state) if state is not None else 0
@@ -931,11 +933,29 @@ class SlotSimulation:
             metrics = self._finish_metrics(gridlock)
             self.last_metrics = metrics
             infos[0]["sim_episode"] = metrics
+            self._attach_progress(infos, final=True)
             if self.auto_restart:
                 self._start_episode()
             else:
                 self.finished = True
         return self._obs.copy(), rewards.astype(np.float32), dones, infos
+
+    def _attach_progress(self, infos: list[dict[str, Any]], final: bool = False) -> None:
+        """Put the step's completed vehicles and the AV-steps since the last report in ``infos[0]["sim_progress"]``.
+
+        Only at steps where a vehicle completed, and at the episode's end (the AV-steps not yet reported).
+
+        :param infos: the step's infos
+        :param final: the episode ends with this step
+        """
+        co2, travel_time, stops = self.metrics_recorder.pop_completed()
+        if not co2 and not final:
+            return
+        counts = (self.slots.steps_controlled, self.slots.steps_uncontrolled)
+        controlled, uncontrolled = (now - before for now, before in zip(counts, self._reported_av_steps))
+        self._reported_av_steps = counts
+        if co2 or controlled or uncontrolled:
+            infos[0]["sim_progress"] = StepProgress(co2, travel_time, stops, controlled, uncontrolled)
 
     def _finish_metrics(self, gridlock: bool, final: bool = True) -> EpisodeMetrics:
         rec = self.metrics_recorder

@@ -20,6 +20,9 @@ Slot semantics (what SB3 sees for env ``i``):
   simulation draws a new scenario from its own seeded RNG and restarts; the first slot of that
   simulation carries ``infos[i]["sim_episode"]``, an :class:`~mrmel_sb3.ecodriving.metrics.EpisodeMetrics`
   (also collected in :attr:`EcoDrivingVecEnv.episode_metrics`);
+- every **vehicle completing its trip** goes to :attr:`EcoDrivingVecEnv.completed_vehicles` (its CO2,
+  travel time and stops) and the AV-steps in the control region to :attr:`EcoDrivingVecEnv.av_steps`, so
+  that training logs traffic metrics before the first sim episode ends (``SimMetricsCallback``);
 - more AVs than slots: the extra AVs are driven by SUMO's own model for their whole trip and counted
   in ``EpisodeMetrics.n_av_uncontrolled``.
 
@@ -73,13 +76,15 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices,
 from mrmel_sb3.ecodriving.emissions import EmissionInputs, EmissionModel
 from mrmel_sb3.ecodriving.faults import ScenarioFailure
 from mrmel_sb3.ecodriving.host import SimulationHost, serve, unpack
-from mrmel_sb3.ecodriving.metrics import EpisodeMetrics
+from mrmel_sb3.ecodriving.metrics import EpisodeMetrics, StepProgress
 from mrmel_sb3.ecodriving.observation import ObservationLayout
 from mrmel_sb3.ecodriving.ray_backend import BACKENDS, init_ray, spawn_actor
 from mrmel_sb3.ecodriving.reward import RewardConfig
 from mrmel_sb3.ecodriving.simulation import ACTION_HIGH, ACTION_LOW, SlotSimulation, invalid_actions
 
 logger = logging.getLogger(__name__)
+#: completed vehicles :attr:`EcoDrivingVecEnv.completed_vehicles` keeps (a rolling window reads the latest)
+COMPLETED_VEHICLES_KEPT = 10_000
 _IN_PROCESS: weakref.WeakSet[EcoDrivingVecEnv] = weakref.WeakSet()  # in-process envs (libsumo: one per process)
 
 
@@ -220,6 +225,14 @@ class EcoDrivingVecEnv(VecEnv):
         self.max_scenario_failures = int(max_scenario_failures)
         self.step_timeout = None if step_timeout is None else float(step_timeout)
         self.episode_metrics: list[EpisodeMetrics] = []
+        #: the latest completed vehicles of every simulation, oldest first: (approach CO2 g, travel time s, stops)
+        self.completed_vehicles: collections.deque[tuple[float, float, float]] = collections.deque(
+            maxlen=COMPLETED_VEHICLES_KEPT
+        )
+        #: vehicles completed since the env started (``completed_vehicles`` keeps the latest ones)
+        self.completed_count = 0
+        #: AV-steps in the control region since the env started: ``[with a slot, without one]``
+        self.av_steps = np.zeros(2, dtype=np.int64)
         #: every fault: ``{"time", "sim", "scenario", "error"}`` (+ ``"excluded": True`` when it excluded the scenario)
         self.fault_log: list[dict[str, Any]] = []
         #: excluded scenarios: key (index in ``scenarios``, or name) -> ``{"scenario", "error", "failures"}``
@@ -581,6 +594,9 @@ class EcoDrivingVecEnv(VecEnv):
             metrics = sim_infos[0].get("sim_episode")
             if metrics is not None:
                 self.episode_metrics.append(metrics)
+            progress = sim_infos[0].pop("sim_progress", None) if sim_infos else None
+            if progress is not None:
+                self._add_progress(progress)
             for info in sim_infos:
                 info["sim_index"] = k
             all_obs.append(obs)
@@ -594,6 +610,14 @@ class EcoDrivingVecEnv(VecEnv):
             np.concatenate(all_dones, axis=0),
             all_infos,
         )
+
+    def _add_progress(self, progress: StepProgress) -> None:
+        """Take in one simulation step's completed vehicles and AV-steps."""
+        self.completed_vehicles.extend(
+            zip(progress.co2_per_vehicle, progress.travel_time, progress.stops_per_vehicle, strict=True)
+        )
+        self.completed_count += len(progress.co2_per_vehicle)
+        self.av_steps += (progress.av_steps_controlled, progress.av_steps_uncontrolled)
 
     def close(self) -> None:
         if self.closed:
