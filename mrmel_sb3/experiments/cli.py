@@ -12,13 +12,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from mrmel_sb3.ecodriving.emissions import EMISSION_MODEL_NAMES
 from mrmel_sb3.ecodriving.ray_backend import BACKENDS
+from mrmel_sb3.experiments.checkpoints import latest_checkpoint
 from mrmel_sb3.experiments.compare import compare, read_rows, write_table
+from mrmel_sb3.experiments.config import load_config
 from mrmel_sb3.experiments.evaluate import evaluate
 from mrmel_sb3.experiments.plots import (
     per_scenario_benefits,
@@ -29,6 +32,7 @@ from mrmel_sb3.experiments.plots import (
     time_space_figure,
 )
 from mrmel_sb3.experiments.reproduce import quickstart, reproduce
+from mrmel_sb3.experiments.runs import RunPaths
 from mrmel_sb3.experiments.train import train_from_config
 from mrmel_sb3.experiments.usage import expert_usage_table, plot_usage_by_feature, write_usage_table
 from mrmel_sb3.version import __version__
@@ -61,15 +65,25 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--config", default=None, help="config of the trained model (default: the run folder's config.yaml)")
     p.add_argument("--profile", default=None, help="built-in scenario profile (default: the config's)")
-    p.add_argument("--dataset", default=None, help="IntersectionZoo city or intersection folder instead of a profile")
+    p.add_argument("--dataset", default=None,
+                   help="IntersectionZoo city or intersection folder instead of a profile "
+                        "(default: the config's)")  # fmt: skip
     p.add_argument("--split", choices=("test", "train", "all"), default="test",
                    help="test: the config's held-out split (env.eval_split: test or validation); train; all "
                         "(default: %(default)s)")  # fmt: skip
-    p.add_argument("--n-scenarios", type=int, default=None, help="limit the number of scenarios")
-    p.add_argument("--penetration", type=float, action="append", default=None, help="AV penetration (repeatable)")
-    p.add_argument("--seeds", type=int, nargs="+", default=None, help="simulation seeds")
+    p.add_argument("--n-scenarios", type=int, default=None,
+                   help="only the first N scenarios of the split "
+                        "(default: all of them, env.n_test_scenarios for test)")  # fmt: skip
+    p.add_argument("--penetration", type=float, action="append", default=None,
+                   help="AV penetration, repeatable "
+                        "(default: the config's evaluate.penetration; [0.3, 1.0] in the packaged configs)")  # fmt: skip
+    p.add_argument("--seeds", type=int, nargs="+", default=None,
+                   help="simulation seeds "
+                        "(default: the config's evaluate.seeds; [0, 1, 2] in the packaged configs)")  # fmt: skip
     p.add_argument("--horizon", type=float, default=None, help="episode length in s (default: the config's)")
-    p.add_argument("--method", default=None, help="method name written in the CSV")
+    p.add_argument("--method", default=None,
+                   help="method name written in the CSV (default: the config's method, or the controller's name; "
+                        "<name>_expert for expert:<name>)")  # fmt: skip
     p.add_argument("--emission-model", choices=EMISSION_MODEL_NAMES, default=None,
                    help="CO2 model: neuralmoves (the paper's MOVES surrogates, default) or sumo (HBEFA4)")  # fmt: skip
     p.add_argument("--residual-scale", type=float, default=1.0,
@@ -93,7 +107,9 @@ def _parser() -> argparse.ArgumentParser:
     q.add_argument("logdir", help="TensorBoard folder of a run")
     q.add_argument("--out", default="results/expert_usage.png", help="PNG to write (default: %(default)s)")
     q = kinds.add_parser("curves", help="held-out benefit against AV decisions for training runs (learning curves)")
-    q.add_argument("runs", nargs="+", help="training run folders (each with the eval_curve.csv training writes)")
+    q.add_argument("runs", nargs="+",
+                   help="training run folders (each with the eval_curve.csv training writes), or "
+                        "<name>_eval_curve.csv files as results/*/runs/ keep them, or folders of those")  # fmt: skip
     q.add_argument("--reference", nargs="+", default=[], metavar="CSV",
                    help="evaluation CSVs of fixed controllers and the baseline on the same held-out tasks: "
                         "dashed lines")  # fmt: skip
@@ -147,7 +163,8 @@ def _parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("quickstart", help="a short MRMEL training and evaluation on the built-in default")
     p.add_argument("--budget", "--timesteps", dest="timesteps", type=int, default=None,
-                   help="training budget in AV decisions (default: the quick-start config's)")  # fmt: skip
+                   help="training budget in AV decisions, i.e. active slot-steps, not env timesteps "
+                        "(default: the quick-start config's train.av_decisions)")  # fmt: skip
     p.add_argument("--out", default="runs/quickstart", help="run and evaluation folder (default: %(default)s)")
     return parser
 
@@ -162,12 +179,39 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return _dispatch(args)
     except KeyboardInterrupt:
-        print("mrmel-sb3: interrupted; resume with `mrmel-sb3 train CONFIG --resume`", file=sys.stderr)
+        print(f"mrmel-sb3: interrupted{_resume_hint(args)}", file=sys.stderr)
         return 130
     except (ValueError, FileNotFoundError, ImportError, RuntimeError) as err:
         message = " ".join(str(err).split()) or type(err).__name__
         print(f"mrmel-sb3: error: {message}", file=sys.stderr)
         return 2
+
+
+def _resume_hint(args: argparse.Namespace) -> str:
+    """How to continue after Ctrl-C: the command that works from what is on disk (empty if nothing to say)."""
+    if args.command == "quickstart":
+        return f"; `mrmel-sb3 quickstart --out {shlex.quote(args.out)}` continues from the last checkpoint"
+    if args.command == "reproduce":
+        return "; the same command continues (finished trainings and evaluations are kept)"
+    if args.command != "train":
+        return ""
+    try:
+        cfg = load_config(args.config, args.overrides)
+    except (ValueError, FileNotFoundError):  # pragma: no cover - interrupted while the config loaded
+        return ""
+    run = RunPaths(Path(args.out) if args.out else Path(cfg.train.output_dir) / cfg.method)
+    command = ["mrmel-sb3", "train", str(args.config), "--out", str(run.root)]
+    command += [arg for item in args.overrides for arg in ("--set", item)]  # --resume needs the same config
+    try:
+        checkpoint = latest_checkpoint(run.checkpoints)
+    except ValueError:  # pragma: no cover - a half-written pointer
+        checkpoint = None
+    if checkpoint is None:
+        return (
+            f" before the first checkpoint (every {cfg.train.checkpoint_freq} AV decisions): nothing to resume; "
+            f"start over with `{shlex.join(command)}`"
+        )
+    return f"; resume from {checkpoint.name} with `{shlex.join([*command, '--resume'])}`"
 
 
 def _dispatch(args: argparse.Namespace) -> int:
