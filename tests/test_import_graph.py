@@ -191,7 +191,7 @@ CORE_WITHOUT_EXTRAS = textwrap.dedent(
     import sys
 
     # The extras' modules are unavailable: an import of any of them raises ImportError.
-    for name in ("libsumo", "traci", "sumolib", "yaml", "matplotlib", "ray", "tensorboard"):
+    for name in ("libsumo", "traci", "sumolib", "yaml", "matplotlib", "ray", "tensorboard", "pettingzoo"):
         sys.modules[name] = None
 
     import mrmel_sb3

@@ -948,6 +948,11 @@ class SlotSimulation:
         """Current slot observations (a copy)."""
         return self._obs.copy()
 
+    def slot_vehicle_ids(self) -> list[str | None]:
+        """SUMO id of the vehicle in each slot (``None``: empty), as the last observations show them."""
+        ids = self.vehicles.ids
+        return [ids[r] if r >= 0 else None for r in self.slots.slot_row.tolist()]
+
     @property
     def time(self) -> float:
         """Current simulation time (s)."""
