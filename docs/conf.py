@@ -56,10 +56,11 @@ autodoc_default_options = {
 }
 autoclass_content = "class"
 
-# Everything the package imports at module level is a hard dependency, except sb3-contrib
-# (``mrmel_sb3.recurrent``). SUMO (libsumo, traci, sumolib) and Ray are imported inside functions only.
+# Everything the package imports at module level is a hard dependency, except sb3-contrib and PettingZoo
+# (``mrmel_sb3.recurrent``, ``mrmel_sb3.ecodriving.parallel_env``). SUMO (libsumo, traci, sumolib) and Ray are
+# imported inside functions only.
 # Mock a module only where it is missing, so that an installed one is documented for real.
-autodoc_mock_imports = [name for name in ("sb3_contrib",) if importlib.util.find_spec(name) is None]
+autodoc_mock_imports = [name for name in ("sb3_contrib", "pettingzoo") if importlib.util.find_spec(name) is None]
 
 # A few package docstrings write an absolute value as ``|x|`` in plain text, which reST reads as an undefined
 # substitution (an error). Until they are quoted as literals (````|x|````), define those substitutions as the

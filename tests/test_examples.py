@@ -103,3 +103,19 @@ def test_help_shows_the_docstring(name: str, capsys: pytest.CaptureFixture[str])
     for flag in ("--total-timesteps", "--seed", "--horizon", "--out", "--paper"):
         assert flag in out
     assert "This example" in out  # the docstring says what the example shows
+
+
+@pytest.mark.slow
+def test_pettingzoo_example_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """RLlib's PPO trains one iteration on the PettingZoo env (the ``pettingzoo`` and ``rllib`` extras)."""
+    pytest.importorskip("pettingzoo")
+    pytest.importorskip("ray.rllib")
+    module = importlib.import_module("pettingzoo_ecodriving")
+    argv = ["--iterations", "1", "--train-batch", "128", "--epochs", "1", "--horizon", "130", "--max-agents", "6"]
+    result = module.main(argv)
+
+    out = capsys.readouterr().out
+    assert "trained RLlib PPO on the PettingZoo env for 1 iterations" in out, out
+    runners = result["env_runners"]
+    assert runners["num_env_steps_sampled_lifetime"] >= 128
+    assert sum(runners["num_agent_steps_sampled_lifetime"].values()) > 0  # the AVs acted
