@@ -168,7 +168,15 @@ def test_gymnasium_registration(task: ScenarioContext, scenario_cache: Path) -> 
     assert ENV_ID in gym.registry
     with pytest.raises(gym.error.Error):  # no single-vehicle gymnasium.Env: a vector entry point only
         gym.make(ENV_ID)
-    env = gym.make_vec(ENV_ID, num_envs=1, scenarios=[task], slots_per_sim=4, horizon=30.0, cache_dir=scenario_cache)
+    # "module:id" imports the module that registers the id first (here it is imported already)
+    env = gym.make_vec(
+        f"mrmel_sb3.ecodriving:{ENV_ID}",
+        num_envs=1,
+        scenarios=[task],
+        slots_per_sim=4,
+        horizon=30.0,
+        cache_dir=scenario_cache,
+    )
     try:
         assert isinstance(env, EcoDrivingVecEnv) and env.num_envs == 4
         assert env.metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP
