@@ -76,7 +76,7 @@ class EcoDrivingParallelEnv(ParallelEnv[str, np.ndarray, np.ndarray]):
         (``warmup``, ``reward_config``, ``emission_model``, ``start_method``, ``handover``, ...)
     """
 
-    metadata: dict[str, Any] = {"name": "mrmel_sb3_ecodriving_v0", "render_modes": ["human"], "is_parallelizable": True}
+    metadata: dict[str, Any] = {"name": "mrmel_sb3_ecodriving_v0", "render_modes": ["human"]}
 
     def __init__(
         self,
