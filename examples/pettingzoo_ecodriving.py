@@ -6,11 +6,13 @@ wrapped by RLlib's ``ParallelPettingZooEnv``. Two things of this task need a sma
 
 - the AVs appear and leave with traffic, so RLlib cannot take their spaces from the agents present at
   the first reset: every agent has the env's one observation and action space;
-- the episode is over when no agent is left (the horizon truncates them all), not when every agent of one
-  step's dicts is done (an AV leaving while no other AV is in the region would end it early).
+- the episode is over when no agent is left. The wrapper's test, every agent of a step terminated (or every
+  one truncated), misses the step that ends an episode in which some AVs left the network (terminated) while
+  the horizon truncated the others.
 
 Needs the ``pettingzoo`` and ``rllib`` extras (``pip install -e ".[sumo,pettingzoo,rllib]"``). The default
-budget is small (a few minutes on 2 cores); the return it prints is measured, not tuned.
+budget is small: 2 PPO iterations of 512 SUMO steps (about 19,000 AV decisions) took 5.6 min on a shared
+2-core machine. The episode return it prints is the sum over every AV of a sim episode, measured, not tuned.
 """
 
 from __future__ import annotations
@@ -27,6 +29,12 @@ from ray.rllib.algorithms.ppo import PPOConfig
 from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
+from ray.rllib.utils.metrics import (
+    ENV_RUNNER_RESULTS,
+    EPISODE_RETURN_MEAN,
+    NUM_AGENT_STEPS_SAMPLED_LIFETIME,
+    NUM_ENV_STEPS_SAMPLED_LIFETIME,
+)
 from ray.tune.registry import register_env
 
 from mrmel_sb3.ecodriving.observation import ObservationLayout
@@ -112,8 +120,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     :return: the last iteration's result of ``algo.train()``
     """
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--iterations", type=int, default=5, help="PPO iterations")
-    p.add_argument("--train-batch", type=int, default=1024, help="AV decisions per iteration")
+    p.add_argument("--iterations", type=int, default=2, help="PPO iterations")
+    p.add_argument("--train-batch", type=int, default=512, help="SUMO steps per iteration (each: every AV acts)")
     p.add_argument("--epochs", type=int, default=4, help="PPO epochs per iteration")
     p.add_argument("--horizon", type=float, default=300.0, help="episode length in s, warm-up included")
     p.add_argument("--warmup", type=float, default=60.0, help="uncontrolled warm-up in s")
@@ -131,11 +139,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         start = time.perf_counter()
         for i in range(args.iterations):
             result = algo.train()
-            runners = result.get("env_runners", {})
-            returns = runners.get("module_episode_return_mean", {}).get(POLICY, float("nan"))
-            decisions = sum(runners.get("num_agent_steps_sampled_lifetime", {}).values())
-            print(f"iteration {i + 1}: {runners.get('num_env_steps_sampled_lifetime', 0):.0f} SUMO steps, "
-                  f"{decisions:.0f} AV decisions, mean AV return {returns:.3f} (nan: none finished)")  # fmt: skip
+            runners = result.get(ENV_RUNNER_RESULTS, {})
+            decisions = sum(runners.get(NUM_AGENT_STEPS_SAMPLED_LIFETIME, {}).values())
+            print(f"iteration {i + 1}: {runners.get(NUM_ENV_STEPS_SAMPLED_LIFETIME, 0):.0f} SUMO steps, "
+                  f"{decisions:.0f} AV decisions, mean episode return (all AVs) "
+                  f"{runners.get(EPISODE_RETURN_MEAN, float('nan')):.2f}")  # fmt: skip
         print(f"trained RLlib PPO on the PettingZoo env for {args.iterations} iterations in "
               f"{time.perf_counter() - start:.0f} s")  # fmt: skip
     finally:
