@@ -20,10 +20,12 @@ from pathlib import Path
 from mrmel_sb3.ecodriving.emissions import EMISSION_MODEL_NAMES
 from mrmel_sb3.ecodriving.ray_backend import BACKENDS
 from mrmel_sb3.experiments.checkpoints import latest_checkpoint
+from mrmel_sb3.experiments.citymap import read_city_roads, roads_source
 from mrmel_sb3.experiments.compare import compare, read_rows, write_table
 from mrmel_sb3.experiments.config import load_config
 from mrmel_sb3.experiments.evaluate import evaluate
 from mrmel_sb3.experiments.plots import (
+    benefit_map_title,
     per_scenario_benefits,
     plot_benefit_distribution,
     plot_expert_usage,
@@ -127,12 +129,15 @@ def _parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=0, help="simulation seed (default: %(default)s)")
     q.add_argument("--horizon", type=float, default=300.0, help="seconds simulated (default: %(default)s)")
     q.add_argument("--out", default="results/time_space.png", help="PNG to write (default: %(default)s)")
-    q = kinds.add_parser("benefits", help="per-scenario emission benefit (Figure 2; a map with lat/lon)")
+    q = kinds.add_parser("benefits", help="per-task emission and throughput benefit on the city's map (Figure 2)")
     q.add_argument("csv", nargs="+", help="evaluation CSVs of the method and the baseline")
     q.add_argument("--method", required=True, help="method whose per-scenario benefit is drawn")
     q.add_argument("--baseline", default="idm", help="baseline method name (default: %(default)s)")
     q.add_argument("--penetration", type=float, default=None, help="only this AV penetration (default: all rows)")
     q.add_argument("--out", default="results/benefits.png", help="PNG to write (default: %(default)s)")
+    q.add_argument("--roads", default=None,
+                   help="city whose roads are drawn: a built-in dataset or an IntersectionZoo folder, or 'none' "
+                        "(default: the rows' dataset)")  # fmt: skip
 
     q = kinds.add_parser("expert-shares", help="expert usage at evaluation by penetration and scenario feature")
     q.add_argument("csv", nargs="+", help="evaluation CSVs of trained models (rows with expert_shares)")
@@ -240,9 +245,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         if args.penetration is not None:
             rows = [r for r in rows if r["method"] == args.baseline or float(r["penetration"]) == args.penetration]
         points = per_scenario_benefits(rows, args.method, args.baseline)
-        at = "every penetration" if args.penetration is None else f"{args.penetration * 100:g} % AVs"
-        title = f"{args.method}: emission benefit per task, {at}"
-        print(f"wrote {plot_benefit_distribution(points, args.out, title=title)}")
+        source = roads_source(rows) if args.roads is None else None if args.roads == "none" else args.roads
+        roads = read_city_roads(source) if source is not None else None
+        title = benefit_map_title(rows, args.method, args.baseline, args.penetration)
+        print(f"wrote {plot_benefit_distribution(points, args.out, title=title, roads=roads)}")
         return 0
 
     # The rest needs the SUMO task.

@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import csv
+import math
 from collections import defaultdict
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -25,8 +26,13 @@ import matplotlib
 matplotlib.use("Agg")  # headless: no display on servers and CI
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.collections import LineCollection
+from matplotlib.colors import Normalize
+from matplotlib.lines import Line2D
+from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar  # type: ignore[import-untyped]
 
 from mrmel_sb3.experiments import factory
+from mrmel_sb3.experiments.citymap import M_PER_DEG_LAT, M_PER_DEG_LON_EQUATOR, IntersectionRoads
 from mrmel_sb3.experiments.compare import aggregate_benefit, mean_by_key
 from mrmel_sb3.experiments.evaluate import (
     EXPERT_PREFIX,
@@ -177,35 +183,154 @@ def plot_time_space(
 
 
 def plot_benefit_distribution(
-    per_scenario: Sequence[Mapping[str, Any]], out_file: str | Path, title: str | None = None
+    per_scenario: Sequence[Mapping[str, Any]],
+    out_file: str | Path,
+    title: str | None = None,
+    roads: Mapping[str, IntersectionRoads] | None = None,
 ) -> Path:
-    """Figure 2: per-scenario emission benefit (%), on a map when latitude/longitude are known.
+    """Figure 2: per-task emission and throughput benefit (%) on a map of the city, when the tasks have a
+    latitude/longitude; otherwise a histogram of the emission benefit.
 
-    :param per_scenario: rows with ``emission_benefit_pct`` and optional ``latitude``, ``longitude``
+    The map has two panels, emission and throughput, each coloured with a diverging colour map centred at
+    0 % (red: worse than the baseline, green: better) and its colour bar. Every task is a marker at the
+    middle of its approach, the approach drawn thick in the same colour; the evaluated intersections' roads
+    are dark grey, the rest of the city's (``roads``) light grey. Without ``roads`` the positions are drawn
+    alone. A 1 km scale bar; longitude is stretched by 1/cos(latitude), so a metre is as long east as north.
+
+    :param per_scenario: rows of :func:`per_scenario_benefits` (``scenario``, ``emission_benefit_pct``,
+        ``throughput_benefit_pct``, ``latitude``, ``longitude``)
     :param out_file: PNG path
-    :param title: optional title
+    :param title: optional title (the figure's; the panels name their metric)
+    :param roads: road segments by intersection id (:func:`~mrmel_sb3.experiments.citymap.read_city_roads`)
     """
     if not per_scenario:
         raise ValueError("plot: no per-scenario rows to draw")
     benefit = np.asarray([float(r["emission_benefit_pct"]) for r in per_scenario])
     lat = [r.get("latitude") for r in per_scenario]
     lon = [r.get("longitude") for r in per_scenario]
-    fig, ax = plt.subplots(figsize=(6, 5))
-    if all(v not in (None, "") for v in lat + lon):
-        sc = ax.scatter(
-            np.asarray(lon, float), np.asarray(lat, float), c=benefit, cmap="RdYlGn", s=25, edgecolor="k", lw=0.3
-        )
-        fig.colorbar(sc, ax=ax, label="emission benefit (%)")
-        ax.set_xlabel("longitude")
-        ax.xaxis.set_major_locator(plt.MaxNLocator(5))  # six-digit longitudes overlap at the default density
-        ax.set_ylabel("latitude")
-    else:
+    if not all(v not in (None, "") for v in lat + lon):
+        fig, ax = plt.subplots(figsize=(6, 5))
         ax.hist(benefit, bins=min(30, max(5, len(benefit) // 2)), color="tab:green", edgecolor="k")
         ax.set_xlabel("emission benefit (%)")
         ax.set_ylabel("scenarios")
-    ax.set_title(title or "Per-scenario emission benefit")
-    fig.tight_layout()
-    return _save(fig, out_file)
+        ax.set_title(title or "Per-scenario emission benefit")
+        fig.tight_layout()
+        return _save(fig, out_file)
+    return _save(_benefit_map(per_scenario, roads or {}, title), out_file)
+
+
+#: the two panels of the benefit map: (row key, colour bar label, panel title)
+MAP_METRICS = (
+    ("emission_benefit_pct", "emission benefit (%)", "emission (CO$_2$ per vehicle)"),
+    ("throughput_benefit_pct", "throughput benefit (%)", "throughput (vehicles through)"),
+)
+#: label the tasks on the map up to this many (beyond, the labels cover the roads)
+MAP_MAX_LABELS = 30
+
+
+def _task_place(row: Mapping[str, Any], roads: Mapping[str, IntersectionRoads]) -> tuple[str, str | None]:
+    """(intersection id, approach letter or None) of a task named ``<city>/<id>[/<approach>]``."""
+    parts = str(row["scenario"]).split("/")
+    if len(parts) >= 3 and parts[-2] in roads:
+        return parts[-2], parts[-1]
+    if len(parts) >= 2 and parts[-1] in roads:
+        return parts[-1], None
+    return (parts[-2], parts[-1]) if len(parts) >= 3 else (parts[-1], None)
+
+
+def _benefit_map(
+    per_scenario: Sequence[Mapping[str, Any]], roads: Mapping[str, IntersectionRoads], title: str | None
+) -> Any:
+    # a task's marker: the middle of its approach when the net is known, else the intersection's position
+    points, approach_paths, labels, evaluated = [], [], [], set()
+    for r in per_scenario:
+        key, approach = _task_place(r, roads)
+        net = roads.get(key)
+        path = net.approaches.get(approach, []) if net is not None and approach is not None else []
+        if path:
+            (x0, y0), (x1, y1) = path[0][0], path[-1][1]
+            points.append(((x0 + x1) / 2, (y0 + y1) / 2))
+        else:
+            points.append((float(r["longitude"]), float(r["latitude"])))
+        approach_paths.append(path)
+        labels.append(f"{key}/{approach}" if approach else key)
+        if net is not None:
+            evaluated.add(key)
+    xy = np.asarray(points, float)
+    # the view: the evaluated intersections' roads (or positions) with a margin of ~600 m
+    own = [p for k in evaluated for s in roads[k].segments for p in s] or [tuple(p) for p in xy]
+    lo, hi = np.min(own, axis=0), np.max(own, axis=0)
+    lat0 = float((lo[1] + hi[1]) / 2)
+    m_per_deg_lon = M_PER_DEG_LON_EQUATOR * math.cos(math.radians(lat0))
+    pad = np.array([600.0 / m_per_deg_lon, 600.0 / M_PER_DEG_LAT])
+    lo, hi = lo - pad, hi + pad
+    background = [s for k, net in roads.items() if k not in evaluated for s in net.segments]
+    foreground = [s for k in evaluated for s in roads[k].segments]
+
+    fig, axes = plt.subplots(1, 2, figsize=(12.5, 6.4), sharex=True, sharey=True, layout="constrained")
+    for ax, (metric, cbar_label, panel_title) in zip(axes, MAP_METRICS, strict=True):
+        values = np.asarray([float(r[metric]) for r in per_scenario])
+        # symmetric about 0: a colour's strength is the benefit's size, whichever its sign
+        limit = max(1.0, float(np.nanmax(np.abs(values))) if np.isfinite(values).any() else 1.0)
+        norm = Normalize(-limit, limit)
+        if background:
+            ax.add_collection(LineCollection(background, colors="0.82", linewidths=0.7, zorder=1,
+                                             label="other intersections' nets"))  # fmt: skip
+        if foreground:
+            ax.add_collection(LineCollection(foreground, colors="0.35", linewidths=1.2, zorder=2,
+                                             label="evaluated intersections' nets"))  # fmt: skip
+        paths = [(p, v) for p, v in zip(approach_paths, values, strict=True) if p]
+        if paths:
+            segs = [s for p, _ in paths for s in p]
+            seg_values = np.asarray([v for p, v in paths for _ in p])
+            ax.add_collection(LineCollection(segs, cmap="RdYlGn", norm=norm, array=seg_values, linewidths=4,
+                                             capstyle="round", zorder=3, label="evaluated approach"))  # fmt: skip
+        sc = ax.scatter(xy[:, 0], xy[:, 1], c=values, cmap="RdYlGn", norm=norm, s=70, edgecolor="k", lw=0.8,
+                        zorder=4)  # fmt: skip
+        fig.colorbar(sc, ax=ax, label=cbar_label, shrink=0.8, pad=0.02)
+        if len(labels) <= MAP_MAX_LABELS:
+            for (x, y), text, v in zip(xy, labels, values, strict=True):
+                box = {"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.7}
+                ax.annotate(f"{text}\n{v:+.0f}%", (x, y), xytext=(6, 4), textcoords="offset points", fontsize=7,
+                            zorder=5, bbox=box)  # fmt: skip
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_aspect(1.0 / math.cos(math.radians(lat0)))  # a metre east as long as a metre north
+        ax.set_xlabel("longitude (°)")
+        ax.xaxis.set_major_locator(plt.MaxNLocator(4))  # six-digit longitudes overlap at the default density
+        ax.set_title(panel_title)
+        ax.add_artist(AnchoredSizeBar(ax.transData, 1000.0 / m_per_deg_lon, "1 km", "lower left", pad=0.4,
+                                      frameon=True, size_vertical=0))  # fmt: skip
+    axes[0].set_ylabel("latitude (°)")
+    if roads:
+        # the nets' legs point east/north/...: IntersectionZoo does not record each intersection's rotation
+        handles, names = axes[0].get_legend_handles_labels()
+        # the approaches' colour is the benefit's: a neutral swatch, not the collection's default blue
+        swatch = Line2D([], [], color="0.5", lw=4)
+        handles = [swatch if n == "evaluated approach" else h for h, n in zip(handles, names, strict=True)]
+        axes[0].legend(handles, names, loc="upper left", fontsize=7, framealpha=0.9,
+                       title="IntersectionZoo nets (legs schematic)", title_fontsize=7)  # fmt: skip
+    else:
+        axes[0].text(0.99, 0.01, "no road geometry: positions only", transform=axes[0].transAxes, ha="right",
+                     va="bottom", fontsize=7, color="0.4")  # fmt: skip
+    fig.suptitle(title or "Per-task benefit")
+    return fig
+
+
+def benefit_map_title(
+    rows: Sequence[Mapping[str, str]], method: str, baseline: str = "idm", penetration: float | None = None
+) -> str:
+    """Title of the benefit map: the method, the baseline, the penetration and the emission model.
+
+    :param rows: evaluation rows the map is drawn from
+    :param method: method name
+    :param baseline: baseline name
+    :param penetration: AV penetration of the rows drawn (``None``: every penetration pooled)
+    """
+    at = "every AV penetration pooled" if penetration is None else f"{penetration * 100:g} % AVs"
+    models = sorted({r.get("emission_model", "") for r in rows if r["method"] == method} - {""})
+    model = f", emission model {'/'.join(models)}" if models else ""
+    return f"{method} at {at}: benefit against {baseline} per held-out task{model}"
 
 
 def per_scenario_benefits(

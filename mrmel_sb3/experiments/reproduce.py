@@ -15,11 +15,13 @@ from dataclasses import replace
 from pathlib import Path
 
 from mrmel_sb3.experiments.checkpoints import latest_checkpoint
+from mrmel_sb3.experiments.citymap import read_city_roads, roads_source
 from mrmel_sb3.experiments.compare import PAPER_ORDER, compare, read_rows, table, write_table
 from mrmel_sb3.experiments.config import ExperimentConfig, load_config
 from mrmel_sb3.experiments.evaluate import evaluate_method
 from mrmel_sb3.experiments.factory import scenario_source
 from mrmel_sb3.experiments.plots import (
+    benefit_map_title,
     per_scenario_benefits,
     plot_benefit_distribution,
     plot_expert_usage,
@@ -161,8 +163,10 @@ def reproduce(
         figures.append(plot_expert_usage(RunPaths(runs / "mrmel").tensorboard, out / "expert_usage_mrmel.png",
                                          title="MRMEL: use of each nominal policy during training"))  # fmt: skip
         full = [r for r in rows if r["method"] == "idm" or float(r["penetration"]) == 1.0]
+        source = roads_source(full)
         figures.append(plot_benefit_distribution(per_scenario_benefits(full, "mrmel"), out / "benefits_mrmel_100.png",
-                                                 title="MRMEL at 100% AVs: emission benefit per scenario"))  # fmt: skip
+                                                 title=benefit_map_title(full, "mrmel", penetration=1.0),
+                                                 roads=read_city_roads(source) if source else None))  # fmt: skip
         horizon = configs["mrmel"].env.horizon
         figures.append(time_space_figure(str(runs / "mrmel"), out / "time_space_mrmel.png", horizon=horizon))
         figures.append(time_space_figure("idm", out / "time_space_idm.png", horizon=horizon))

@@ -362,6 +362,8 @@ def test_plot_usage(run: Path, tmp_path: Path, figures: list) -> None:
 
 
 def test_plot_benefits(evaluations: dict[str, Path], tmp_path: Path, figures: list) -> None:
+    from matplotlib.collections import LineCollection
+
     from mrmel_sb3.experiments.compare import read_rows
     from mrmel_sb3.experiments.plots import per_scenario_benefits
 
@@ -369,16 +371,17 @@ def test_plot_benefits(evaluations: dict[str, Path], tmp_path: Path, figures: li
     # the 100 % rows, as the expected values below (without --penetration the plot pools every penetration)
     assert cli("plot", "benefits", evaluations["run"], evaluations["idm"], "--method", "mrmel", "--penetration", "1",
                "--out", out) == 0  # fmt: skip
-    assert_png(out, 5 * 120, 6 * 120)
+    assert_png(out, int(6.4 * 120), int(12.5 * 120))
     (fig,) = figures
     ax = fig.axes[0]
     rows = read_rows([evaluations["run"], evaluations["idm"]])
     expected = per_scenario_benefits(
         [r for r in rows if r["method"] == "idm" or float(r["penetration"]) == 1.0], "mrmel"
     )
-    # The real intersections have latitude/longitude: a map, one point per held-out task coloured by its benefit.
-    assert len(expected) == 2 and ax.get_xlabel() == "longitude" and ax.get_ylabel() == "latitude"
-    (points,) = ax.collections
+    # The real intersections have latitude/longitude: a map, one point per held-out task coloured by its benefit,
+    # over the city's roads (tests/experiments/test_benefit_map.py checks the map itself).
+    assert len(expected) == 2 and ax.get_xlabel() == "longitude (°)" and ax.get_ylabel() == "latitude (°)"
+    (points,) = [c for c in ax.collections if not isinstance(c, LineCollection)]
     np.testing.assert_allclose(points.get_offsets(), [[float(r["longitude"]), float(r["latitude"])] for r in expected])
     np.testing.assert_allclose(points.get_array(), [r["emission_benefit_pct"] for r in expected])
 
