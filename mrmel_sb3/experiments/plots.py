@@ -4,8 +4,9 @@
   read back from TensorBoard event files;
 - :func:`plot_time_space`: time–space diagram of one scenario's approach (Figure 3): humans solid,
   AVs dashed, the signal state drawn at the stop line;
-- :func:`plot_benefit_distribution`: per-scenario emission benefit, as a map by latitude/longitude when
-  the scenarios have them (Figure 2), otherwise a histogram;
+- :func:`plot_benefit_distribution`: per-task emission and throughput benefit on the city's map, over its
+  IntersectionZoo nets (:mod:`~mrmel_sb3.experiments.citymap`), when the tasks have a latitude/longitude
+  (Figure 2), otherwise a histogram;
 - :func:`plot_learning_curves`: held-out emission and throughput benefit against AV decisions for every
   run of a reproduction (from each run's ``eval_curve.csv``), one panel per penetration.
 - :func:`time_space_figure`: record one held-out episode of a run or a controller and draw its time–space

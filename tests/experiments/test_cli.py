@@ -382,7 +382,9 @@ def test_plot_benefits(evaluations: dict[str, Path], tmp_path: Path, figures: li
     # over the city's roads (tests/experiments/test_benefit_map.py checks the map itself).
     assert len(expected) == 2 and ax.get_xlabel() == "longitude (°)" and ax.get_ylabel() == "latitude (°)"
     (points,) = [c for c in ax.collections if not isinstance(c, LineCollection)]
-    np.testing.assert_allclose(points.get_offsets(), [[float(r["longitude"]), float(r["latitude"])] for r in expected])
+    # each marker sits on its task's approach: within its intersection's net, a few hundred metres of its position
+    lonlat = np.asarray([[float(r["longitude"]), float(r["latitude"])] for r in expected])
+    np.testing.assert_allclose(points.get_offsets(), lonlat, atol=0.015)
     np.testing.assert_allclose(points.get_array(), [r["emission_benefit_pct"] for r in expected])
 
 
