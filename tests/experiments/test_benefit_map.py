@@ -23,22 +23,6 @@ def cli(*args: object) -> int:
     return cli_main([str(a) for a in args])
 
 
-@pytest.fixture
-def figures(monkeypatch: pytest.MonkeyPatch) -> list:
-    """The matplotlib Figures the plot commands save (each still holds its axes and artists)."""
-    from mrmel_sb3.experiments import plots
-
-    saved: list = []
-    original = plots._save
-
-    def keep(fig, out_file):
-        saved.append(fig)
-        return original(fig, out_file)
-
-    monkeypatch.setattr(plots, "_save", keep)
-    return saved
-
-
 def test_net_geometry_is_placed_at_the_intersection() -> None:
     roads = read_city_roads("salt-lake-city", intersections={"2"})
     (key,) = roads

@@ -310,22 +310,6 @@ def test_compare_writes_the_table(evaluations: dict[str, Path], tmp_path: Path) 
     assert md[2].startswith("| sumo |") and md[3].startswith("| glosa |") and md[4].startswith("| mrmel |")
 
 
-@pytest.fixture
-def figures(monkeypatch: pytest.MonkeyPatch) -> list:
-    """The matplotlib Figures the plot commands save, in order (each still holds its axes and artists)."""
-    from mrmel_sb3.experiments import plots
-
-    saved: list = []
-    original = plots._save
-
-    def keep(fig, out_file):
-        saved.append(fig)
-        return original(fig, out_file)
-
-    monkeypatch.setattr(plots, "_save", keep)
-    return saved
-
-
 def assert_png(path: Path, height: int, width: int) -> None:
     """A PNG of the figure's size (figsize × 120 dpi) that is not blank: a good share of non-white pixels."""
     from matplotlib import image
