@@ -109,8 +109,9 @@ def test_default_reward_ranks_controllers_like_the_objective(emission_model: str
     assert by_objective[-1] == "cruise15"
 
 
-def test_the_literal_speed_reward_misranks_them():
-    """The paper's literal speed term ``v`` misranks them (a speed reward does not pay for arriving sooner):
-    why the default is ``v - v_lim``. On HBEFA4 grams."""
-    by_return, by_objective, _ = rankings(RewardConfig(speed_term="speed"), "sumo")
+def test_the_papers_literal_reward_misranks_them():
+    """The paper's literal reward (speed term ``v``, ``w_emission`` 30) misranks them: a speed reward does not
+    pay for arriving sooner, and the paper's emission weight prices a gram at a ninth of a second. Why the
+    default is ``v - v_lim`` with ``w_emission`` 300."""
+    by_return, by_objective, _ = rankings(RewardConfig(speed_term="speed", w_emission=30.0), "neuralmoves")
     assert by_return != by_objective
