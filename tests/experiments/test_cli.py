@@ -25,7 +25,6 @@ import pytest
 
 from mrmel_sb3.experiments.cli import main
 
-#: seconds a child process may take: a limit for a hung process on a loaded 2-core machine, not a speed check
 SUBPROCESS_TIMEOUT = 1200  # a limit for a hung command on a loaded 2-core machine, not a speed check
 
 pytest.importorskip("libsumo")
