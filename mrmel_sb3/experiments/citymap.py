@@ -8,8 +8,8 @@ metre over an intersection's few hundred metres). The nets are drawn with their 
 dataset does not say how each real intersection is rotated, so the legs are schematic in direction while
 their lengths and the intersections' positions are real.
 
-:func:`read_city_roads` reads every intersection of a city (the built-in Salt Lake City archive is read in
-place, nothing is extracted or cached) in about a second.
+:func:`read_city_roads` reads every intersection of a city (a built-in dataset from the folder the env
+extracts it to) in about a second.
 """
 
 from __future__ import annotations
@@ -19,13 +19,12 @@ import io
 import itertools
 import math
 import os
-import tarfile
 import xml.etree.ElementTree as ET
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mrmel_sb3.ecodriving.datasets import DATA_DIR, DATASETS, is_dataset_name
+from mrmel_sb3.ecodriving.datasets import DATASETS, dataset_path, is_dataset_name
 from mrmel_sb3.ecodriving.intersectionzoo import NET_FILE, SUMMARY_FILE, TL_ID
 
 #: metres per degree of latitude (WGS84 mean) and of longitude at the equator
@@ -120,17 +119,11 @@ def _read_summary(text: str) -> dict[str, tuple[float, float]]:
 
 
 def _city_files(city: str | os.PathLike[str]) -> Iterator[tuple[str, bytes]]:
-    """``(relative path, content)`` of the summary and every net of a city folder or built-in archive."""
-    if is_dataset_name(city):
-        with tarfile.open(DATA_DIR / DATASETS[str(city)], "r:xz") as tar:
-            for member in tar:
-                name = Path(member.name)
-                if member.isfile() and name.name in (NET_FILE, SUMMARY_FILE):
-                    f = tar.extractfile(member)
-                    if f is not None:
-                        yield "/".join(name.parts[-2:]), f.read()
-        return
-    root = Path(city)
+    """``(relative path, content)`` of the summary and every net of a city folder or built-in dataset.
+
+    A built-in dataset is read from the folder the env extracts it to (:func:`dataset_path`).
+    """
+    root = dataset_path(str(city)) if is_dataset_name(city) else Path(city)
     if not root.is_dir():
         raise ValueError(f"road map: {city!r} is neither a built-in dataset ({', '.join(DATASETS)}) nor a folder")
     for path in [root / SUMMARY_FILE, *sorted(root.glob(f"*/{NET_FILE}"))]:
